@@ -1,0 +1,1 @@
+"""RLlib algorithms and callbacks (new API stack)."""

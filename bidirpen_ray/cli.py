@@ -1,0 +1,289 @@
+"""``bidirpen``: train agents with bidirectional penalties; inspect configs and tasks.
+
+The CLI owns the terminal (progress bar, tables); library code only logs. User errors (bad config,
+unknown names) print one message and exit with status 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.table import Table
+
+from bidirpen_ray.config import VARIANTS, ConfigError, ExperimentConfig, config_to_yaml, load_config
+
+console = Console(stderr=True)
+stdout = Console()
+logger = logging.getLogger("bidirpen_ray")
+
+CONFIG_HELP = "Experiment YAML (see tune_configs/); defaults are used without one."
+SET_HELP = "Override one field, e.g. --set penalty.omega_f=0.7 (repeatable; value parsed as YAML)."
+
+
+def _setup_logging(verbose: bool) -> None:
+    logging.basicConfig(
+        level=logging.INFO if verbose else logging.WARNING,
+        format="%(message)s",
+        handlers=[RichHandler(console=console, show_path=False)],
+    )
+    # Ray prints its own start-up banners to the terminal; keep them for --verbose.
+    if not verbose:
+        os.environ.setdefault("RAY_DEDUP_LOGS", "1")
+        for name in ("ray", "ray.rllib", "ray.tune"):
+            logging.getLogger(name).setLevel(logging.ERROR)
+
+
+def _user_error(message: str) -> click.exceptions.Exit:
+    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    return click.exceptions.Exit(2)
+
+
+def _load(config: Path | None, overrides: tuple[str, ...], extra: list[str]) -> ExperimentConfig:
+    try:
+        return load_config(config, [*extra, *overrides])
+    except ConfigError as err:
+        raise _user_error(str(err)) from None
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
+@click.option("-v", "--verbose", is_flag=True, help="Show INFO logs (Ray, RLlib, this package).")
+def main(verbose: bool) -> None:
+    """Reinforcement learning with bidirectional penalties and curriculum resets on Ray RLlib.
+
+    Every command reads an experiment YAML (`--config`, with `base:` inheritance) and accepts
+    `--set key=value` overrides; the file is validated completely before anything runs.
+    """
+    _setup_logging(verbose)
+
+
+@main.command()
+@click.option("--config", "config", type=click.Path(path_type=Path), help=CONFIG_HELP)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help=SET_HELP)
+@click.option("--algo", help="Algorithm (algorithm.name).")
+@click.option(
+    "--variant",
+    type=click.Choice(list(VARIANTS)),
+    help="Table I configuration: sets penalty.enabled and curriculum.bidirectional.",
+)
+@click.option("--env", "env_name", help="Task name (env.name); `bidirpen envs` lists them.")
+@click.option("--seed", type=int, help="Experiment seed.")
+@click.option("--env-steps", type=int, help="Stop after this many sampled env steps.")
+@click.option("--tracking-uri", help="MLflow tracking URI (default: sqlite:///mlflow.db here).")
+@click.option("--no-tracking", is_flag=True, help="Do not record the run in MLflow.")
+def train(
+    config: Path | None,
+    overrides: tuple[str, ...],
+    algo: str | None,
+    variant: str | None,
+    env_name: str | None,
+    seed: int | None,
+    env_steps: int | None,
+    tracking_uri: str | None,
+    no_tracking: bool,
+) -> None:
+    """Train one agent, then evaluate it by the protocol and print its success rate.
+
+    Evaluation: `evaluation.episodes` (default 100) episodes from the task's ordinary initial
+    distribution, deterministic policy, success counted at the episode's end.
+    """
+    extra = _flag_overrides(algo, variant, env_name, seed, env_steps, tracking_uri, no_tracking)
+    exp = _load(config, overrides, extra)
+    _preflight(exp)
+
+    from bidirpen_ray.training import IterationReport, train as run_training
+
+    console.print(
+        f"[bold]train[/] {exp.algorithm.name} · {exp.variant} · {exp.env.name} · seed {exp.seed}"
+        f" · {exp.stop.env_steps:,} env steps"
+    )
+    columns = (
+        TextColumn("[progress.description]{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+        TextColumn("return {task.fields[ret]}"),
+        TextColumn("success {task.fields[success]}"),
+        TimeElapsedColumn(),
+        TimeRemainingColumn(),
+    )
+    with _tracking(exp) as recorder, Progress(*columns, console=console) as progress:
+        task = progress.add_task("training", total=exp.stop.env_steps, ret="-", success="-")
+
+        def on_iteration(report: IterationReport) -> None:
+            progress.update(
+                task,
+                completed=min(report.env_steps, exp.stop.env_steps),
+                ret=f"{report.episode_return_mean:.3f}",
+                success=f"{report.success_rate:.2f}",
+            )
+            if recorder is not None:
+                recorder.log_metrics(report.metrics, step=report.env_steps)
+            logger.info(
+                "iteration %d: %d env steps, return %.3f, success %.2f (%.1fs)",
+                report.iteration,
+                report.env_steps,
+                report.episode_return_mean,
+                report.success_rate,
+                report.seconds,
+            )
+
+        result = run_training(exp, on_iteration=on_iteration)
+        progress.update(task, description="evaluating")
+        if recorder is not None:
+            last_step = result.history[-1].env_steps if result.history else 0
+            recorder.log_metrics(result.evaluation.as_metrics(), step=last_step)
+
+    _print_learning_progress(result.history)
+    ev = result.evaluation
+    table = Table(title="Evaluation (deterministic policy, ordinary initial distribution)")
+    for name in ("algorithm", "variant", "env", "episodes", "success rate", "return", "length"):
+        table.add_column(name)
+    table.add_row(
+        exp.algorithm.name,
+        exp.variant,
+        exp.env.name,
+        str(ev.episodes),
+        f"{ev.success_rate:.2%}",
+        f"{ev.return_mean:.3f}",
+        f"{ev.episode_length_mean:.1f}",
+    )
+    stdout.print(table)
+    stdout.print(
+        f"success rate {ev.success_rate:.4f} over {ev.episodes} evaluation episodes "
+        f"({result.wall_seconds:.0f} s)"
+    )
+
+
+def _flag_overrides(
+    algo: str | None,
+    variant: str | None,
+    env_name: str | None,
+    seed: int | None,
+    env_steps: int | None,
+    tracking_uri: str | None,
+    no_tracking: bool,
+) -> list[str]:
+    """Convenience flags as ``--set`` strings, so they go through the same validation."""
+    extra: list[str] = []
+    if algo is not None:
+        extra.append(f"algorithm.name={algo}")
+    if variant is not None:
+        penalty_on, bidirectional_on = VARIANTS[variant]
+        extra += [f"penalty.enabled={penalty_on}", f"curriculum.bidirectional={bidirectional_on}"]
+    if env_name is not None:
+        extra.append(f"env.name={env_name}")
+    if seed is not None:
+        extra.append(f"seed={seed}")
+    if env_steps is not None:
+        extra.append(f"stop.env_steps={env_steps}")
+    if tracking_uri is not None:
+        extra.append(f"tracking.tracking_uri={tracking_uri}")
+    if no_tracking:
+        extra.append("tracking.enabled=false")
+    return extra
+
+
+def _preflight(exp: ExperimentConfig) -> None:
+    """Build the trial env once before Ray starts, so env/penalty mismatches are user errors."""
+    from bidirpen_ray.config.bridge import env_config_for
+    from bidirpen_ray.envs.factory import make_training_env
+
+    try:
+        env = make_training_env(env_config_for(exp))
+    except ValueError as err:
+        raise _user_error(f"config error: {err}") from None
+    env.close()
+
+
+class _NoTracking:
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+
+def _tracking(exp: ExperimentConfig) -> Any:
+    if not exp.tracking.enabled:
+        return _NoTracking()
+    from bidirpen_ray.tracking.mlflow_run import recorded_run
+
+    return recorded_run(exp)
+
+
+def _print_learning_progress(history: list[Any]) -> None:
+    if not history:
+        return
+    table = Table(title="Learning progress (training episodes, last 100)")
+    for name in ("iteration", "env steps", "return", "success rate", "seconds"):
+        table.add_column(name, justify="right")
+    # At most ~12 rows: every k-th iteration plus the last one.
+    stride = max(1, len(history) // 12)
+    rows = history[::stride]
+    if rows[-1] is not history[-1]:
+        rows.append(history[-1])
+    for report in rows:
+        table.add_row(
+            str(report.iteration),
+            f"{report.env_steps:,}",
+            f"{report.episode_return_mean:.3f}",
+            f"{report.success_rate:.2f}",
+            f"{report.seconds:.1f}",
+        )
+    stdout.print(table)
+
+
+@main.group()
+def config() -> None:
+    """Inspect and validate experiment configs."""
+
+
+@config.command("show")
+@click.option("--config", "config_path", type=click.Path(path_type=Path), help=CONFIG_HELP)
+@click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help=SET_HELP)
+def config_show(config_path: Path | None, overrides: tuple[str, ...]) -> None:
+    """Print the fully resolved config (bases merged, overrides applied) as YAML."""
+    exp = _load(config_path, overrides, [])
+    click.echo(config_to_yaml(exp), nl=False)
+
+
+@config.command("validate")
+@click.argument("files", nargs=-1, required=True, type=click.Path(path_type=Path))
+def config_validate(files: tuple[Path, ...]) -> None:
+    """Validate config files; exit 2 if any is invalid."""
+    failed = 0
+    for path in files:
+        try:
+            load_config(path)
+        except ConfigError as err:
+            failed += 1
+            console.print(f"[red]✗[/] {err}", highlight=False, soft_wrap=True)
+        else:
+            console.print(f"[green]✓[/] {path}", highlight=False)
+    if failed:
+        raise click.exceptions.Exit(2)
+
+
+@main.command()
+def envs() -> None:
+    """List the registered tasks."""
+    from bidirpen_ray.envs.registry import ENV_REGISTRY
+
+    table = Table(title="Registered tasks")
+    table.add_column("name")
+    table.add_column("family")
+    table.add_column("description")
+    for entry in ENV_REGISTRY.values():
+        table.add_row(entry.name, entry.family, entry.description)
+    stdout.print(table)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

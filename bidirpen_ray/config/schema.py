@@ -1,0 +1,207 @@
+"""Typed experiment schema: one model per concern (env, algorithm, penalty, curriculum, tune, tracking).
+
+Every model forbids unknown keys, so a typo in a YAML file is an error instead of a silently ignored
+setting. Ranges follow the paper: weights (ω, C_unused, ρ, β) are non-negative (§III.B–C), the
+mixing coefficients α (value heads, §III.C Fig. 6) and λ (start distribution) lie in [0, 1].
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from bidirpen_ray.envs.registry import available_envs
+
+NonNegative = Annotated[float, Field(ge=0.0)]
+UnitInterval = Annotated[float, Field(ge=0.0, le=1.0)]
+PositiveInt = Annotated[int, Field(gt=0)]
+
+#: Algorithms the `train` command can build. Later algorithms register here (see ``bridge.py``).
+ALGORITHM_NAMES: tuple[str, ...] = ("ppo",)
+
+#: The four configurations of the paper's Table I: name -> (penalty on, bidirectional on).
+VARIANTS: dict[str, tuple[bool, bool]] = {
+    "baseline": (False, False),
+    "penalty": (True, False),
+    "bidirectional": (False, True),
+    "penalty_bidirectional": (True, True),
+}
+
+
+class _Section(BaseModel):
+    """Base for every config section: unknown keys and silent type coercion are errors."""
+
+    model_config = ConfigDict(extra="forbid", strict=False, validate_assignment=True)
+
+
+class EnvConfig(_Section):
+    """The task and how its episodes start (§III.A grid maze; ManiSkill tasks arrive later)."""
+
+    name: str = Field("GridMaze-8x8-v0", description="Registered env name (`bidirpen envs`).")
+    max_episode_steps: PositiveInt | None = Field(
+        None, description="Episode time limit; None keeps the env's own default."
+    )
+    random_start: bool = Field(
+        False, description="Sample forward starts from all free cells (the ordinary initial distribution)."
+    )
+    min_start_distance: PositiveInt = Field(
+        1, description="With random_start: minimum BFS distance of a start cell from the goal."
+    )
+    observation: Literal["coordinates", "onehot"] = Field(
+        "onehot", description="Grid maze observation encoding (see GridMazeEnv)."
+    )
+    num_envs_per_env_runner: PositiveInt = Field(1, description="Vectorised envs per EnvRunner.")
+
+    @field_validator("name")
+    @classmethod
+    def _known_env(cls, value: str) -> str:
+        known = available_envs()
+        if value not in known:
+            raise ValueError(f"unknown env {value!r}; allowed: {', '.join(known)}")
+        return value
+
+
+class AlgorithmConfig(_Section):
+    """RL algorithm and its optimisation hyper-parameters (paper defaults, §V)."""
+
+    name: str = Field("ppo", description=f"One of: {', '.join(ALGORITHM_NAMES)}.")
+    lr: Annotated[float, Field(gt=0.0)] = 3e-4
+    gamma: Annotated[float, Field(gt=0.0, le=1.0)] = 0.99
+    gae_lambda: UnitInterval = 0.95
+    train_batch_size: PositiveInt = 2000
+    minibatch_size: PositiveInt = 64
+    num_epochs: PositiveInt = 10
+    entropy_coeff: NonNegative = 0.01
+    clip_param: Annotated[float, Field(gt=0.0)] = 0.2
+    vf_loss_coeff: NonNegative = 1.0
+    hidden_sizes: list[PositiveInt] = Field(default_factory=lambda: [64, 64])
+    num_env_runners: Annotated[int, Field(ge=0)] = 0
+
+    @field_validator("name")
+    @classmethod
+    def _known_algorithm(cls, value: str) -> str:
+        if value not in ALGORITHM_NAMES:
+            raise ValueError(f"unknown algorithm {value!r}; allowed: {', '.join(ALGORITHM_NAMES)}")
+        return value
+
+    @model_validator(mode="after")
+    def _minibatch_fits(self) -> AlgorithmConfig:
+        if self.minibatch_size > self.train_batch_size:
+            raise ValueError(
+                f"minibatch_size ({self.minibatch_size}) must not exceed "
+                f"train_batch_size ({self.train_batch_size})"
+            )
+        return self
+
+
+class PenaltyConfig(_Section):
+    """Penalty weights and the deviation / unused-action terms (§III.B–C, §IV, §VI.D)."""
+
+    enabled: bool = Field(False, description="Penalty switch of Table I (off: ρ is treated as 0).")
+    rho: NonNegative = Field(1.0, description="ρ: weight of P_total in the adjusted reward.")
+    omega_f: NonNegative = Field(0.5, description="ω_F: weight of forward-episode penalties.")
+    omega_r: NonNegative = Field(0.5, description="ω_R: weight of reverse-episode penalties.")
+    omega_dev: NonNegative = Field(0.7, description="ω_dev: weight of the deviation term (§V).")
+    omega_unused: NonNegative = Field(0.3, description="ω_unused: weight of the unused term (§V).")
+    c_unused: NonNegative = Field(1.0, description="C_unused: cost of one unused action.")
+    norm: Literal["squared", "l2"] = Field("squared", description="§III.B squared / §VI.D L2.")
+    threshold: NonNegative | None = Field(None, description="h: deviations below h cost nothing.")
+    reduce: Literal["sum", "mean"] = Field("sum", description="Episode value of deviations.")
+    unused_mode: Literal["off_reference", "coverage", "none"] = Field(
+        "off_reference",
+        description="off_reference: per step a_t ∉ A*_t (§VI.D); coverage: never-taken actions (§III.D).",
+    )
+    beta: NonNegative = Field(0.0, description="β: weight of KL(π‖π_target); 0 disables it.")
+
+
+class CurriculumConfig(_Section):
+    """Bidirectional learning: start mixture λ and value-head mixture α (§III.C, Fig. 6)."""
+
+    bidirectional: bool = Field(False, description="Bidirectional switch of Table I.")
+    forward_fraction: UnitInterval = Field(
+        0.5,
+        description="λ of q_c = λ q_F + (1 − λ) q_R: share of episodes started forward "
+        "(the rest start in reverse). Only used when bidirectional is on.",
+    )
+    alpha: UnitInterval = Field(0.5, description="α of V_C = α V_F + (1 − α) V_R.")
+
+
+class Distribution(_Section):
+    """One search-space entry (Ray Tune sampling functions)."""
+
+    type: Literal["uniform", "loguniform", "quniform", "randint", "choice"]
+    low: float | None = None
+    high: float | None = None
+    q: Annotated[float, Field(gt=0.0)] | None = None
+    values: list[Any] | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> Distribution:
+        if self.type == "choice":
+            if not self.values:
+                raise ValueError("'choice' needs a non-empty 'values' list")
+            return self
+        if self.low is None or self.high is None:
+            raise ValueError(f"{self.type!r} needs both 'low' and 'high'")
+        if self.low > self.high:
+            raise ValueError(f"low ({self.low}) must not exceed high ({self.high})")
+        if self.type == "loguniform" and self.low <= 0:
+            raise ValueError(f"'loguniform' needs low > 0, got {self.low}")
+        if self.type == "quniform" and self.q is None:
+            raise ValueError("'quniform' needs 'q'")
+        return self
+
+
+class TuneConfig(_Section):
+    """Search over penalty weights with Ray Tune (used by `bidirpen tune`)."""
+
+    num_samples: PositiveInt = 8
+    max_concurrent_trials: PositiveInt = 2
+    metric: str = "evaluation/success_rate"
+    mode: Literal["max", "min"] = "max"
+    search_space: dict[str, Distribution] = Field(default_factory=dict)
+
+
+class TrackingConfig(_Section):
+    """Where results are recorded (MLflow)."""
+
+    enabled: bool = True
+    tracking_uri: str = Field("sqlite:///mlflow.db", description="MLflow store or server URI.")
+    experiment_name: str = "bidirpen"
+
+
+class StopConfig(_Section):
+    """When training stops (whichever comes first)."""
+
+    env_steps: PositiveInt = 50_000
+    iterations: PositiveInt | None = None
+
+
+class EvaluationConfig(_Section):
+    """The experiment protocol's evaluation (DESIGN.md: 100 episodes, deterministic policy)."""
+
+    episodes: PositiveInt = 100
+    deterministic: bool = True
+    seed: Annotated[int, Field(ge=0)] = 10_000
+
+
+class ExperimentConfig(_Section):
+    """A whole experiment: what `bidirpen train` (and later `tune` / `ablate`) consume."""
+
+    name: str = "experiment"
+    seed: Annotated[int, Field(ge=0)] = 0
+    env: EnvConfig = Field(default_factory=EnvConfig)
+    algorithm: AlgorithmConfig = Field(default_factory=AlgorithmConfig)
+    penalty: PenaltyConfig = Field(default_factory=PenaltyConfig)
+    curriculum: CurriculumConfig = Field(default_factory=CurriculumConfig)
+    stop: StopConfig = Field(default_factory=StopConfig)
+    evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
+    tune: TuneConfig = Field(default_factory=TuneConfig)
+    tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+
+    @property
+    def variant(self) -> str:
+        """The Table I configuration these switches select."""
+        switches = (self.penalty.enabled, self.curriculum.bidirectional)
+        return next(name for name, value in VARIANTS.items() if value == switches)

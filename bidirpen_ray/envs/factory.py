@@ -1,0 +1,25 @@
+"""Build the env of a trial from its ``env_config`` (the RLlib env creator).
+
+``env_config`` is the plain dict made by :func:`bidirpen_ray.config.bridge.env_config_for`:
+``{"name": str, "env_kwargs": dict, "penalty": dict | None}``; plain data, so Tune can search it
+and remote EnvRunners rebuild the same env.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+
+from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
+from bidirpen_ray.envs.registry import make_env
+
+
+def make_training_env(env_config: Mapping[str, Any]) -> gym.Env[Any, Any]:
+    """The registered env ``env_config["name"]``, wrapped for penalty shaping when enabled."""
+    env = make_env(env_config["name"], **dict(env_config.get("env_kwargs") or {}))
+    penalty = env_config.get("penalty")
+    if penalty:
+        env = PenaltyRewardWrapper(env, penalty)
+    return env

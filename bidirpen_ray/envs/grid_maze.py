@@ -1,0 +1,865 @@
+"""Grid maze with true reverse dynamics: the paper's running example (§III.A, §III.D, §III.E).
+
+The paper motivates bidirectional learning with a maze explored "from both the start and finish
+points" (§III.A, Fig. 5), works its penalty arithmetic on a 5x5 grid with eight moves (§III.D),
+and its pseudo-code (§III.E) runs a second pass from ``environment.goal`` through
+``environment.reverse_step(reverse_action)`` where the reverse action is "the inverse of forward
+actions". This module fixes one concrete reading of that (DESIGN.md, "Bidirectional learning"):
+
+* **forward** episode: start at the task's ordinary initial state (the layout's ``S`` cell, or a
+  seeded random free cell), target = goal ``G``; action ``a`` moves the agent by ``δ(a)``.
+* **reverse** episode (``reverse_step``): start at the goal, target = that reset's forward start
+  cell; action ``a`` moves the agent by ``-δ(a)``. Replaying a forward optimal action sequence
+  backwards therefore walks the forward optimal path backwards, which is the reverse reference
+  ``τ*_R`` (§III.C).
+
+Cells are ``(row, col)``, 0-indexed, row 0 at the top: the paper's 1-indexed ``(1,1) → (5,5)``
+is ``(0,0) → (4,4)`` here. Every part of the step is deterministic; only resets draw from the
+seeded RNG (reverse direction with probability 1 − λ, §III.C ``q_c = λ q_F + (1-λ) q_R``, and optional random
+starts).
+
+Movement rules (shared by both directions, so the move graph is undirected and one BFS per target
+serves both):
+
+* moving into a wall or off the grid leaves the agent where it is;
+* a diagonal move is refused (agent stays) when **both** orthogonal neighbours it passes between
+  are walls, i.e. the agent may not squeeze through the corner of two diagonally touching walls.
+  With one orthogonal neighbour free the diagonal move is allowed. Off-grid never counts here:
+  if the diagonal target is on the grid so are both orthogonal neighbours. The rule is symmetric
+  under inverting the move (the same two cells are passed), which keeps reverse dynamics the exact
+  inverse of forward dynamics.
+"""
+
+from __future__ import annotations
+
+import functools
+import itertools
+import logging
+from collections import deque
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Final, Literal, NamedTuple, SupportsFloat, SupportsInt, TypeAlias
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+logger = logging.getLogger(__name__)
+
+Cell: TypeAlias = tuple[int, int]
+"""A grid cell ``(row, col)``, 0-indexed, row 0 at the top."""
+
+Direction: TypeAlias = Literal["forward", "reverse"]
+"""Episode direction (§III.C): forward from the start, reverse from the goal."""
+
+DIRECTIONS: Final[tuple[Direction, ...]] = ("forward", "reverse")
+
+WALL: Final = "#"
+FREE: Final = "."
+START: Final = "S"
+GOAL: Final = "G"
+_LAYOUT_CHARS: Final = frozenset({WALL, FREE, START, GOAL})
+
+UNREACHABLE: Final = -1
+"""Value of :func:`bfs_distances` at walls and at free cells not connected to the target."""
+
+
+class Move(NamedTuple):
+    """One of the eight grid moves (§III.D: "up, down, left, right, diagonal")."""
+
+    name: str
+    dr: int
+    dc: int
+
+
+MOVES: Final[tuple[Move, ...]] = (
+    Move("up", -1, 0),
+    Move("down", 1, 0),
+    Move("left", 0, -1),
+    Move("right", 0, 1),
+    Move("up_left", -1, -1),
+    Move("up_right", -1, 1),
+    Move("down_left", 1, -1),
+    Move("down_right", 1, 1),
+)
+"""Action ``i`` of ``Discrete(8)`` moves by ``(MOVES[i].dr, MOVES[i].dc)`` in a forward episode."""
+
+NUM_ACTIONS: Final = len(MOVES)
+ACTION_NAMES: Final[tuple[str, ...]] = tuple(m.name for m in MOVES)
+ACTION_INDEX: Final[Mapping[str, int]] = {m.name: i for i, m in enumerate(MOVES)}
+INVERSE_ACTION: Final[tuple[int, ...]] = tuple(
+    next(j for j, n in enumerate(MOVES) if (n.dr, n.dc) == (-m.dr, -m.dc)) for m in MOVES
+)
+"""``INVERSE_ACTION[a]``: the action whose forward move is ``-δ(a)`` (``down_right → up_left``)."""
+
+# Observation layout. Exposed so penalty configs can name the deviation features φ(s) as an
+# obs slice (DESIGN.md "The penalty, concretely") without hard-coding numbers.
+OBS_ROW: Final = 0
+OBS_COL: Final = 1
+OBS_TARGET_ROW: Final = 2
+OBS_TARGET_COL: Final = 3
+OBS_DIRECTION: Final = 4
+OBS_DIM: Final = 5
+"""Length of the ``coordinates`` observation; ``onehot`` has ``2 * H * W + 1`` entries."""
+
+ObservationMode: TypeAlias = Literal["coordinates", "onehot"]
+OBSERVATION_MODES: Final[tuple[str, ...]] = ("coordinates", "onehot")
+POSITION_SLICE: Final = slice(OBS_ROW, OBS_COL + 1)
+"""Obs slice holding the normalized position, the φ(s) of the deviation penalty (§III.B)."""
+
+
+def _as_cell(value: Any, what: str = "cell") -> Cell:
+    """Coerce ``(r, c)`` given as tuple, list or array (YAML gives lists) to a ``Cell``."""
+    try:
+        row, col = value
+        cell = (int(row), int(col))
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{what} must be a pair (row, col) of integers, got {value!r}") from err
+    if cell != (row, col):
+        raise ValueError(f"{what} must hold integers, got {value!r}")
+    return cell
+
+
+@dataclass(frozen=True)
+class MazeLayout:
+    """A parsed, validated maze given as ASCII rows.
+
+    Characters: ``'#'`` wall, ``'.'`` free, ``'S'`` start (free), ``'G'`` goal (free). Rows must
+    be non-empty and of equal width; exactly one ``S`` and one ``G``; ``G`` must be reachable from
+    ``S`` under the movement rules of this module. Otherwise ``ValueError`` names the problem.
+
+    Equality and hashing use ``rows`` only, so equal mazes share the BFS caches below.
+
+    Attributes:
+        rows: The ASCII rows, top row first.
+        name: Label used in messages and ``repr``; not part of equality.
+        height: Number of rows ``H``.
+        width: Number of columns ``W``.
+        start: The ``S`` cell.
+        goal: The ``G`` cell.
+        walls: The ``'#'`` cells.
+
+    Example:
+        >>> layout = MazeLayout(("S.#", "..G"))
+        >>> layout.start, layout.goal, layout.height, layout.width
+        ((0, 0), (1, 2), 2, 3)
+    """
+
+    rows: tuple[str, ...]
+    name: str = field(default="custom", compare=False)
+    height: int = field(init=False, compare=False)
+    width: int = field(init=False, compare=False)
+    start: Cell = field(init=False, compare=False)
+    goal: Cell = field(init=False, compare=False)
+    walls: frozenset[Cell] = field(init=False, compare=False, repr=False)
+
+    def __post_init__(self) -> None:
+        # Accept any sequence of strings (lists from YAML) but store a tuple: the layout is a
+        # cache key for the BFS helpers and must be immutable and hashable.
+        if isinstance(self.rows, str):
+            raise ValueError(f"maze layout {self.name!r}: rows must be a sequence of strings")
+        rows = tuple(self.rows)
+        object.__setattr__(self, "rows", rows)
+        for r, row in enumerate(rows):
+            if not isinstance(row, str):
+                raise ValueError(f"maze layout {self.name!r}: row {r} is not a string: {row!r}")
+        if not rows or not rows[0]:
+            raise ValueError(f"maze layout {self.name!r}: needs at least one non-empty row")
+        width = len(rows[0])
+        specials: dict[str, list[Cell]] = {START: [], GOAL: []}
+        walls: set[Cell] = set()
+        for r, row in enumerate(rows):
+            if len(row) != width:
+                raise ValueError(
+                    f"maze layout {self.name!r}: not rectangular, row {r} has width {len(row)}, "
+                    f"row 0 has width {width}"
+                )
+            for c, char in enumerate(row):
+                if char not in _LAYOUT_CHARS:
+                    raise ValueError(
+                        f"maze layout {self.name!r}: unknown character {char!r} at ({r}, {c}); "
+                        f"allowed: {sorted(_LAYOUT_CHARS)}"
+                    )
+                if char == WALL:
+                    walls.add((r, c))
+                elif char in specials:
+                    specials[char].append((r, c))
+        for char, label in ((START, "start"), (GOAL, "goal")):
+            if len(specials[char]) != 1:
+                raise ValueError(
+                    f"maze layout {self.name!r}: needs exactly one {label} cell {char!r}, "
+                    f"found {len(specials[char])} at {specials[char]}"
+                )
+        object.__setattr__(self, "height", len(rows))
+        object.__setattr__(self, "width", width)
+        object.__setattr__(self, "start", specials[START][0])
+        object.__setattr__(self, "goal", specials[GOAL][0])
+        object.__setattr__(self, "walls", frozenset(walls))
+        if bfs_distances(self, self.goal)[self.start] == UNREACHABLE:
+            raise ValueError(
+                f"maze layout {self.name!r}: goal {self.goal} is not reachable from start "
+                f"{self.start}"
+            )
+
+    @classmethod
+    def from_spec(
+        cls,
+        size: Sequence[int],
+        walls: Iterable[Sequence[int]] = (),
+        start: Sequence[int] = (0, 0),
+        goal: Sequence[int] | None = None,
+        name: str = "custom",
+    ) -> MazeLayout:
+        """Build a layout from a size and wall list instead of ASCII rows.
+
+        Args:
+            size: ``(H, W)``, both ≥ 1.
+            walls: Wall cells ``(r, c)``; duplicates are fine.
+            start: Start cell, default the top-left corner.
+            goal: Goal cell, default the bottom-right corner ``(H-1, W-1)``.
+            name: Label for messages.
+
+        Raises:
+            ValueError: Bad size, a cell off the grid, start/goal on a wall or equal, or the goal
+                unreachable.
+        """
+        height, width = _as_cell(size, "size")
+        if height < 1 or width < 1:
+            raise ValueError(f"maze layout {name!r}: size must be positive, got {(height, width)}")
+        start_cell = _as_cell(start, "start")
+        goal_cell = (height - 1, width - 1) if goal is None else _as_cell(goal, "goal")
+        wall_cells = {_as_cell(w, "wall") for w in walls}
+        for label, cell in [("start", start_cell), ("goal", goal_cell)] + [
+            ("wall", w) for w in sorted(wall_cells)
+        ]:
+            if not (0 <= cell[0] < height and 0 <= cell[1] < width):
+                raise ValueError(
+                    f"maze layout {name!r}: {label} {cell} is off the {height}x{width} grid"
+                )
+        for label, cell in (("start", start_cell), ("goal", goal_cell)):
+            if cell in wall_cells:
+                raise ValueError(f"maze layout {name!r}: {label} {cell} is on a wall")
+        if start_cell == goal_cell:
+            raise ValueError(f"maze layout {name!r}: start and goal are the same cell {goal_cell}")
+        grid = [
+            [WALL if (r, c) in wall_cells else FREE for c in range(width)] for r in range(height)
+        ]
+        grid[start_cell[0]][start_cell[1]] = START
+        grid[goal_cell[0]][goal_cell[1]] = GOAL
+        return cls(tuple("".join(row) for row in grid), name=name)
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(H, W)``."""
+        return (self.height, self.width)
+
+    def in_bounds(self, cell: Cell) -> bool:
+        """Whether ``cell`` lies on the grid."""
+        return 0 <= cell[0] < self.height and 0 <= cell[1] < self.width
+
+    def is_free(self, cell: Cell) -> bool:
+        """Whether ``cell`` is on the grid and not a wall."""
+        return self.in_bounds(cell) and cell not in self.walls
+
+    def free_cells(self) -> list[Cell]:
+        """All non-wall cells in row-major order."""
+        return [
+            (r, c)
+            for r in range(self.height)
+            for c in range(self.width)
+            if (r, c) not in self.walls
+        ]
+
+
+def _check_direction(direction: str) -> Direction:
+    if direction not in DIRECTIONS:
+        raise ValueError(f"direction must be one of {list(DIRECTIONS)}, got {direction!r}")
+    return direction
+
+
+def _move_delta(action: int, direction: Direction) -> Cell:
+    move = MOVES[action]
+    # reverse_step (§III.E): the same action index moves by the inverted delta.
+    sign = -1 if direction == "reverse" else 1
+    return (sign * move.dr, sign * move.dc)
+
+
+def _apply_delta(layout: MazeLayout, cell: Cell, delta: Cell) -> Cell:
+    target = (cell[0] + delta[0], cell[1] + delta[1])
+    if not layout.is_free(target):
+        return cell
+    row_wall = (cell[0] + delta[0], cell[1]) in layout.walls
+    col_wall = (cell[0], cell[1] + delta[1]) in layout.walls
+    # Corner rule (module docstring): a diagonal may not pass between two walls.
+    if delta[0] != 0 and delta[1] != 0 and row_wall and col_wall:
+        return cell
+    return target
+
+
+def next_cell(
+    layout: MazeLayout, cell: Sequence[int], action: int, direction: Direction = "forward"
+) -> Cell:
+    """One deterministic transition: the cell reached from ``cell`` by ``action``.
+
+    Forward moves by ``δ(a)``; reverse (the paper's ``reverse_step``, §III.E) by ``-δ(a)``.
+    Blocked moves (wall, off-grid, corner cut) leave the agent in place.
+
+    Example:
+        >>> open5 = LAYOUTS["open5"]
+        >>> next_cell(open5, (2, 2), ACTION_INDEX["down_right"], "forward")
+        (3, 3)
+        >>> next_cell(open5, (2, 2), ACTION_INDEX["down_right"], "reverse")
+        (1, 1)
+    """
+    if not 0 <= int(action) < NUM_ACTIONS:
+        raise ValueError(f"action must be in [0, {NUM_ACTIONS}), got {action!r}")
+    return _apply_delta(
+        layout, _as_cell(cell), _move_delta(int(action), _check_direction(direction))
+    )
+
+
+@functools.lru_cache(maxsize=1024)
+def _bfs_table(layout: MazeLayout, target: Cell) -> NDArray[np.int64]:
+    dist = np.full(layout.shape, UNREACHABLE, dtype=np.int64)
+    dist[target] = 0
+    queue: deque[Cell] = deque([target])
+    while queue:
+        cell = queue.popleft()
+        for move in MOVES:
+            # The move graph is undirected (corner rule is symmetric), so distances *from* the
+            # target equal distances *to* it, in either direction's dynamics.
+            nxt = _apply_delta(layout, cell, (move.dr, move.dc))
+            if dist[nxt] == UNREACHABLE:
+                dist[nxt] = dist[cell] + 1
+                queue.append(nxt)
+    # Cached and shared between callers: make accidental in-place edits fail loudly.
+    dist.flags.writeable = False
+    return dist
+
+
+def bfs_distances(layout: MazeLayout, target: Sequence[int]) -> NDArray[np.int64]:
+    """Shortest-path move counts to ``target`` from every cell, shape ``[H, W]``.
+
+    Walls and cells not connected to ``target`` hold ``UNREACHABLE`` (-1). Distances are the same
+    under forward and reverse dynamics (the move set is closed under inversion). Cached per
+    ``(layout, target)``; the returned array is read-only.
+
+    Raises:
+        ValueError: ``target`` is a wall or off the grid.
+
+    Example:
+        >>> int(bfs_distances(LAYOUTS["open5"], (4, 4))[0, 0])
+        4
+    """
+    cell = _as_cell(target, "target")
+    if not layout.is_free(cell):
+        raise ValueError(f"target {cell} is a wall or off the grid of maze {layout.name!r}")
+    return _bfs_table(layout, cell)
+
+
+@functools.lru_cache(maxsize=1024)
+def _action_mask_table(layout: MazeLayout, target: Cell, direction: Direction) -> NDArray[np.bool_]:
+    dist = _bfs_table(layout, target)
+    table = np.zeros((*layout.shape, NUM_ACTIONS), dtype=bool)
+    for cell in layout.free_cells():
+        d = dist[cell]
+        if d <= 0:  # at the target or disconnected from it: no action is "optimal"
+            continue
+        for a in range(NUM_ACTIONS):
+            nxt = _apply_delta(layout, cell, _move_delta(a, direction))
+            table[cell][a] = dist[nxt] == d - 1
+    table.flags.writeable = False
+    return table
+
+
+def optimal_action_mask(
+    layout: MazeLayout, cell: Sequence[int], target: Sequence[int], direction: Direction
+) -> NDArray[np.bool_]:
+    """The set ``A*_t`` of optimal actions at ``cell`` as ``bool[8]`` (§VI.D ``a_t ∉ A*``).
+
+    An action is optimal when its direction-adjusted move (``+δ(a)`` forward, ``-δ(a)`` reverse)
+    reduces the BFS distance to ``target`` by exactly one. At the target itself, and at cells not
+    connected to it, the mask is all ``False``: the episode is over there (or can never end), so
+    there is no action to prefer; the unused-action penalty must not be charged on such steps.
+
+    Example:
+        >>> m = optimal_action_mask(LAYOUTS["open5"], (0, 0), (4, 4), "forward")
+        >>> [ACTION_NAMES[a] for a in np.flatnonzero(m)]
+        ['down_right']
+    """
+    c = _as_cell(cell)
+    t = _as_cell(target, "target")
+    if not layout.is_free(t):
+        raise ValueError(f"target {t} is a wall or off the grid of maze {layout.name!r}")
+    if not layout.in_bounds(c):
+        raise ValueError(f"cell {c} is off the grid of maze {layout.name!r}")
+    return _action_mask_table(layout, t, _check_direction(direction))[c].copy()
+
+
+@functools.lru_cache(maxsize=1024)
+def _optimal_path(layout: MazeLayout, start: Cell, goal: Cell) -> tuple[Cell, ...]:
+    dist = _bfs_table(layout, goal)
+    if dist[start] == UNREACHABLE:
+        raise ValueError(f"{goal} is not reachable from {start} in maze {layout.name!r}")
+    mask = _action_mask_table(layout, goal, "forward")
+    path = [start]
+    cell = start
+    while cell != goal:
+        # Deterministic tie-break: the lowest action index among the optimal ones, i.e.
+        # orthogonal moves before diagonal ones, in MOVES order.
+        action = int(np.argmax(mask[cell]))
+        cell = _apply_delta(layout, cell, _move_delta(action, "forward"))
+        path.append(cell)
+    return tuple(path)
+
+
+def optimal_path(layout: MazeLayout, start: Sequence[int], goal: Sequence[int]) -> list[Cell]:
+    """A shortest forward path ``[start, …, goal]`` (the reference ``τ*_F``, §III.C–D).
+
+    Its length is ``bfs_distances(layout, goal)[start] + 1`` cells. Ties are broken by taking, at
+    each cell, the optimal action with the lowest index in ``MOVES``, so the path is a pure
+    function of its arguments.
+
+    Raises:
+        ValueError: ``start`` or ``goal`` is a wall/off-grid, or ``goal`` is unreachable.
+
+    Example:
+        >>> optimal_path(LAYOUTS["open5"], (0, 0), (4, 4))
+        [(0, 0), (1, 1), (2, 2), (3, 3), (4, 4)]
+    """
+    s = _as_cell(start, "start")
+    g = _as_cell(goal, "goal")
+    for label, cell in (("start", s), ("goal", g)):
+        if not layout.is_free(cell):
+            raise ValueError(f"{label} {cell} is a wall or off the grid of maze {layout.name!r}")
+    return list(_optimal_path(layout, s, g))
+
+
+def path_actions(path: Sequence[Sequence[int]], direction: Direction) -> NDArray[np.int64]:
+    """The actions that walk ``path`` cell by cell under ``direction``'s dynamics.
+
+    Raises:
+        ValueError: Two consecutive cells are not one move apart.
+    """
+    sign = -1 if _check_direction(direction) == "reverse" else 1
+    by_delta = {(sign * m.dr, sign * m.dc): i for i, m in enumerate(MOVES)}
+    cells = [_as_cell(p) for p in path]
+    actions = []
+    for a, b in itertools.pairwise(cells):
+        delta = (b[0] - a[0], b[1] - a[1])
+        if delta not in by_delta:
+            raise ValueError(f"cells {a} and {b} are not one move apart")
+        actions.append(by_delta[delta])
+    return np.asarray(actions, dtype=np.int64)
+
+
+def cell_features(layout: MazeLayout, cells: Any) -> NDArray[np.float32]:
+    """Normalized ``(row/(H-1), col/(W-1))`` of ``cells`` (shape ``[..., 2]``), as in the obs.
+
+    These are the deviation features φ(s) of §III.B: the deviation of a step is the distance
+    between ``cell_features`` of the actual and the reference cell. A 1-wide axis maps to 0.
+    """
+    arr = np.asarray(cells, dtype=np.float64)
+    if arr.shape[-1:] != (2,):
+        raise ValueError(f"cells must have shape [..., 2], got {arr.shape}")
+    # max(·, 1) keeps 1-row / 1-column mazes finite (their only coordinate is 0).
+    scale = np.array([max(layout.height - 1, 1), max(layout.width - 1, 1)], dtype=np.float64)
+    return (arr / scale).astype(np.float32)
+
+
+LAYOUTS: Final[Mapping[str, MazeLayout]] = {
+    # §III.D: the paper's 5x5 example, (1,1) → (5,5) 1-indexed; the optimal path is the diagonal.
+    "open5": MazeLayout(
+        (
+            "S....",
+            ".....",
+            ".....",
+            ".....",
+            "....G",
+        ),
+        name="open5",
+    ),
+    # A serpentine with two dead-end pockets. The only passage from row 2 to row 4 is column 0,
+    # so the optimal path runs right, left, right (20 moves, see tests). The pocket at (3, 7)
+    # would be a 12-move shortcut from (2, 6) if diagonal moves could cut the corner between the
+    # walls (2, 7) and (3, 6); the corner rule forbids it. The room at the lower left is a
+    # dead end.
+    "maze8": MazeLayout(
+        (
+            "S.......",
+            "######.#",
+            ".......#",
+            ".######.",
+            "........",
+            ".#####.#",
+            "...#....",
+            "...#...G",
+        ),
+        name="maze8",
+    ),
+    # Longer corridors, several dead ends and two routes of different length, so a greedy
+    # "head for the goal" policy gets trapped and exploration from the start alone is slow.
+    # Long corridors, dead ends and a loop: from the middle there is a short way down through
+    # (8, 5) and a long one round the left side. The optimal path is 34 moves against a
+    # Chebyshev distance of 11, and it first leads away from the goal (up and right, then back
+    # left), so forward exploration from the start alone rarely finds the goal.
+    "maze12": MazeLayout(
+        (
+            "S....#......",
+            "####.#.####.",
+            "...#.#.#....",
+            ".#.#...#.###",
+            ".#.#####....",
+            ".#.....####.",
+            ".#####.#....",
+            ".....#.#.###",
+            "####.....#..",
+            "...#.#####.#",
+            ".#...#......",
+            ".###...####G",
+        ),
+        name="maze12",
+    ),
+}
+"""Preset layouts by name (the registry's ``GridMaze-*`` ids point here)."""
+
+
+def resolve_layout(layout: MazeLayout | str | Sequence[str]) -> MazeLayout:
+    """Turn a preset name, ASCII rows or a ``MazeLayout`` into a ``MazeLayout``.
+
+    Raises:
+        ValueError: Unknown preset name (the message lists the valid ones) or invalid rows.
+    """
+    if isinstance(layout, MazeLayout):
+        return layout
+    if isinstance(layout, str):
+        try:
+            return LAYOUTS[layout]
+        except KeyError:
+            raise ValueError(
+                f"unknown maze layout {layout!r}; valid presets: {sorted(LAYOUTS)}"
+            ) from None
+    return MazeLayout(tuple(layout))
+
+
+class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
+    """The paper's grid maze (§III.A, §III.D) with forward and true reverse episodes (§III.E).
+
+    Observation ``Box(0, 1, (5,), float32)``:
+    ``[row/(H-1), col/(W-1), target_row/(H-1), target_col/(W-1), direction]`` with direction 0
+    forward, 1 reverse; the policy is told the direction because the same action moves the
+    opposite way in a reverse episode. Action ``Discrete(8)``, see ``MOVES``.
+
+    Reward: sparse, 1.0 on the step that reaches the target (``terminated=True``), else 0.0.
+    ``truncated=True`` once ``max_episode_steps`` steps have passed without reaching the target.
+
+    Resets (§III.C, ``q_c = λ q_F + (1-λ) q_R``): the direction comes from
+    ``options["direction"]`` or, when absent, is ``"reverse"`` with probability
+    ``reverse_probability`` (1 − λ) drawn from the env's seeded RNG. The *forward start* of the reset
+    is ``options["start_cell"]``, else a random free cell at BFS distance ≥ ``min_start_distance``
+    from the goal when ``random_start`` (the ordinary initial distribution), else the layout's
+    ``S``. A forward episode starts there with target = goal; a reverse episode starts at the goal
+    with target = that forward start, and every action moves by ``-δ(a)``.
+
+    ``info`` (at reset and every step): ``direction`` (str), ``is_reverse`` (bool), ``position``
+    and ``target`` and ``episode_start`` (``np.int64[2]``), ``optimal_actions`` (``bool[8]``,
+    see :func:`optimal_action_mask`), ``success`` (bool), ``elapsed_steps`` (int),
+    ``distance_to_target`` (int, BFS moves).
+
+    Args:
+        layout: Preset name (``LAYOUTS``), ASCII rows or a ``MazeLayout``; default ``"open5"``.
+            Mutually exclusive with ``size``.
+        size: ``(H, W)`` for a layout given as ``walls``/``start``/``goal`` (see
+            :meth:`MazeLayout.from_spec`).
+        walls: Wall cells, with ``size``.
+        start: Start cell, with ``size``; default ``(0, 0)``.
+        goal: Goal cell, with ``size``; default ``(H-1, W-1)``.
+        max_episode_steps: Truncation horizon; default ``4 * (H + W)``.
+        random_start: Sample forward starts from the seeded RNG instead of using ``S``.
+        min_start_distance: Minimum BFS distance to the goal of a random start (≥ 1).
+        reverse_probability: 1 − λ, the probability that a reset without an explicit direction is a
+            reverse one.
+        observation: ``"coordinates"`` (the 5 numbers above) or ``"onehot"``
+            (``[one-hot(position) | one-hot(target) | direction]``, length ``2·H·W + 1``).
+        render_mode: ``None`` or ``"ansi"``.
+    """
+
+    # Not ClassVar: gym.Env declares ``metadata`` as an instance attribute, and mypy rejects
+    # overriding that with a class variable.
+    metadata: dict[str, Any] = {"render_modes": ["ansi"], "render_fps": 4}  # noqa: RUF012
+
+    def __init__(
+        self,
+        layout: MazeLayout | str | Sequence[str] | None = None,
+        *,
+        size: Sequence[int] | None = None,
+        walls: Iterable[Sequence[int]] | None = None,
+        start: Sequence[int] | None = None,
+        goal: Sequence[int] | None = None,
+        max_episode_steps: int | None = None,
+        random_start: bool = False,
+        min_start_distance: int = 1,
+        reverse_probability: float = 0.0,
+        observation: ObservationMode = "coordinates",
+        render_mode: str | None = None,
+    ) -> None:
+        super().__init__()
+        if size is not None:
+            if layout is not None:
+                raise ValueError("give either `layout` or `size` (+ walls/start/goal), not both")
+            self.layout = MazeLayout.from_spec(
+                size, walls=walls or (), start=start if start is not None else (0, 0), goal=goal
+            )
+        else:
+            if walls is not None or start is not None or goal is not None:
+                raise ValueError("`walls`, `start` and `goal` need `size`; or edit the layout rows")
+            self.layout = resolve_layout("open5" if layout is None else layout)
+
+        height, width = self.layout.shape
+        self.max_episode_steps = (
+            4 * (height + width) if max_episode_steps is None else int(max_episode_steps)
+        )
+        if self.max_episode_steps < 1:
+            raise ValueError(f"max_episode_steps must be ≥ 1, got {max_episode_steps}")
+        if int(min_start_distance) < 1:
+            raise ValueError(f"min_start_distance must be ≥ 1, got {min_start_distance}")
+        self.random_start = bool(random_start)
+        self.min_start_distance = int(min_start_distance)
+        self.reverse_probability = reverse_probability  # validated by the property setter
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, "
+                f"got {render_mode!r}"
+            )
+        self.render_mode = render_mode
+
+        goal_dist = bfs_distances(self.layout, self.layout.goal)
+        # Row-major order keeps random starts reproducible for a given seed.
+        self._start_candidates: list[Cell] = [
+            cell for cell in self.layout.free_cells() if goal_dist[cell] >= self.min_start_distance
+        ]
+        if self.random_start and not self._start_candidates:
+            raise ValueError(
+                f"no free cell of maze {self.layout.name!r} is at BFS distance ≥ "
+                f"{self.min_start_distance} from the goal; lower min_start_distance"
+            )
+
+        if observation not in OBSERVATION_MODES:
+            raise ValueError(
+                f"observation must be one of {', '.join(OBSERVATION_MODES)}, got {observation!r}"
+            )
+        self.observation_mode: ObservationMode = observation
+        obs_dim = OBS_DIM if observation == "coordinates" else 2 * height * width + 1
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(obs_dim,), dtype=np.float32)
+        self.action_space = spaces.Discrete(NUM_ACTIONS)
+
+        # Episode state; ``_position`` stays None until the first reset.
+        self._direction: Direction = "forward"
+        self._position: Cell | None = None
+        self._episode_start: Cell = self.layout.start
+        self._target: Cell = self.layout.goal
+        self._forward_start: Cell = self.layout.start
+        self._elapsed_steps = 0
+        self._done = False
+
+    # -- configuration -------------------------------------------------------------------------
+
+    @property
+    def reverse_probability(self) -> float:
+        """1 − λ (§III.C): probability that a reset without an explicit direction is reverse.
+
+        Settable, so a curriculum callback can change it on running EnvRunners.
+        """
+        return self._reverse_probability
+
+    @reverse_probability.setter
+    def reverse_probability(self, value: SupportsFloat) -> None:
+        lam = float(value)
+        if not 0.0 <= lam <= 1.0:
+            raise ValueError(f"reverse_probability must be in [0, 1], got {value}")
+        self._reverse_probability = lam
+
+    # -- gymnasium API -------------------------------------------------------------------------
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Start an episode; ``options`` may hold ``direction`` and ``start_cell``.
+
+        ``start_cell`` is the *forward* start of the reset: where a forward episode begins, and
+        the target of a reverse one (which begins at the goal).
+        """
+        super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"direction", "start_cell"}
+        if unknown:
+            raise ValueError(
+                f"unknown reset options {sorted(unknown)}; valid: ['direction', 'start_cell']"
+            )
+
+        direction_opt = options.get("direction")
+        if direction_opt is None:
+            # Draw even when the probability is 0 or 1 so the rest of the reset consumes the RNG identically
+            # whatever the probability is: changing the probability then changes only the directions, not the starts.
+            u = float(self.np_random.random())
+            direction: Direction = "reverse" if u < self._reverse_probability else "forward"
+        else:
+            direction = _check_direction(direction_opt)
+
+        if options.get("start_cell") is not None:
+            forward_start = _as_cell(options["start_cell"], "start_cell")
+            if not self.layout.is_free(forward_start):
+                raise ValueError(f"start_cell {forward_start} is a wall or off the grid")
+            if bfs_distances(self.layout, self.layout.goal)[forward_start] <= 0:
+                raise ValueError(
+                    f"start_cell {forward_start} must differ from the goal and be connected to it"
+                )
+        elif self.random_start:
+            idx = int(self.np_random.integers(len(self._start_candidates)))
+            forward_start = self._start_candidates[idx]
+        else:
+            forward_start = self.layout.start
+
+        self._direction = direction
+        self._forward_start = forward_start
+        if direction == "forward":
+            self._episode_start, self._target = forward_start, self.layout.goal
+        else:
+            self._episode_start, self._target = self.layout.goal, forward_start
+        self._position = self._episode_start
+        self._elapsed_steps = 0
+        self._done = False
+        logger.debug(
+            "reset %s: %s episode %s -> %s",
+            self.layout.name,
+            direction,
+            self._episode_start,
+            self._target,
+        )
+        return self._obs(), self._info()
+
+    def step(
+        self, action: np.int64 | SupportsInt
+    ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
+        """Move by ``δ(a)`` (forward) or ``-δ(a)`` (reverse); reward 1.0 on reaching the target."""
+        if self._position is None:
+            raise RuntimeError("call reset() before step()")
+        if self._done:
+            raise RuntimeError("episode is over (terminated or truncated); call reset()")
+        a = int(action)
+        if not self.action_space.contains(a):
+            raise ValueError(f"action must be in [0, {NUM_ACTIONS}), got {action!r}")
+        self._position = _apply_delta(self.layout, self._position, _move_delta(a, self._direction))
+        self._elapsed_steps += 1
+        terminated = self._position == self._target
+        truncated = not terminated and self._elapsed_steps >= self.max_episode_steps
+        self._done = terminated or truncated
+        reward = 1.0 if terminated else 0.0
+        return self._obs(), reward, terminated, truncated, self._info()
+
+    def render(self) -> str | None:  # type: ignore[override]
+        """Text picture (``render_mode="ansi"``): ``@`` agent, ``S`` forward start, ``G`` goal."""
+        if self.render_mode != "ansi":
+            return None
+        grid = [[WALL if ch == WALL else FREE for ch in row] for row in self.layout.rows]
+        grid[self._forward_start[0]][self._forward_start[1]] = START
+        grid[self.layout.goal[0]][self.layout.goal[1]] = GOAL
+        if self._position is not None:
+            grid[self._position[0]][self._position[1]] = "@"
+        header = (
+            f"{self.layout.name} {self._direction} step {self._elapsed_steps}/"
+            f"{self.max_episode_steps} target {self._target}"
+        )
+        return "\n".join([header, *("".join(row) for row in grid)]) + "\n"
+
+    # -- reference trajectories (§III.C) ---------------------------------------------------------
+
+    @property
+    def direction(self) -> Direction:
+        """Direction of the current episode."""
+        return self._direction
+
+    @property
+    def position(self) -> Cell:
+        """Current cell."""
+        return self._require_position()
+
+    @property
+    def target(self) -> Cell:
+        """Cell whose arrival ends the current episode with success."""
+        return self._target
+
+    @property
+    def episode_start(self) -> Cell:
+        """Cell where the current episode began (the goal in reverse)."""
+        return self._episode_start
+
+    def reference_trajectory(self) -> NDArray[np.int64]:
+        """Cells of the current episode's optimal reference, shape ``[T*+1, 2]``.
+
+        Forward: ``optimal_path(start, goal)`` = ``τ*_F``. Reverse: the same forward optimal path
+        from this reset's forward start, reversed (goal → start) = ``τ*_R`` (§III.C); under
+        reverse dynamics it is walked by the forward optimal actions in reverse order.
+        """
+        self._require_position()
+        path = optimal_path(self.layout, self._forward_start, self.layout.goal)
+        if self._direction == "reverse":
+            path = path[::-1]
+        return np.asarray(path, dtype=np.int64)
+
+    def reference_actions(self) -> NDArray[np.int64]:
+        """Actions ``a*_0 … a*_{T*-1}`` that walk :meth:`reference_trajectory` in this direction."""
+        return path_actions(self.reference_trajectory().tolist(), self._direction)
+
+    def reference_features(self, cells: Any) -> NDArray[np.float32]:
+        """Deviation features φ of ``cells`` (``[..., 2]``): the obs's normalized (row, col)."""
+        return cell_features(self.layout, cells)
+
+    def position_features(self) -> NDArray[np.float32]:
+        """φ(s_t) of the current cell, equal to ``obs[POSITION_SLICE]``."""
+        return cell_features(self.layout, self._require_position())
+
+    # -- internals -----------------------------------------------------------------------------
+
+    def _require_position(self) -> Cell:
+        if self._position is None:
+            raise RuntimeError("call reset() first")
+        return self._position
+
+    def _obs(self) -> NDArray[np.float32]:
+        position = self._require_position()
+        if self.observation_mode == "onehot":
+            return self._onehot_obs(position)
+        obs = np.empty(OBS_DIM, dtype=np.float32)
+        obs[POSITION_SLICE] = cell_features(self.layout, position)
+        obs[OBS_TARGET_ROW : OBS_TARGET_COL + 1] = cell_features(self.layout, self._target)
+        obs[OBS_DIRECTION] = 1.0 if self._direction == "reverse" else 0.0
+        return obs
+
+    def _onehot_obs(self, position: Cell) -> NDArray[np.float32]:
+        # [one-hot(position) | one-hot(target) | direction]: a tabular encoding that a small MLP
+        # learns in a few thousand steps, where normalized coordinates need a far larger budget.
+        height, width = self.layout.shape
+        cells = height * width
+        obs = np.zeros(2 * cells + 1, dtype=np.float32)
+        obs[position[0] * width + position[1]] = 1.0
+        obs[cells + self._target[0] * width + self._target[1]] = 1.0
+        obs[-1] = 1.0 if self._direction == "reverse" else 0.0
+        return obs
+
+    def _info(self) -> dict[str, Any]:
+        position = self._require_position()
+        return {
+            "direction": self._direction,
+            "is_reverse": self._direction == "reverse",
+            "position": np.asarray(position, dtype=np.int64),
+            "target": np.asarray(self._target, dtype=np.int64),
+            "episode_start": np.asarray(self._episode_start, dtype=np.int64),
+            "optimal_actions": optimal_action_mask(
+                self.layout, position, self._target, self._direction
+            ),
+            "success": position == self._target,
+            "elapsed_steps": self._elapsed_steps,
+            "distance_to_target": int(bfs_distances(self.layout, self._target)[position]),
+        }

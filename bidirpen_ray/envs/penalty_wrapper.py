@@ -1,0 +1,123 @@
+"""Per-step penalty shaping inside the env: r'_t = r_t − ρ · p_t (§III.B objective, §IV).
+
+Computing the penalty where the step happens means every sampled transition already carries it:
+on-policy batches and replayed n-step samples alike (DESIGN.md "RLlib": the off-policy placement).
+The wrapper only gathers the step's state, action, direction and reference and calls the pure
+functions of :mod:`bidirpen_ray.penalties`.
+
+Contract with the wrapped env (the grid maze implements it; ManiSkill tasks get it from
+``reference.py``): ``reset``/``step`` infos carry ``position`` (the deviation features φ(s)),
+``optimal_actions`` (bool mask A*_t of the current state) and ``is_reverse``; the unwrapped env
+has ``reference_trajectory()`` returning τ* as ``[T* + 1, F]`` features from this episode's start.
+"""
+
+from __future__ import annotations
+
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+
+from bidirpen_ray import penalties
+
+
+class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
+    """Subtract ρ · p_t from every reward and report the components in ``info``.
+
+    p_t is the step's share of P_total (DESIGN.md "The penalty, concretely"):
+    ``p_t = ω_D · (ω_dev · d_t + ω_unused · u_t)`` with D the episode's direction,
+    ``d_t = ||φ(s_{t+1}) − φ(s*_{t+1})||²`` (or L2, thresholded) against the time-aligned reference
+    ``s*_k = τ*[min(k, T*)]``, and ``u_t`` the unused-action term:
+
+    * ``off_reference``: ``C_unused · 1(a_t ∉ A*_t)`` at every step (§VI.D);
+    * ``coverage``: ``C_unused · #(actions never taken)`` on the episode's last step (§III.D).
+
+    With ``reduce: mean`` the deviation's episode value is a mean, which is only known at the end,
+    so the whole mean lands on the last step (Σ_t p_t still equals P_total).
+
+    Info keys added per step: ``raw_reward``, ``penalty_dev`` (d_t, or the mean on the last step),
+    ``penalty_unused`` (u_t), ``penalty`` (p_t, weighted, before ρ).
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], penalty: dict[str, Any]) -> None:
+        super().__init__(env)
+        if not isinstance(env.action_space, gym.spaces.Discrete) and penalty["unused_mode"] != "none":
+            raise ValueError(
+                f"penalty.unused_mode={penalty['unused_mode']!r} on this env needs a discrete "
+                "action set; use penalty.unused_mode: none"
+            )
+        self._cfg = dict(penalty)
+        self._reference = np.zeros((1, 1))
+        self._optimal_now: np.ndarray | None = None
+        self._is_reverse = False
+        self._t = 0
+        self._dev_sum = 0.0
+        self._used: set[int] = set()
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._reference = np.asarray(self.env.unwrapped.reference_trajectory(), dtype=np.float64)  # type: ignore[attr-defined]
+        self._optimal_now = np.asarray(info["optimal_actions"], dtype=bool)
+        self._is_reverse = bool(info["is_reverse"])
+        self._t = 0
+        self._dev_sum = 0.0
+        self._used = set()
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        cfg = self._cfg
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._t += 1
+        done = terminated or truncated
+        a = int(action)
+        self._used.add(a)
+
+        position = np.asarray(info["position"], dtype=np.float64)
+        aligned = self._reference[min(self._t, len(self._reference) - 1)]
+        dev = float(
+            penalties.deviation_per_step(
+                position[None, None], aligned[None, None], norm=cfg["norm"], threshold=cfg["threshold"]
+            )[0, 0]
+        )
+        self._dev_sum += dev
+        if cfg["reduce"] == "mean":
+            dev_share = self._dev_sum / self._t if done else 0.0
+        else:
+            dev_share = dev
+
+        unused = 0.0
+        if cfg["unused_mode"] == "off_reference" and self._optimal_now is not None:
+            unused = float(
+                penalties.unused_action_off_reference_discrete(
+                    np.array([[a]]), self._optimal_now[None, None], c_unused=cfg["c_unused"]
+                )[0, 0]
+            )
+        elif cfg["unused_mode"] == "coverage" and done:
+            n_actions = int(self.action_space.n)  # type: ignore[attr-defined]
+            unused = float(
+                penalties.unused_action_coverage(
+                    np.array([sorted(self._used)]), n_actions, c_unused=cfg["c_unused"]
+                )[0]
+            )
+        self._optimal_now = np.asarray(info["optimal_actions"], dtype=bool)
+
+        p_direction = penalties.direction_penalty(
+            np.array([dev_share]),
+            np.array([unused]),
+            omega_dev=cfg["omega_dev"],
+            omega_unused=cfg["omega_unused"],
+        )
+        p_t = penalties.bidirectional_total(
+            p_direction, np.array([self._is_reverse]), omega_f=cfg["omega_f"], omega_r=cfg["omega_r"]
+        )
+        shaped = penalties.adjusted_rewards(
+            np.array([[float(reward)]]), p_t[:, None], rho=cfg["rho"]
+        )
+        info = dict(info)
+        info.update(
+            raw_reward=float(reward),
+            penalty_dev=dev_share,
+            penalty_unused=unused,
+            penalty=float(p_t[0]),
+        )
+        return obs, float(shaped[0, 0]), terminated, truncated, info

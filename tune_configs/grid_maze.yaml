@@ -1,0 +1,30 @@
+# The paper's grid maze (§III.A): PPO on the 8x8 maze, penalty + bidirectional (Table I's last
+# column). Finishes in a few minutes on 2 cores:
+#   bidirpen train --config tune_configs/grid_maze.yaml
+base: base.yaml
+name: grid-maze-ppo
+env:
+  name: GridMaze-8x8-v0
+  num_envs_per_env_runner: 8
+  random_start: true
+  min_start_distance: 4
+algorithm:
+  train_batch_size: 2000
+  minibatch_size: 256
+  num_epochs: 8
+  lr: 1.0e-3
+  entropy_coeff: 0.01
+penalty:
+  enabled: true
+  rho: 0.02
+  omega_f: 0.5
+  omega_r: 0.5
+  c_unused: 1.0
+  unused_mode: off_reference
+curriculum:
+  bidirectional: true
+  forward_fraction: 0.5
+stop:
+  env_steps: 60000
+tracking:
+  experiment_name: grid-maze
