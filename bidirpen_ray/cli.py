@@ -98,7 +98,8 @@ def train(
     exp = _load(config, overrides, extra)
     _preflight(exp)
 
-    from bidirpen_ray.training import IterationReport, train as run_training
+    from bidirpen_ray.training import IterationReport
+    from bidirpen_ray.training import train as run_training
 
     console.print(
         f"[bold]train[/] {exp.algorithm.name} · {exp.variant} · {exp.env.name} · seed {exp.seed}"

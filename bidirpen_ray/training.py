@@ -1,8 +1,9 @@
 """Train one agent and evaluate it by the experiment protocol (DESIGN.md "Experiment protocol").
 
-:func:`train` drives ``Algorithm.train()`` until the configured number of env steps, reporting each
-iteration to an optional callback (the CLI draws its progress bar from it), then evaluates the final
-policy on fresh episodes from the task's ordinary initial distribution with the deterministic policy.
+:func:`train` drives ``Algorithm.train()`` until the configured number of env steps, reporting
+each iteration to an optional callback (the CLI draws its progress bar from it), then evaluates
+the final policy on fresh episodes from the task's ordinary initial distribution with the
+deterministic policy.
 """
 
 from __future__ import annotations
@@ -107,7 +108,10 @@ def train(
                 break
             if exp.stop.iterations is not None and report.iteration >= exp.stop.iterations:
                 break
-        evaluation = evaluate_module(algo.get_module(), exp)
+        module = algo.get_module()
+        if module is None:
+            raise RuntimeError("the algorithm has no default RLModule to evaluate")
+        evaluation = evaluate_module(module, exp)
     finally:
         algo.stop()
     return TrainResult(history, evaluation, time.perf_counter() - start)
@@ -156,7 +160,7 @@ def evaluate_module(
                 dist = dist_cls.from_logits(out[Columns.ACTION_DIST_INPUTS])
                 if exp.evaluation.deterministic:
                     dist = dist.to_deterministic()
-                action = dist.sample()[0].cpu().numpy()
+                action = np.asarray(torch.as_tensor(dist.sample())[0].cpu())
                 obs, reward, terminated, truncated, info = env.step(action)
                 total += float(reward)
                 steps += 1

@@ -16,7 +16,10 @@ algorithm:
   entropy_coeff: 0.01
 penalty:
   enabled: true
-  rho: 0.02
+  # ρ sized so a wandering episode's P_total is of the order of the success reward (1.0):
+  # with ρ = 0.02 and squared deviations the penalty swamped the reward (0 % success at 60k steps).
+  rho: 0.01
+  norm: l2
   omega_f: 0.5
   omega_r: 0.5
   c_unused: 1.0

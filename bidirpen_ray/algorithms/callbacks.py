@@ -20,9 +20,7 @@ METRICS_WINDOW = 100
 class EpisodeOutcomeCallback(RLlibCallback):
     """Log success rate (overall and per direction), raw/adjusted return and penalty sums."""
 
-    def on_episode_end(  # type: ignore[override]
-        self, *, episode: Any, metrics_logger: Any = None, **kwargs: Any
-    ) -> None:
+    def on_episode_end(self, *, episode: Any, metrics_logger: Any = None, **kwargs: Any) -> None:
         if metrics_logger is None:
             return
         infos = episode.get_infos()
@@ -33,7 +31,12 @@ class EpisodeOutcomeCallback(RLlibCallback):
         is_reverse = bool(first.get("is_reverse", False))
         log = metrics_logger.log_value
         log(metrics.SUCCESS_RATE, success, reduce="mean", window=METRICS_WINDOW)
-        log(metrics.REVERSE_EPISODE_FRACTION, float(is_reverse), reduce="mean", window=METRICS_WINDOW)
+        log(
+            metrics.REVERSE_EPISODE_FRACTION,
+            float(is_reverse),
+            reduce="mean",
+            window=METRICS_WINDOW,
+        )
         direction_key = metrics.SUCCESS_RATE_REVERSE if is_reverse else metrics.SUCCESS_RATE_FORWARD
         log(direction_key, success, reduce="mean", window=METRICS_WINDOW)
 

@@ -39,7 +39,9 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
         env_kwargs["max_episode_steps"] = exp.env.max_episode_steps
     bidirectional = exp.curriculum.bidirectional and not evaluation
     # q_c = λ q_F + (1 − λ) q_R (§III.C): the reverse share is 1 − λ.
-    env_kwargs["reverse_probability"] = 1.0 - exp.curriculum.forward_fraction if bidirectional else 0.0
+    env_kwargs["reverse_probability"] = (
+        1.0 - exp.curriculum.forward_fraction if bidirectional else 0.0
+    )
     penalty = exp.penalty.model_dump() if exp.penalty.enabled and not evaluation else None
     return {"name": exp.env.name, "env_kwargs": env_kwargs, "penalty": penalty}
 

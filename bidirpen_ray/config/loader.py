@@ -1,9 +1,9 @@
 """Load experiment YAML with ``base:`` inheritance and ``--set key=value`` overrides.
 
-Every problem is reported as one :class:`ConfigError` naming the file the bad value came from, the
-dotted field path, the value and what is allowed -- before Ray or any simulator starts. The source of
-every leaf value is tracked through the merge, so an error caused by a base file, the leaf file or a
-command-line override points at the right one.
+Every problem is reported as one :class:`ConfigError` naming the file the bad value came from,
+the dotted field path, the value and what is allowed -- before Ray or any simulator starts. The
+source of every leaf value is tracked through the merge, so an error caused by a base file, the
+leaf file or a command-line override points at the right one.
 """
 
 from __future__ import annotations

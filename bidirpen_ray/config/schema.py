@@ -1,4 +1,6 @@
-"""Typed experiment schema: one model per concern (env, algorithm, penalty, curriculum, tune, tracking).
+"""Typed experiment schema: one model per concern.
+
+Sections: env, algorithm, penalty, curriculum, stop, evaluation, tune, tracking.
 
 Every model forbids unknown keys, so a typo in a YAML file is an error instead of a silently ignored
 setting. Ranges follow the paper: weights (ω, C_unused, ρ, β) are non-negative (§III.B–C), the
@@ -43,7 +45,8 @@ class EnvConfig(_Section):
         None, description="Episode time limit; None keeps the env's own default."
     )
     random_start: bool = Field(
-        False, description="Sample forward starts from all free cells (the ordinary initial distribution)."
+        False,
+        description="Sample forward starts from all free cells (ordinary initial distribution).",
     )
     min_start_distance: PositiveInt = Field(
         1, description="With random_start: minimum BFS distance of a start cell from the goal."
@@ -110,7 +113,8 @@ class PenaltyConfig(_Section):
     reduce: Literal["sum", "mean"] = Field("sum", description="Episode value of deviations.")
     unused_mode: Literal["off_reference", "coverage", "none"] = Field(
         "off_reference",
-        description="off_reference: per step a_t ∉ A*_t (§VI.D); coverage: never-taken actions (§III.D).",
+        description="off_reference: per step a_t ∉ A*_t (§VI.D); "
+        "coverage: never-taken actions (§III.D).",
     )
     beta: NonNegative = Field(0.0, description="β: weight of KL(π‖π_target); 0 disables it.")
 

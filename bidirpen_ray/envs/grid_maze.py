@@ -15,8 +15,8 @@ actions". This module fixes one concrete reading of that (DESIGN.md, "Bidirectio
 
 Cells are ``(row, col)``, 0-indexed, row 0 at the top: the paper's 1-indexed ``(1,1) → (5,5)``
 is ``(0,0) → (4,4)`` here. Every part of the step is deterministic; only resets draw from the
-seeded RNG (reverse direction with probability 1 − λ, §III.C ``q_c = λ q_F + (1-λ) q_R``, and optional random
-starts).
+seeded RNG (reverse direction with probability 1 − λ, §III.C ``q_c = λ q_F + (1-λ) q_R``, and
+optional random starts).
 
 Movement rules (shared by both directions, so the move graph is undirected and one BFS per target
 serves both):
@@ -556,11 +556,12 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
 
     Resets (§III.C, ``q_c = λ q_F + (1-λ) q_R``): the direction comes from
     ``options["direction"]`` or, when absent, is ``"reverse"`` with probability
-    ``reverse_probability`` (1 − λ) drawn from the env's seeded RNG. The *forward start* of the reset
-    is ``options["start_cell"]``, else a random free cell at BFS distance ≥ ``min_start_distance``
-    from the goal when ``random_start`` (the ordinary initial distribution), else the layout's
-    ``S``. A forward episode starts there with target = goal; a reverse episode starts at the goal
-    with target = that forward start, and every action moves by ``-δ(a)``.
+    ``reverse_probability`` (1 − λ) drawn from the env's seeded RNG. The *forward start* of the
+    reset is ``options["start_cell"]``, else a random free cell at BFS distance
+    ≥ ``min_start_distance`` from the goal when ``random_start`` (the ordinary initial
+    distribution), else the layout's ``S``. A forward episode starts there with target = goal; a
+    reverse episode starts at the goal with target = that forward start, and every action moves
+    by ``-δ(a)``.
 
     ``info`` (at reset and every step): ``direction`` (str), ``is_reverse`` (bool), ``position``
     and ``target`` and ``episode_start`` (``np.int64[2]``), ``optimal_actions`` (``bool[8]``,
@@ -700,8 +701,8 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
 
         direction_opt = options.get("direction")
         if direction_opt is None:
-            # Draw even when the probability is 0 or 1 so the rest of the reset consumes the RNG identically
-            # whatever the probability is: changing the probability then changes only the directions, not the starts.
+            # Draw even when the probability is 0 or 1, so the rest of the reset consumes the RNG
+            # identically whatever it is: changing it then changes only directions, not starts.
             u = float(self.np_random.random())
             direction: Direction = "reverse" if u < self._reverse_probability else "forward"
         else:

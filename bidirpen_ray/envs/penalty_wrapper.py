@@ -41,7 +41,10 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
 
     def __init__(self, env: gym.Env[Any, Any], penalty: dict[str, Any]) -> None:
         super().__init__(env)
-        if not isinstance(env.action_space, gym.spaces.Discrete) and penalty["unused_mode"] != "none":
+        if (
+            not isinstance(env.action_space, gym.spaces.Discrete)
+            and penalty["unused_mode"] != "none"
+        ):
             raise ValueError(
                 f"penalty.unused_mode={penalty['unused_mode']!r} on this env needs a discrete "
                 "action set; use penalty.unused_mode: none"
@@ -76,14 +79,16 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
         aligned = self._reference[min(self._t, len(self._reference) - 1)]
         dev = float(
             penalties.deviation_per_step(
-                position[None, None], aligned[None, None], norm=cfg["norm"], threshold=cfg["threshold"]
+                position[None, None],
+                aligned[None, None],
+                norm=cfg["norm"],
+                threshold=cfg["threshold"],
             )[0, 0]
         )
         self._dev_sum += dev
-        if cfg["reduce"] == "mean":
-            dev_share = self._dev_sum / self._t if done else 0.0
-        else:
-            dev_share = dev
+        # reduce=mean: the episode mean is only known at the end, so it all lands on the last step.
+        mean_share = self._dev_sum / self._t if done else 0.0
+        dev_share = mean_share if cfg["reduce"] == "mean" else dev
 
         unused = 0.0
         if cfg["unused_mode"] == "off_reference" and self._optimal_now is not None:
@@ -108,7 +113,10 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
             omega_unused=cfg["omega_unused"],
         )
         p_t = penalties.bidirectional_total(
-            p_direction, np.array([self._is_reverse]), omega_f=cfg["omega_f"], omega_r=cfg["omega_r"]
+            p_direction,
+            np.array([self._is_reverse]),
+            omega_f=cfg["omega_f"],
+            omega_r=cfg["omega_r"],
         )
         shaped = penalties.adjusted_rewards(
             np.array([[float(reward)]]), p_t[:, None], rho=cfg["rho"]
