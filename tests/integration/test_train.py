@@ -1,0 +1,97 @@
+"""`train()` end to end on local Ray (2 CPUs): every Table I configuration, metrics, evaluation."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from bidirpen_ray import metrics
+from bidirpen_ray.config import VARIANTS, load_config
+from bidirpen_ray.training import train
+
+TINY = [
+    "env.name=GridMaze-5x5-v0",
+    "env.num_envs_per_env_runner=2",
+    "algorithm.train_batch_size=256",
+    "algorithm.minibatch_size=64",
+    "algorithm.num_epochs=2",
+    "stop.env_steps=500",
+    "evaluation.episodes=10",
+    "tracking.enabled=false",
+]
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_every_variant_trains_and_evaluates(ray_local: None, variant: str) -> None:
+    penalty_on, bidirectional_on = VARIANTS[variant]
+    exp = load_config(
+        None,
+        [*TINY, f"penalty.enabled={penalty_on}", f"curriculum.bidirectional={bidirectional_on}"],
+    )
+    reports = []
+    result = train(exp, on_iteration=reports.append)
+
+    assert reports == result.history
+    assert result.history[-1].env_steps >= 500
+    assert [r.iteration for r in result.history] == list(range(1, len(result.history) + 1))
+    assert result.evaluation.episodes == 10
+    assert 0.0 <= result.evaluation.success_rate <= 1.0
+    assert math.isfinite(result.evaluation.episode_length_mean)
+
+    last = result.history[-1].metrics
+    assert metrics.SUCCESS_RATE in last
+    assert metrics.RAW_RETURN_MEAN in last
+    if penalty_on:
+        assert metrics.PENALTY_TOTAL in last
+        # Shaped rewards: the adjusted return can only be lower than the raw one.
+        assert last[metrics.ADJUSTED_RETURN_MEAN] <= last[metrics.RAW_RETURN_MEAN] + 1e-9
+    else:
+        assert metrics.PENALTY_TOTAL not in last
+        assert last[metrics.ADJUSTED_RETURN_MEAN] == pytest.approx(last[metrics.RAW_RETURN_MEAN])
+    reverse_share = last[metrics.REVERSE_EPISODE_FRACTION]
+    if bidirectional_on:
+        assert 0.0 < reverse_share < 1.0
+    else:
+        assert reverse_share == 0.0
+
+
+def test_cli_train_records_the_run_in_mlflow(tmp_path: Path) -> None:
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    overrides = [arg for item in TINY if not item.startswith("tracking") for arg in ("--set", item)]
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "bidirpen_ray.cli",
+            "train",
+            "--variant",
+            "penalty_bidirectional",
+            "--tracking-uri",
+            uri,
+            *overrides,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "success rate" in proc.stdout
+    assert "over 10 evaluation episodes" in proc.stdout
+
+    client = MlflowClient(tracking_uri=uri)
+    experiment = client.get_experiment_by_name("bidirpen")
+    assert experiment is not None
+    runs = client.search_runs([experiment.experiment_id])
+    assert len(runs) == 1
+    run = runs[0]
+    assert run.data.params["penalty.enabled"] == "True"
+    assert run.data.tags["variant"] == "penalty_bidirectional"
+    assert 0.0 <= run.data.metrics[metrics.EVAL_SUCCESS_RATE] <= 1.0
+    history = client.get_metric_history(run.info.run_id, metrics.SUCCESS_RATE)
+    assert len(history) >= 1
