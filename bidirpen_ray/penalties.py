@@ -36,6 +36,7 @@ import torch
 __all__ = [
     "Norm",
     "Reduce",
+    "StepPenaltyWeights",
     "adjusted_rewards",
     "bidirectional_total",
     "deviation_per_step",
@@ -44,6 +45,9 @@ __all__ = [
     "kl_categorical",
     "kl_diag_gaussian",
     "per_step_shares",
+    "step_deviation",
+    "step_penalty",
+    "step_unused_off_reference",
     "total_penalty",
     "unused_action_coverage",
     "unused_action_off_reference_continuous",
@@ -832,6 +836,85 @@ def adjusted_rewards(rewards: ArrayT, per_step_penalty: AnyArray, *, rho: float)
     r_rho = _nonneg("rho", rho)
     r = _float(rewards)
     return r - r_rho * _float_like(per_step_penalty, r)
+
+
+# --------------------------------------------------------------------------------------------
+# One step at a time: the same equations for code that sees a single transition (an env wrapper
+# or an EnvRunner piece). The batched functions validate shapes and dispatch backends on every
+# call, which costs ~0.4 ms per step on [1, 1] arrays -- more than a grid-maze step itself
+# (scripts/bench_penalties.py). These take plain floats and a 1-D state; their weights are
+# checked once by `StepPenaltyWeights`. tests/unit/test_penalties.py holds them equal to the
+# batched functions.
+# --------------------------------------------------------------------------------------------
+
+
+class StepPenaltyWeights:
+    """Validated weights for :func:`step_penalty` (ω_dev, ω_unused, ω_F, ω_R, C_unused).
+
+    Raises:
+        ValueError: any weight negative or not finite.
+    """
+
+    __slots__ = ("c_unused", "omega_dev", "omega_f", "omega_r", "omega_unused")
+
+    def __init__(
+        self,
+        *,
+        omega_dev: float,
+        omega_unused: float,
+        omega_f: float,
+        omega_r: float,
+        c_unused: float = 1.0,
+    ) -> None:
+        self.omega_dev = _nonneg("omega_dev", omega_dev)
+        self.omega_unused = _nonneg("omega_unused", omega_unused)
+        self.omega_f = _nonneg("omega_f", omega_f)
+        self.omega_r = _nonneg("omega_r", omega_r)
+        self.c_unused = _nonneg("c_unused", c_unused)
+
+
+def step_deviation(
+    state: np.ndarray,
+    reference: np.ndarray,
+    *,
+    norm: Norm = "squared",
+    threshold: float | None = None,
+) -> float:
+    r"""d_t of one step: :func:`deviation_per_step` for ``B = T = 1`` on 1-D feature vectors.
+
+    Example:
+        >>> import numpy as np
+        >>> step_deviation(np.array([2.0, 1.0]), np.array([2.0, 2.0]))
+        1.0
+    """
+    diff = (
+        np.asarray(state, dtype=np.float64).ravel()
+        - np.asarray(reference, dtype=np.float64).ravel()
+    )
+    squared = float(diff @ diff)
+    distance = math.sqrt(squared)
+    if threshold is not None and not distance > threshold:
+        return 0.0
+    return squared if norm == "squared" else distance
+
+
+def step_unused_off_reference(action: int, optimal_mask: np.ndarray, *, c_unused: float) -> float:
+    r"""u_t = C_unused · 1(a_t ∉ A*_t) of one step (§VI.D), discrete actions."""
+    return 0.0 if bool(optimal_mask[int(action)]) else float(c_unused)
+
+
+def step_penalty(
+    dev: float, unused: float, *, is_reverse: bool, weights: StepPenaltyWeights
+) -> float:
+    r"""p_t = ω_D · (ω_dev · d_t + ω_unused · u_t) of one step, D the episode's direction (§III.C).
+
+    Example:
+        >>> w = StepPenaltyWeights(omega_dev=0.7, omega_unused=0.3, omega_f=1.0, omega_r=0.5)
+        >>> round(step_penalty(3.0, 10.0, is_reverse=False, weights=w), 12)
+        5.1
+    """
+    omega_direction = weights.omega_r if is_reverse else weights.omega_f
+    return omega_direction * (weights.omega_dev * dev + weights.omega_unused * unused)
 
 
 # --------------------------------------------------------------------------------------------

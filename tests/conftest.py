@@ -1,4 +1,4 @@
-"""Shared fixtures; tiers are marked by folder (DESIGN.md: unit / integration / learning / cluster)."""
+"""Shared fixtures; tiers are marked by folder (unit, integration, learning, cluster)."""
 
 from __future__ import annotations
 

@@ -49,9 +49,20 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
                 f"penalty.unused_mode={penalty['unused_mode']!r} on this env needs a discrete "
                 "action set; use penalty.unused_mode: none"
             )
-        self._cfg = dict(penalty)
+        self._weights = penalties.StepPenaltyWeights(
+            omega_dev=penalty["omega_dev"],
+            omega_unused=penalty["omega_unused"],
+            omega_f=penalty["omega_f"],
+            omega_r=penalty["omega_r"],
+            c_unused=penalty["c_unused"],
+        )
+        self._rho = float(penalty["rho"])
+        self._norm = penalty["norm"]
+        self._threshold = penalty["threshold"]
+        self._mean = penalty["reduce"] == "mean"
+        self._unused_mode = penalty["unused_mode"]
         self._reference = np.zeros((1, 1))
-        self._optimal_now: np.ndarray | None = None
+        self._optimal_now = np.zeros(0, dtype=bool)
         self._is_reverse = False
         self._t = 0
         self._dev_sum = 0.0
@@ -59,7 +70,8 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
-        self._reference = np.asarray(self.env.unwrapped.reference_trajectory(), dtype=np.float64)  # type: ignore[attr-defined]
+        reference = self.env.unwrapped.reference_trajectory()  # type: ignore[attr-defined]
+        self._reference = np.asarray(reference, dtype=np.float64)
         self._optimal_now = np.asarray(info["optimal_actions"], dtype=bool)
         self._is_reverse = bool(info["is_reverse"])
         self._t = 0
@@ -68,64 +80,40 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
-        cfg = self._cfg
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._t += 1
         done = terminated or truncated
         a = int(action)
-        self._used.add(a)
 
-        position = np.asarray(info["position"], dtype=np.float64)
         aligned = self._reference[min(self._t, len(self._reference) - 1)]
-        dev = float(
-            penalties.deviation_per_step(
-                position[None, None],
-                aligned[None, None],
-                norm=cfg["norm"],
-                threshold=cfg["threshold"],
-            )[0, 0]
+        dev = penalties.step_deviation(
+            info["position"], aligned, norm=self._norm, threshold=self._threshold
         )
         self._dev_sum += dev
-        # reduce=mean: the episode mean is only known at the end, so it all lands on the last step.
-        mean_share = self._dev_sum / self._t if done else 0.0
-        dev_share = mean_share if cfg["reduce"] == "mean" else dev
+        if self._mean:
+            # The episode mean is only known at the end, so all of it lands on the last step.
+            dev = self._dev_sum / self._t if done else 0.0
 
         unused = 0.0
-        if cfg["unused_mode"] == "off_reference" and self._optimal_now is not None:
-            unused = float(
-                penalties.unused_action_off_reference_discrete(
-                    np.array([[a]]), self._optimal_now[None, None], c_unused=cfg["c_unused"]
-                )[0, 0]
+        if self._unused_mode == "off_reference":
+            unused = penalties.step_unused_off_reference(
+                a, self._optimal_now, c_unused=self._weights.c_unused
             )
-        elif cfg["unused_mode"] == "coverage" and done:
-            n_actions = int(self.action_space.n)  # type: ignore[attr-defined]
-            unused = float(
-                penalties.unused_action_coverage(
-                    np.array([sorted(self._used)]), n_actions, c_unused=cfg["c_unused"]
-                )[0]
-            )
+        elif self._unused_mode == "coverage":
+            self._used.add(a)
+            if done:
+                n_actions = int(self.action_space.n)  # type: ignore[attr-defined]
+                unused = float(
+                    penalties.unused_action_coverage(
+                        np.array([sorted(self._used)]), n_actions, c_unused=self._weights.c_unused
+                    )[0]
+                )
         self._optimal_now = np.asarray(info["optimal_actions"], dtype=bool)
 
-        p_direction = penalties.direction_penalty(
-            np.array([dev_share]),
-            np.array([unused]),
-            omega_dev=cfg["omega_dev"],
-            omega_unused=cfg["omega_unused"],
-        )
-        p_t = penalties.bidirectional_total(
-            p_direction,
-            np.array([self._is_reverse]),
-            omega_f=cfg["omega_f"],
-            omega_r=cfg["omega_r"],
-        )
-        shaped = penalties.adjusted_rewards(
-            np.array([[float(reward)]]), p_t[:, None], rho=cfg["rho"]
+        p_t = penalties.step_penalty(
+            dev, unused, is_reverse=self._is_reverse, weights=self._weights
         )
         info = dict(info)
-        info.update(
-            raw_reward=float(reward),
-            penalty_dev=dev_share,
-            penalty_unused=unused,
-            penalty=float(p_t[0]),
-        )
-        return obs, float(shaped[0, 0]), terminated, truncated, info
+        info.update(raw_reward=float(reward), penalty_dev=dev, penalty_unused=unused, penalty=p_t)
+        # r'_t = r_t − ρ · p_t (§III.B), the single-step case of penalties.adjusted_rewards.
+        return obs, float(reward) - self._rho * p_t, terminated, truncated, info

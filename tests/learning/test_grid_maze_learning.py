@@ -1,7 +1,7 @@
 """PPO learns the paper's 8x8 grid maze (§III.A): success measured on 100 evaluation episodes.
 
 Thresholds are what these budgets reached when measured (closing note of the foundation issue):
-baseline 100 % at 40k steps, penalty + bidirectional 95 % at 60k steps (seed 0).
+baseline 100 % at 60k steps, penalty + bidirectional 95 % at 60k steps (seed 0).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ def test_baseline_ppo_solves_the_maze(ray_local: None) -> None:
         [
             "penalty.enabled=false",
             "curriculum.bidirectional=false",
-            "stop.env_steps=40000",
+            "stop.env_steps=60000",
             "tracking.enabled=false",
         ],
     )

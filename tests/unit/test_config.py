@@ -116,7 +116,7 @@ def test_bad_values_name_file_path_value_and_allowed(
 def test_error_points_at_the_base_file_that_set_the_value(tmp_path: Path) -> None:
     base = write(tmp_path, "base.yaml", "penalty:\n  omega_r: -2\n")
     leaf = write(tmp_path, "leaf.yaml", "base: base.yaml\npenalty:\n  rho: 0.1\n")
-    with pytest.raises(ConfigError, match="penalty.omega_r") as info:
+    with pytest.raises(ConfigError, match=r"penalty\.omega_r") as info:
         load_config(leaf)
     assert f"config error in {base}:" in str(info.value)
 
@@ -165,7 +165,7 @@ def test_base_cycle_is_detected(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("override", ["penalty.rho", "=3", "penalty..rho=1"])
 def test_malformed_override(override: str) -> None:
-    with pytest.raises(ConfigError, match="expected 'dotted.key=value'"):
+    with pytest.raises(ConfigError, match=r"expected 'dotted\.key=value'"):
         load_config(None, [override])
 
 

@@ -779,3 +779,73 @@ def test_bad_scalar_arguments_are_named(
 ) -> None:
     with pytest.raises(ValueError, match=rf"^{name} must be a finite number >= 0, got {value!r}$"):
         call(value)
+
+
+# --------------------------------------------------------------------------------------------
+# Single-step functions equal the batched ones (they exist only for per-step speed).
+# --------------------------------------------------------------------------------------------
+
+QUARTERS = st.integers(-12, 12).map(lambda k: k / 4)
+
+
+@PROPERTY
+@given(
+    state=st.lists(QUARTERS, min_size=3, max_size=3),
+    reference=st.lists(QUARTERS, min_size=3, max_size=3),
+    norm=st.sampled_from(["squared", "l2"]),
+    threshold=st.one_of(st.none(), st.sampled_from([0.0, 0.5, 1.0, 2.0])),
+)
+def test_step_deviation_equals_batched(
+    state: list[float], reference: list[float], norm: str, threshold: float | None
+) -> None:
+    s, r = np.array(state), np.array(reference)
+    batched = deviation_per_step(s[None, None], r[None, None], norm=norm, threshold=threshold)  # type: ignore[arg-type]
+    assert penalties.step_deviation(s, r, norm=norm, threshold=threshold) == pytest.approx(  # type: ignore[arg-type]
+        float(batched[0, 0])
+    )
+
+
+@PROPERTY
+@given(
+    dev=st.floats(0, 50),
+    unused_taken=st.booleans(),
+    action=st.integers(0, 7),
+    is_reverse=st.booleans(),
+    weights=st.tuples(*[st.floats(0, 2)] * 5),
+)
+def test_step_penalty_equals_batched(
+    dev: float,
+    unused_taken: bool,
+    action: int,
+    is_reverse: bool,
+    weights: tuple[float, float, float, float, float],
+) -> None:
+    w_dev, w_unused, w_f, w_r, c_unused = weights
+    optimal = np.zeros(8, dtype=bool)
+    optimal[action] = not unused_taken
+    unused = penalties.step_unused_off_reference(action, optimal, c_unused=c_unused)
+    batched_unused = unused_action_off_reference_discrete(
+        np.array([[action]]), optimal[None, None], c_unused=c_unused
+    )
+    assert unused == pytest.approx(float(batched_unused[0, 0]))
+    step_weights = penalties.StepPenaltyWeights(
+        omega_dev=w_dev, omega_unused=w_unused, omega_f=w_f, omega_r=w_r, c_unused=c_unused
+    )
+    got = penalties.step_penalty(dev, unused, is_reverse=is_reverse, weights=step_weights)
+    expected = per_step_shares(
+        np.array([[dev]]),
+        np.array([[unused]]),
+        None,
+        np.array([is_reverse]),
+        np.array([1]),
+        omega_dev=w_dev,
+        omega_unused=w_unused,
+        omega_f=w_f,
+        omega_r=w_r,
+    )
+    assert got == pytest.approx(float(expected[0, 0]))
+
+
+def test_step_weights_reject_negative_values() -> None:
+    with pytest.raises(ValueError, match="omega_r must be a finite number >= 0"):
+        penalties.StepPenaltyWeights(omega_dev=1, omega_unused=1, omega_f=1, omega_r=-1)

@@ -1,0 +1,160 @@
+"""Benchmark the penalty core: batched functions vs. a plain loop, and the in-env shaping overhead.
+
+Two measurements, each reported as a ratio taken in the same run (these machines are shared):
+
+1. ``bidirpen_ray.penalties`` on a ``[B, T, F]`` batch (numpy and torch) against a plain-Python
+   loop computing the same per-step shares -- steps per second and the speed-up;
+2. grid-maze env steps per second with and without ``PenaltyRewardWrapper`` (random actions) --
+   the share of raw throughput that remains once every step computes its penalty.
+
+Usage:
+    python scripts/bench_penalties.py [--batch 64] [--horizon 100] [--env-steps 20000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from bidirpen_ray import penalties
+from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
+from bidirpen_ray.envs.registry import make_env
+
+logger = logging.getLogger("bench_penalties")
+
+WEIGHTS = {"omega_dev": 0.7, "omega_unused": 0.3, "omega_f": 0.5, "omega_r": 0.5}
+PENALTY_CONFIG = {
+    "enabled": True,
+    "rho": 0.01,
+    "c_unused": 1.0,
+    "norm": "l2",
+    "threshold": None,
+    "reduce": "sum",
+    "unused_mode": "off_reference",
+    "beta": 0.0,
+    **WEIGHTS,
+}
+
+
+def batched_shares(states: Any, reference: Any, actions: Any, optimal: Any, is_rev: Any) -> Any:
+    dev = penalties.deviation_per_step(states, reference, norm="l2")
+    unused = penalties.unused_action_off_reference_discrete(actions, optimal, c_unused=1.0)
+    lengths = states.shape[1]
+    lengths_arg = (
+        torch.full((states.shape[0],), lengths)
+        if isinstance(states, torch.Tensor)
+        else np.full(states.shape[0], lengths)
+    )
+    return penalties.per_step_shares(dev, unused, None, is_rev, lengths_arg, **WEIGHTS)
+
+
+def loop_shares(
+    states: np.ndarray, reference: np.ndarray, actions: np.ndarray, optimal: np.ndarray, is_rev: Any
+) -> list[list[float]]:
+    out = []
+    for b in range(states.shape[0]):
+        w_dir = WEIGHTS["omega_r"] if is_rev[b] else WEIGHTS["omega_f"]
+        row = []
+        for t in range(states.shape[1]):
+            diff = states[b, t] - reference[b, t]
+            dev = float(np.sqrt(np.sum(diff * diff)))
+            unused = 0.0 if optimal[b, t, actions[b, t]] else 1.0
+            row.append(w_dir * (WEIGHTS["omega_dev"] * dev + WEIGHTS["omega_unused"] * unused))
+        out.append(row)
+    return out
+
+
+def steps_per_second(fn: Callable[[], Any], steps: int, min_seconds: float = 1.0) -> float:
+    fn()  # warm-up
+    calls, start = 0, time.perf_counter()
+    while True:
+        fn()
+        calls += 1
+        elapsed = time.perf_counter() - start
+        if elapsed >= min_seconds:
+            return calls * steps / elapsed
+
+
+def env_rate(env: Any, n_steps: int, seed: int = 0) -> float:
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    start = time.perf_counter()
+    for _ in range(n_steps):
+        _, _, terminated, truncated, _ = env.step(int(rng.integers(8)))
+        if terminated or truncated:
+            env.reset()
+    return n_steps / (time.perf_counter() - start)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--batch", type=int, default=64)
+    parser.add_argument("--horizon", type=int, default=100)
+    parser.add_argument("--env-steps", type=int, default=20_000)
+    parser.add_argument("--json", action="store_true", help="Print the results as JSON.")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    torch.set_num_threads(1)
+
+    rng = np.random.default_rng(0)
+    B, T = args.batch, args.horizon
+    states = rng.normal(size=(B, T, 2))
+    reference = rng.normal(size=(B, T, 2))
+    actions = rng.integers(0, 8, size=(B, T))
+    optimal = rng.random((B, T, 8)) < 0.3
+    is_rev = rng.random(B) < 0.5
+    tensors = [torch.as_tensor(x) for x in (states, reference, actions, optimal, is_rev)]
+
+    ref = np.array(loop_shares(states, reference, actions, optimal, is_rev))
+    np.testing.assert_allclose(batched_shares(states, reference, actions, optimal, is_rev), ref)
+
+    steps = B * T
+    loop = steps_per_second(lambda: loop_shares(states, reference, actions, optimal, is_rev), steps)
+    np_rate = steps_per_second(
+        lambda: batched_shares(states, reference, actions, optimal, is_rev), steps
+    )
+    torch_rate = steps_per_second(lambda: batched_shares(*tensors), steps)
+
+    raw_env = make_env("GridMaze-8x8-v0")
+    shaped_env = PenaltyRewardWrapper(make_env("GridMaze-8x8-v0"), PENALTY_CONFIG)
+    # Interleave the two env measurements so load changes hit both alike.
+    raw_rates, shaped_rates = [], []
+    for repeat in range(3):
+        raw_rates.append(env_rate(raw_env, args.env_steps // 3, seed=repeat))
+        shaped_rates.append(env_rate(shaped_env, args.env_steps // 3, seed=repeat))
+    raw, shaped = float(np.median(raw_rates)), float(np.median(shaped_rates))
+
+    results = {
+        "machine": f"{platform.node()} {platform.processor() or platform.machine()}",
+        "batch": [B, T],
+        "loop_steps_per_s": loop,
+        "numpy_steps_per_s": np_rate,
+        "torch_steps_per_s": torch_rate,
+        "numpy_speedup_vs_loop": np_rate / loop,
+        "torch_speedup_vs_loop": torch_rate / loop,
+        "env_raw_steps_per_s": raw,
+        "env_shaped_steps_per_s": shaped,
+        "env_shaped_over_raw": shaped / raw,
+    }
+    if args.json:
+        logger.info(json.dumps(results, indent=2))
+        return
+    logger.info("penalty per-step shares, batch [B=%d, T=%d, F=2]:", B, T)
+    logger.info("  plain loop   %12.0f steps/s", loop)
+    logger.info("  numpy        %12.0f steps/s  (%.1fx loop)", np_rate, np_rate / loop)
+    logger.info("  torch        %12.0f steps/s  (%.1fx loop)", torch_rate, torch_rate / loop)
+    logger.info("GridMaze-8x8 env, random actions, %d steps:", args.env_steps)
+    logger.info("  raw          %12.0f steps/s", raw)
+    logger.info("  + penalty    %12.0f steps/s  (%.1f %% of raw)", shaped, 100 * shaped / raw)
+
+
+if __name__ == "__main__":
+    main()
