@@ -1,13 +1,14 @@
-# The paper's grid maze (§III.A): PPO on the 8x8 maze, penalty + bidirectional (Table I's last
-# column). Finishes in a few minutes on 2 cores:
+# The paper's grid maze (§III.A): PPO on the 8x8 maze with penalty + bidirectional learning
+# (Table I's last column). About a minute on 2 cores:
 #   bidirpen train --config tune_configs/grid_maze.yaml
 base: base.yaml
 name: grid-maze-ppo
 env:
   name: GridMaze-8x8-v0
-  num_envs_per_env_runner: 8
+  observation: onehot
   random_start: true
   min_start_distance: 4
+  num_envs_per_env_runner: 8
 algorithm:
   train_batch_size: 2000
   minibatch_size: 256

@@ -2,6 +2,10 @@
 
 Sections: env, algorithm, penalty, curriculum, stop, evaluation, tune, tracking.
 
+The defaults are the *embedded default experiment* (``bidirpen train`` without ``--config``): PPO
+on the 8x8 grid maze, sized to learn in about a minute on 2 cores. The paper's own defaults (§V:
+lr 3e-4, ω_dev 0.7, ω_unused 0.3) live in ``tune_configs/base.yaml``.
+
 Every model forbids unknown keys, so a typo in a YAML file is an error instead of a silently ignored
 setting. Ranges follow the paper: weights (ω, C_unused, ρ, β) are non-negative (§III.B–C), the
 mixing coefficients α (value heads, §III.C Fig. 6) and λ (start distribution) lie in [0, 1].
@@ -45,16 +49,16 @@ class EnvConfig(_Section):
         None, description="Episode time limit; None keeps the env's own default."
     )
     random_start: bool = Field(
-        False,
+        True,
         description="Sample forward starts from all free cells (ordinary initial distribution).",
     )
     min_start_distance: PositiveInt = Field(
-        1, description="With random_start: minimum BFS distance of a start cell from the goal."
+        4, description="With random_start: minimum BFS distance of a start cell from the goal."
     )
     observation: Literal["coordinates", "onehot"] = Field(
         "onehot", description="Grid maze observation encoding (see GridMazeEnv)."
     )
-    num_envs_per_env_runner: PositiveInt = Field(1, description="Vectorised envs per EnvRunner.")
+    num_envs_per_env_runner: PositiveInt = Field(8, description="Vectorised envs per EnvRunner.")
 
     @field_validator("name")
     @classmethod
@@ -69,12 +73,12 @@ class AlgorithmConfig(_Section):
     """RL algorithm and its optimisation hyper-parameters (paper defaults, §V)."""
 
     name: str = Field("ppo", description=f"One of: {', '.join(ALGORITHM_NAMES)}.")
-    lr: Annotated[float, Field(gt=0.0)] = 3e-4
+    lr: Annotated[float, Field(gt=0.0)] = 1e-3
     gamma: Annotated[float, Field(gt=0.0, le=1.0)] = 0.99
     gae_lambda: UnitInterval = 0.95
     train_batch_size: PositiveInt = 2000
-    minibatch_size: PositiveInt = 64
-    num_epochs: PositiveInt = 10
+    minibatch_size: PositiveInt = 256
+    num_epochs: PositiveInt = 8
     entropy_coeff: NonNegative = 0.01
     clip_param: Annotated[float, Field(gt=0.0)] = 0.2
     vf_loss_coeff: NonNegative = 1.0
@@ -102,13 +106,13 @@ class PenaltyConfig(_Section):
     """Penalty weights and the deviation / unused-action terms (§III.B–C, §IV, §VI.D)."""
 
     enabled: bool = Field(False, description="Penalty switch of Table I (off: ρ is treated as 0).")
-    rho: NonNegative = Field(1.0, description="ρ: weight of P_total in the adjusted reward.")
+    rho: NonNegative = Field(0.01, description="ρ: weight of P_total in the adjusted reward.")
     omega_f: NonNegative = Field(0.5, description="ω_F: weight of forward-episode penalties.")
     omega_r: NonNegative = Field(0.5, description="ω_R: weight of reverse-episode penalties.")
     omega_dev: NonNegative = Field(0.7, description="ω_dev: weight of the deviation term (§V).")
     omega_unused: NonNegative = Field(0.3, description="ω_unused: weight of the unused term (§V).")
     c_unused: NonNegative = Field(1.0, description="C_unused: cost of one unused action.")
-    norm: Literal["squared", "l2"] = Field("squared", description="§III.B squared / §VI.D L2.")
+    norm: Literal["squared", "l2"] = Field("l2", description="§III.B squared / §VI.D L2.")
     threshold: NonNegative | None = Field(None, description="h: deviations below h cost nothing.")
     reduce: Literal["sum", "mean"] = Field("sum", description="Episode value of deviations.")
     unused_mode: Literal["off_reference", "coverage", "none"] = Field(
@@ -178,7 +182,7 @@ class TrackingConfig(_Section):
 class StopConfig(_Section):
     """When training stops (whichever comes first)."""
 
-    env_steps: PositiveInt = 50_000
+    env_steps: PositiveInt = 60_000
     iterations: PositiveInt | None = None
 
 

@@ -30,8 +30,8 @@ def test_shipped_configs_exist() -> None:
     assert len(SHIPPED) >= 3
 
 
-def test_defaults_follow_the_paper() -> None:
-    config = load_config(None)
+def test_base_yaml_holds_the_paper_defaults() -> None:
+    config = load_config(REPO / "tune_configs" / "base.yaml")
     assert config.algorithm.lr == pytest.approx(3e-4)
     assert config.algorithm.gamma == pytest.approx(0.99)
     assert config.penalty.omega_dev == pytest.approx(0.7)
