@@ -37,7 +37,7 @@ def _setup_logging(verbose: bool) -> None:
     # Ray prints its own start-up banners to the terminal; keep them for --verbose.
     if not verbose:
         os.environ.setdefault("RAY_DEDUP_LOGS", "1")
-        for name in ("ray", "ray.rllib", "ray.tune"):
+        for name in ("ray", "ray.rllib", "ray.tune", "mlflow", "alembic"):
             logging.getLogger(name).setLevel(logging.ERROR)
 
 

@@ -80,6 +80,9 @@ def ensure_ray(num_cpus: int | None = None) -> None:
             log_to_driver=False,
             logging_level=logging.ERROR if quiet else logging.INFO,
         )
+        if quiet:
+            # RLlib's loggers are configured at import, apart from ray.init's level.
+            logging.getLogger("ray.rllib").setLevel(logging.ERROR)
 
 
 def train(

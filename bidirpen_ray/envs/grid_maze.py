@@ -566,7 +566,8 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
     ``info`` (at reset and every step): ``direction`` (str), ``is_reverse`` (bool), ``position``
     and ``target`` and ``episode_start`` (``np.int64[2]``), ``optimal_actions`` (``bool[8]``,
     see :func:`optimal_action_mask`), ``success`` (bool), ``elapsed_steps`` (int),
-    ``distance_to_target`` (int, BFS moves).
+    ``distance_to_target`` (int, BFS moves); the reset info also has ``reference``
+    (``np.int64[T*+1, 2]``, :meth:`reference_trajectory`).
 
     Args:
         layout: Preset name (``LAYOUTS``), ASCII rows or a ``MazeLayout``; default ``"open5"``.
@@ -738,7 +739,10 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
             self._episode_start,
             self._target,
         )
-        return self._obs(), self._info()
+        info = self._info()
+        # τ* travels with the episode, so learner-side penalty code needs no env access.
+        info["reference"] = self.reference_trajectory()
+        return self._obs(), info
 
     def step(
         self, action: np.int64 | SupportsInt

@@ -66,6 +66,10 @@ class RunRecorder:
 @contextmanager
 def recorded_run(exp: ExperimentConfig, run_name: str | None = None) -> Iterator[RunRecorder]:
     """Open an MLflow run for ``exp`` with its resolved config, tags and config artifact."""
+    if not logger.isEnabledFor(logging.INFO):
+        # MLflow sets its own logger to INFO at import; its schema-migration chatter is noise here.
+        for name in ("mlflow", "alembic"):
+            logging.getLogger(name).setLevel(logging.WARNING)
     mlflow.set_tracking_uri(exp.tracking.tracking_uri)
     mlflow.set_experiment(exp.tracking.experiment_name)
     import ray  # local import: tags only
