@@ -25,6 +25,23 @@ PENALTY_DEV_REVERSE = "penalty/dev_reverse"
 PENALTY_UNUSED = "penalty/unused"
 PENALTY_TOTAL = "penalty/total"
 
+#: Off-policy learner metrics (SAC §VI.E, RLPD §VI.B), logged per module under ``learners/``.
+#: ρ · E_π[P_total] added to the SAC policy objective (the expected unused-action term under π).
+SAC_POLICY_PENALTY = "bidir/policy_penalty"
+#: Mean stored per-step penalty p_t (before ρ) of the replayed transitions: proves that the
+#: EnvRunner-side penalty survives the replay buffer.
+SAC_BATCH_STEP_PENALTY = "bidir/batch_step_penalty"
+#: Share of replayed transitions that come from reverse episodes.
+SAC_BATCH_REVERSE_FRACTION = "bidir/batch_reverse_fraction"
+#: Mean Q(s, a) of the replayed forward / reverse transitions (one critic, split by direction).
+SAC_QF_MEAN_FORWARD = "bidir/qf_mean_forward"
+SAC_QF_MEAN_REVERSE = "bidir/qf_mean_reverse"
+#: Share of demonstration transitions in the batches the RLPD learner trained on.
+RLPD_BATCH_DEMO_FRACTION = "rlpd/batch_demo_fraction"
+#: Critic and actor updates the RLPD learner performed (UTD: critic ≫ actor).
+RLPD_CRITIC_UPDATES = "rlpd/critic_updates"
+RLPD_ACTOR_UPDATES = "rlpd/actor_updates"
+
 #: Evaluation protocol results (DESIGN.md "Experiment protocol").
 EVAL_SUCCESS_RATE = "evaluation/success_rate"
 EVAL_RETURN_MEAN = "evaluation/return_mean"
@@ -37,6 +54,23 @@ RLLIB_EPISODE_RETURN_MEAN = "episode_return_mean"
 RLLIB_EPISODE_LEN_MEAN = "episode_len_mean"
 
 
+LEARNERS = "learners"
+#: RLlib's module id of a single-agent run.
+DEFAULT_MODULE = "default_policy"
+
+
 def result_key(name: str) -> str:
-    """Full key of a callback metric inside an RLlib training result."""
+    """Full key of an EnvRunner-side (callback) metric inside a flattened training result."""
     return f"{ENV_RUNNERS}/{name}"
+
+
+def learner_key(name: str, module: str | None = None) -> str:
+    """Full key of a learner-side metric: logged by a connector (no module) or per module."""
+    return f"{LEARNERS}/{name}" if module is None else f"{LEARNERS}/{module}/{name}"
+
+
+#: Learner-side metrics of the PPO family (logged per module under ``learners/<module>/``).
+KL_TARGET = "kl_target"
+LAGRANGE_MULTIPLIER = "lagrange_multiplier"
+COST_VF_LOSS = "cost_vf_loss"
+EPISODE_COST_MEAN = "episode_cost_mean"

@@ -15,6 +15,7 @@ How the pieces fit (DESIGN.md, "The penalty, concretely")::
     d_t   = deviation_per_step(s, s*)                       # ||φ(s_t) − φ(s*_t)||²    §III.B
     u_t   = unused_action_off_reference_*(a, A* | a*)       # C_unused · 1(a_t ∉ A*_t)  §VI.D
     C     = unused_action_coverage(a, |A|)                  # C_unused · #unused        §III.D
+    E_π u = expected_unused_action_off_reference(π, A*)     # Σ_a π(a|s) u(a), SAC's J_π §VI.E
     P_D   = direction_penalty(P_dev, P_unused)              # ω_dev·P_dev + ω_unused·P_unused
     P     = bidirectional_total(P_D, is_reverse)            # ω_F·P_F or ω_R·P_R        §III.C
     p_t   = per_step_shares(d, u, C, is_reverse, mask)      # Σ_t p_t = P per episode
@@ -42,6 +43,7 @@ __all__ = [
     "deviation_per_step",
     "direction_penalty",
     "episode_deviation",
+    "expected_unused_action_off_reference",
     "kl_categorical",
     "kl_diag_gaussian",
     "per_step_shares",
@@ -557,6 +559,52 @@ def unused_action_off_reference_continuous(
     if valid is not None:
         off = off & valid
     return _float_like(off, a) * c
+
+
+def expected_unused_action_off_reference(
+    action_probs: ArrayT, optimal_mask: AnyArray, *, c_unused: float
+) -> ArrayT:
+    r"""Expected off-reference unused-action penalty under π: E_{a∼π(·|s)}[C_unused · 1(a ∉ A*_s)].
+
+    The §VI.D per-step term averaged over the policy's own action distribution instead of the
+    action that was taken: ``C_unused · Σ_a π(a|s) · 1(a ∉ A*_s)``. It is the part of P_total
+    that a discrete policy can change at state s, so it is what the §VI.E policy objective
+    ``J_π = E[α log π − Q + P_total]`` adds for SAC (the deviation term depends on the next
+    state only and is constant with respect to π(·|s)). Differentiable w.r.t. ``action_probs``.
+
+    Args:
+        action_probs: π(a|s), ``[..., A]`` (rows sum to 1; not checked, so logits-free callers
+            may also pass unnormalised weights).
+        optimal_mask: A*_s, ``[..., A]`` bool, True for the optimal actions at s.
+        c_unused: C_unused >= 0.
+
+    Returns:
+        ``[...]``: the expected penalty per state, in the floating dtype of ``action_probs``.
+
+    Raises:
+        ValueError: shapes differ, 0-d inputs, a non-boolean ``optimal_mask``, or
+            ``c_unused`` < 0.
+
+    Example:
+        Three actions, A*_s = {0}; π puts 0.5 on the optimal action:
+
+        >>> import numpy as np
+        >>> probs = np.array([[0.5, 0.25, 0.25]])
+        >>> a_star = np.array([[True, False, False]])
+        >>> expected_unused_action_off_reference(probs, a_star, c_unused=2.0).tolist()
+        [1.0]
+    """
+    _check_array("action_probs", action_probs)
+    _check_array("optimal_mask", optimal_mask)
+    _check_same_shape("action_probs", action_probs, "optimal_mask", optimal_mask)
+    _check_ndim("action_probs", action_probs, "[..., A] (at least 1 dim)", action_probs.ndim >= 1)
+    opt = _like(optimal_mask, action_probs)
+    if not _is_bool(opt):
+        raise ValueError(f"optimal_mask must be boolean, got dtype {opt.dtype}")
+    c = _nonneg("c_unused", c_unused)
+    probs = _float(action_probs)
+    off = _float_like(~opt, probs)
+    return (probs * off).sum(-1) * c
 
 
 # --------------------------------------------------------------------------------------------

@@ -120,12 +120,26 @@ def train(
     return TrainResult(history, evaluation, time.perf_counter() - start)
 
 
+def _flatten_numbers(data: dict[str, Any], prefix: str) -> dict[str, float]:
+    flat: dict[str, float] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            flat.update(_flatten_numbers(value, f"{prefix}{key}/"))
+        elif (
+            isinstance(value, int | float | np.floating)
+            and not isinstance(value, bool)
+            and "throughput" not in key
+            and not key.startswith("num_")
+        ):
+            flat[f"{prefix}{key}"] = float(value)
+    return flat
+
+
 def _iteration_report(iteration: int, result: dict[str, Any], seconds: float) -> IterationReport:
     runners = result.get(metrics.ENV_RUNNERS, {})
     flat = {
-        key: float(value)
-        for key, value in runners.items()
-        if isinstance(value, int | float | np.floating) and not key.startswith("num_")
+        **_flatten_numbers(runners, f"{metrics.ENV_RUNNERS}/"),
+        **_flatten_numbers(result.get(metrics.LEARNERS, {}), f"{metrics.LEARNERS}/"),
     }
     return IterationReport(
         iteration=iteration,

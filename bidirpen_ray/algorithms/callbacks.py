@@ -51,7 +51,9 @@ class EpisodeOutcomeCallback(RLlibCallback):
             log(dev_key, dev, reduce="mean", window=METRICS_WINDOW)
             log(metrics.PENALTY_UNUSED, unused, reduce="mean", window=METRICS_WINDOW)
             log(metrics.PENALTY_TOTAL, total, reduce="mean", window=METRICS_WINDOW)
+            log(metrics.ADJUSTED_RETURN_MEAN, adjusted_return, reduce="mean", window=METRICS_WINDOW)
         else:
+            # Unshaped env (no penalty, or on-policy: the learner shapes and logs the adjusted
+            # return itself under learners/).
             raw_return = adjusted_return
         log(metrics.RAW_RETURN_MEAN, raw_return, reduce="mean", window=METRICS_WINDOW)
-        log(metrics.ADJUSTED_RETURN_MEAN, adjusted_return, reduce="mean", window=METRICS_WINDOW)

@@ -6,24 +6,33 @@ Tune can search any field and remote EnvRunners rebuild the same env (DESIGN.md 
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Callable
 from typing import Any
 
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
-from ray.rllib.algorithms.ppo import PPOConfig
-from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 from ray.tune.registry import register_env
 
 from bidirpen_ray.algorithms.callbacks import EpisodeOutcomeCallback
-from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.config.schema import OFF_POLICY_ALGORITHMS, ExperimentConfig
 from bidirpen_ray.envs.factory import make_training_env
 
 #: Name under which the training env creator is registered with Ray Tune.
 RLLIB_ENV_NAME = "bidirpen-env"
 
 
+def penalty_settings(exp: ExperimentConfig) -> dict[str, Any] | None:
+    """The penalty section as plain data with β resolved, or None when the penalty is off."""
+    if not exp.penalty.enabled:
+        return None
+    return {**exp.penalty.model_dump(), "beta": exp.beta}
+
+
 def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[str, Any]:
     """The ``env_config`` dict of a trial.
+
+    The penalty is computed inside the env only for off-policy algorithms (each stored
+    transition must carry it); on-policy learners compute it from whole episodes instead.
 
     Args:
         exp: The experiment.
@@ -42,49 +51,59 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
     env_kwargs["reverse_probability"] = (
         1.0 - exp.curriculum.forward_fraction if bidirectional else 0.0
     )
-    penalty = exp.penalty.model_dump() if exp.penalty.enabled and not evaluation else None
+    in_env = exp.algorithm.name in OFF_POLICY_ALGORITHMS and not evaluation
+    penalty = penalty_settings(exp) if in_env else None
     return {"name": exp.env.name, "env_kwargs": env_kwargs, "penalty": penalty}
 
 
-def _ppo_config(exp: ExperimentConfig) -> AlgorithmConfig:
-    algo = exp.algorithm
-    return PPOConfig().training(
-        lr=algo.lr,
-        gamma=algo.gamma,
-        lambda_=algo.gae_lambda,
-        train_batch_size_per_learner=algo.train_batch_size,
-        minibatch_size=algo.minibatch_size,
-        num_epochs=algo.num_epochs,
-        entropy_coeff=algo.entropy_coeff,
-        clip_param=algo.clip_param,
-        vf_loss_coeff=algo.vf_loss_coeff,
-    )
+def learner_settings(exp: ExperimentConfig) -> dict[str, Any]:
+    """``learner_config_dict`` of a trial: what learner-side code needs, as plain data."""
+    return {
+        "penalty": penalty_settings(exp),
+        "bidirectional": exp.curriculum.bidirectional,
+        "alpha": exp.curriculum.alpha,
+        "beta": exp.beta,
+        "algorithm": exp.algorithm.model_dump(),
+    }
 
 
-#: Algorithm name -> function building its RLlib config (extended by later algorithms).
-ALGORITHM_BUILDERS: dict[str, Callable[[ExperimentConfig], AlgorithmConfig]] = {
-    "ppo": _ppo_config,
+#: Algorithm name -> ``"module:function"`` building its RLlib config from the experiment
+#: (training hyper-parameters and RL module). Imported lazily: each pulls in its own RLlib parts.
+ALGORITHM_BUILDERS: dict[str, str] = {
+    "ppo": "bidirpen_ray.algorithms.bidir_ppo.builder:bidir_ppo_config",
+    "ppo_kl": "bidirpen_ray.algorithms.bidir_ppo.builder:bidir_ppo_config",
+    "ppo_lagrangian": "bidirpen_ray.algorithms.ppo_lagrangian.builder:ppo_lagrangian_config",
+    "sac": "bidirpen_ray.algorithms.bidir_sac.builder:bidir_sac_config",
+    "rlpd": "bidirpen_ray.algorithms.bidir_rlpd.builder:bidir_rlpd_config",
 }
+
+
+def algorithm_builder(name: str) -> Callable[[ExperimentConfig], AlgorithmConfig]:
+    """The builder registered for ``name``; ``ValueError`` listing the known names otherwise."""
+    try:
+        target = ALGORITHM_BUILDERS[name]
+    except KeyError:
+        raise ValueError(
+            f"unknown algorithm {name!r}; allowed: {', '.join(ALGORITHM_BUILDERS)}"
+        ) from None
+    module_name, _, function = target.partition(":")
+    builder: Callable[[ExperimentConfig], AlgorithmConfig] = getattr(
+        importlib.import_module(module_name), function
+    )
+    return builder
 
 
 def build_algorithm_config(exp: ExperimentConfig) -> AlgorithmConfig:
     """Turn ``exp`` into a ready-to-build RLlib config (new API stack, local-mode friendly)."""
     register_env(RLLIB_ENV_NAME, make_training_env)
-    try:
-        builder = ALGORITHM_BUILDERS[exp.algorithm.name]
-    except KeyError:
-        raise ValueError(
-            f"unknown algorithm {exp.algorithm.name!r}; allowed: {', '.join(ALGORITHM_BUILDERS)}"
-        ) from None
     return (
-        builder(exp)
+        algorithm_builder(exp.algorithm.name)(exp)
         .environment(RLLIB_ENV_NAME, env_config=env_config_for(exp))
         .env_runners(
             num_env_runners=exp.algorithm.num_env_runners,
             num_envs_per_env_runner=exp.env.num_envs_per_env_runner,
         )
         .learners(num_learners=0)
-        .rl_module(model_config=DefaultModelConfig(fcnet_hiddens=list(exp.algorithm.hidden_sizes)))
         .callbacks(EpisodeOutcomeCallback)
         .debugging(seed=exp.seed, log_level="WARN")
         .reporting(metrics_num_episodes_for_smoothing=100)

@@ -23,8 +23,15 @@ NonNegative = Annotated[float, Field(ge=0.0)]
 UnitInterval = Annotated[float, Field(ge=0.0, le=1.0)]
 PositiveInt = Annotated[int, Field(gt=0)]
 
-#: Algorithms the `train` command can build. Later algorithms register here (see ``bridge.py``).
-ALGORITHM_NAMES: tuple[str, ...] = ("ppo",)
+#: Algorithms the `train` command can build (builders: ``config/bridge.py``).
+ALGORITHM_NAMES: tuple[str, ...] = ("ppo", "sac", "rlpd", "ppo_lagrangian", "ppo_kl")
+#: Algorithms whose penalty is computed on the EnvRunner side and stored with each transition
+#: (DESIGN.md "RLlib": replayed n-step samples must carry it); the others compute it on the
+#: learner from whole episodes.
+OFF_POLICY_ALGORITHMS: frozenset[str] = frozenset({"sac", "rlpd"})
+
+#: β of the PPO + KL baseline when the config leaves penalty.beta unset.
+DEFAULT_PPO_KL_BETA = 0.1
 
 #: The four configurations of the paper's Table I: name -> (penalty on, bidirectional on).
 VARIANTS: dict[str, tuple[bool, bool]] = {
@@ -69,6 +76,66 @@ class EnvConfig(_Section):
         return value
 
 
+class SACConfig(_Section):
+    """Soft Actor-Critic options (Haarnoja et al. 2018; §VI.E), shared by RLPD."""
+
+    actor_lr: Annotated[float, Field(gt=0.0)] = 3e-4
+    critic_lr: Annotated[float, Field(gt=0.0)] = 3e-4
+    alpha_lr: Annotated[float, Field(gt=0.0)] = 3e-4
+    initial_alpha: Annotated[float, Field(gt=0.0)] = 1.0
+    target_entropy: float | Literal["auto"] = "auto"
+    tau: Annotated[float, Field(gt=0.0, le=1.0)] = 0.005
+    n_step: PositiveInt = 1
+    train_batch_size: PositiveInt = 256
+    replay_capacity: PositiveInt = 100_000
+    learning_starts: Annotated[int, Field(ge=0)] = 1000
+    training_intensity: Annotated[float, Field(gt=0.0)] | None = Field(
+        None, description="Replayed / sampled steps ratio; None = RLlib's natural ratio."
+    )
+    policy_penalty: bool = Field(
+        True,
+        description="§VI.E: add P_total to the policy objective (expected unused-action term "
+        "under π); the reward term is always there when the penalty is on.",
+    )
+
+
+class RLPDConfig(_Section):
+    """RLPD: SAC with symmetric demo/online sampling and a LayerNorm critic ensemble."""
+
+    critic_ensemble_size: Annotated[int, Field(ge=2)] = 10
+    critic_subset_size: PositiveInt = Field(2, description="Q targets: min over a random subset.")
+    demo_fraction: UnitInterval = Field(0.5, description="Share of each batch from demos.")
+    num_demos: PositiveInt = 20
+    utd_ratio: PositiveInt = Field(10, description="Critic updates per sampled batch.")
+    layer_norm: bool = True
+
+    @model_validator(mode="after")
+    def _subset_fits(self) -> RLPDConfig:
+        if self.critic_subset_size > self.critic_ensemble_size:
+            raise ValueError(
+                f"critic_subset_size ({self.critic_subset_size}) must not exceed "
+                f"critic_ensemble_size ({self.critic_ensemble_size})"
+            )
+        return self
+
+
+class LagrangianConfig(_Section):
+    """PPO-Lagrangian (§VI.A baseline): max J_r s.t. J_c ≤ d, with a learned multiplier."""
+
+    cost_limit: NonNegative = Field(0.0, description="d: allowed expected episode penalty cost.")
+    multiplier_lr: Annotated[float, Field(gt=0.0)] = 0.05
+    initial_multiplier: NonNegative = 0.0
+    multiplier_max: Annotated[float, Field(gt=0.0)] = 100.0
+
+
+class KLTargetConfig(_Section):
+    """π_target of the β·KL term: a policy fit to demonstrations by behaviour cloning."""
+
+    num_demos: PositiveInt = 20
+    bc_epochs: PositiveInt = 200
+    bc_lr: Annotated[float, Field(gt=0.0)] = 1e-3
+
+
 class AlgorithmConfig(_Section):
     """RL algorithm and its optimisation hyper-parameters (paper defaults, §V)."""
 
@@ -84,6 +151,10 @@ class AlgorithmConfig(_Section):
     vf_loss_coeff: NonNegative = 1.0
     hidden_sizes: list[PositiveInt] = Field(default_factory=lambda: [64, 64])
     num_env_runners: Annotated[int, Field(ge=0)] = 0
+    sac: SACConfig = Field(default_factory=SACConfig)
+    rlpd: RLPDConfig = Field(default_factory=RLPDConfig)
+    lagrangian: LagrangianConfig = Field(default_factory=LagrangianConfig)
+    kl_target: KLTargetConfig = Field(default_factory=KLTargetConfig)
 
     @field_validator("name")
     @classmethod
@@ -120,7 +191,11 @@ class PenaltyConfig(_Section):
         description="off_reference: per step a_t ∉ A*_t (§VI.D); "
         "coverage: never-taken actions (§III.D).",
     )
-    beta: NonNegative = Field(0.0, description="β: weight of KL(π‖π_target); 0 disables it.")
+    beta: NonNegative | None = Field(
+        None,
+        description=f"β: weight of KL(π‖π_target); 0 disables it. None: {DEFAULT_PPO_KL_BETA} "
+        "for ppo_kl, 0 otherwise.",
+    )
 
 
 class CurriculumConfig(_Section):
@@ -207,6 +282,19 @@ class ExperimentConfig(_Section):
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
     tune: TuneConfig = Field(default_factory=TuneConfig)
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
+
+    @model_validator(mode="after")
+    def _algorithm_needs(self) -> ExperimentConfig:
+        if self.algorithm.name == "ppo_kl" and self.penalty.beta == 0:
+            raise ValueError("algorithm 'ppo_kl' needs penalty.beta > 0 (the KL weight β)")
+        return self
+
+    @property
+    def beta(self) -> float:
+        """β of the KL term: ``penalty.beta``, or its algorithm default when unset."""
+        if self.penalty.beta is not None:
+            return self.penalty.beta
+        return DEFAULT_PPO_KL_BETA if self.algorithm.name == "ppo_kl" else 0.0
 
     @property
     def variant(self) -> str:

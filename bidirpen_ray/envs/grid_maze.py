@@ -566,8 +566,10 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
     ``info`` (at reset and every step): ``direction`` (str), ``is_reverse`` (bool), ``position``
     and ``target`` and ``episode_start`` (``np.int64[2]``), ``optimal_actions`` (``bool[8]``,
     see :func:`optimal_action_mask`), ``success`` (bool), ``elapsed_steps`` (int),
-    ``distance_to_target`` (int, BFS moves); the reset info also has ``reference``
-    (``np.int64[T*+1, 2]``, :meth:`reference_trajectory`).
+    ``distance_to_target`` (int, BFS moves), ``reference`` (this episode's
+    :meth:`reference_trajectory` as a tuple of ``T*+1`` cells, one shared object) and
+    ``actions_taken`` (``bool[8]``, the moves used so far); key names in
+    :mod:`bidirpen_ray.envs.info_keys`.
 
     Args:
         layout: Preset name (``LAYOUTS``), ASCII rows or a ``MazeLayout``; default ``"open5"``.
@@ -664,6 +666,8 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
         self._forward_start: Cell = self.layout.start
         self._elapsed_steps = 0
         self._done = False
+        self._reference_cache: tuple[tuple[int, ...], ...] = ()
+        self._actions_taken: NDArray[np.bool_] = np.zeros(NUM_ACTIONS, dtype=bool)
 
     # -- configuration -------------------------------------------------------------------------
 
@@ -739,10 +743,13 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
             self._episode_start,
             self._target,
         )
-        info = self._info()
-        # τ* travels with the episode, so learner-side penalty code needs no env access.
-        info["reference"] = self.reference_trajectory()
-        return self._obs(), info
+        # τ* travels with every step's info (one shared array per episode), so learner-side
+        # penalty code needs no env access, also for episode chunks that start mid-episode.
+        # A tuple, not an array: gymnasium's vector envs stack array infos into one array per
+        # key, which fails for references of different lengths; objects pass through as-is.
+        self._reference_cache = tuple(map(tuple, self.reference_trajectory().tolist()))
+        self._actions_taken = np.zeros(NUM_ACTIONS, dtype=bool)
+        return self._obs(), self._info()
 
     def step(
         self, action: np.int64 | SupportsInt
@@ -756,6 +763,7 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
         if not self.action_space.contains(a):
             raise ValueError(f"action must be in [0, {NUM_ACTIONS}), got {action!r}")
         self._position = _apply_delta(self.layout, self._position, _move_delta(a, self._direction))
+        self._actions_taken[a] = True
         self._elapsed_steps += 1
         terminated = self._position == self._target
         truncated = not terminated and self._elapsed_steps >= self.max_episode_steps
@@ -867,4 +875,6 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
             "success": position == self._target,
             "elapsed_steps": self._elapsed_steps,
             "distance_to_target": int(bfs_distances(self.layout, self._target)[position]),
+            "reference": self._reference_cache,
+            "actions_taken": self._actions_taken.copy(),
         }

@@ -134,15 +134,21 @@ def test_threshold_ignores_small_deviations() -> None:
     assert all(info["penalty"] == 0.0 for info in infos[1:])
 
 
-def test_factory_wraps_only_when_the_penalty_is_on() -> None:
-    plain = make_training_env(env_config_for(load_config(None)))
-    shaped = make_training_env(env_config_for(load_config(None, ["penalty.enabled=true"])))
-    assert not isinstance(plain, PenaltyRewardWrapper)
-    assert isinstance(shaped, PenaltyRewardWrapper)
+def test_factory_wraps_off_policy_envs_only_when_the_penalty_is_on() -> None:
+    def env_for(*overrides: str) -> object:
+        return make_training_env(env_config_for(load_config(None, list(overrides))))
+
+    assert not isinstance(env_for("algorithm.name=sac"), PenaltyRewardWrapper)
+    assert isinstance(env_for("algorithm.name=sac", "penalty.enabled=true"), PenaltyRewardWrapper)
+    # On-policy algorithms compute the penalty on the learner from whole episodes.
+    assert not isinstance(env_for("penalty.enabled=true"), PenaltyRewardWrapper)
 
 
 def test_evaluation_env_is_forward_and_unshaped() -> None:
-    exp = load_config(None, ["penalty.enabled=true", "curriculum.bidirectional=true"])
+    exp = load_config(
+        None, ["algorithm.name=sac", "penalty.enabled=true", "curriculum.bidirectional=true"]
+    )
+    assert env_config_for(exp)["penalty"] is not None
     env_config = env_config_for(exp, evaluation=True)
     assert env_config["penalty"] is None
     assert env_config["env_kwargs"]["reverse_probability"] == 0.0

@@ -1,0 +1,45 @@
+"""``ExperimentConfig`` → :class:`BidirPPOConfig` (registered in ``config/bridge.py``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
+from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+
+from bidirpen_ray.algorithms.bidir_ppo.bidir_ppo import BidirPPOConfig
+from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module import ALPHA_KEY
+from bidirpen_ray.config.schema import ExperimentConfig
+
+
+def model_config_for(exp: ExperimentConfig) -> dict[str, Any]:
+    """RLlib's default model config with our hidden sizes, plus α for the dual-value module."""
+    base = DefaultModelConfig(fcnet_hiddens=list(exp.algorithm.hidden_sizes))
+    return {**dataclasses.asdict(base), ALPHA_KEY: exp.curriculum.alpha}
+
+
+def ppo_training(config: BidirPPOConfig, exp: ExperimentConfig) -> BidirPPOConfig:
+    """Apply the PPO hyper-parameters of ``exp`` and its learner settings to ``config``."""
+    from bidirpen_ray.config.bridge import learner_settings
+
+    algo = exp.algorithm
+    config.training(
+        lr=algo.lr,
+        gamma=algo.gamma,
+        lambda_=algo.gae_lambda,
+        train_batch_size_per_learner=algo.train_batch_size,
+        minibatch_size=algo.minibatch_size,
+        num_epochs=algo.num_epochs,
+        entropy_coeff=algo.entropy_coeff,
+        clip_param=algo.clip_param,
+        vf_loss_coeff=algo.vf_loss_coeff,
+        learner_config_dict=learner_settings(exp),
+    )
+    config.rl_module(model_config=model_config_for(exp))
+    return config
+
+
+def bidir_ppo_config(exp: ExperimentConfig) -> AlgorithmConfig:
+    """BidirPPO for ``ppo`` (β from the config, default 0) and ``ppo_kl`` (β > 0)."""
+    return ppo_training(BidirPPOConfig(), exp)

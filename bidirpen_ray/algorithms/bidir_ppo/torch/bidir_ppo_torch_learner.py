@@ -1,0 +1,183 @@
+"""Learner of bidirectional-penalty PPO: L^{PPO-PEN} of §VI.A with dual value heads and β·KL.
+
+Per update, top to bottom:
+
+1. (learner connector, prepended in :meth:`build`) ``PenaltyRewardShaping`` turns every sampled
+   episode's rewards into r'_t = r_t − ρ · p_t (§III.B); then PPO's own pieces pad the episodes,
+   and ``AddDirectionToBatch`` tags each row with its episode's direction.
+2. GAE with the combined critic V_C = α V_F + (1 − α) V_R gives the modified advantages A'_t.
+3. The loss below: the clipped surrogate on A'_t, each value head regressed on its own direction's
+   value targets, entropy bonus, PPO's adaptive KL to the old policy, and β · KL(π_θ ‖ π_target).
+
+The paper's "− λ P_total" term of L^{PPO-PEN} is P_total of the sampled trajectories: it carries
+no gradient w.r.t. θ by itself, so it acts through A'_t, which is exactly step 1.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import torch
+from ray.rllib.algorithms.ppo.ppo import (
+    LEARNER_RESULTS_KL_KEY,
+    LEARNER_RESULTS_VF_EXPLAINED_VAR_KEY,
+    LEARNER_RESULTS_VF_LOSS_UNCLIPPED_KEY,
+    PPOConfig,
+)
+from ray.rllib.algorithms.ppo.torch.ppo_torch_learner import PPOTorchLearner
+from ray.rllib.connectors.learner import BatchIndividualItems
+from ray.rllib.core.columns import Columns
+from ray.rllib.core.learner.learner import ENTROPY_KEY, POLICY_LOSS_KEY, VF_LOSS_KEY
+from ray.rllib.evaluation.postprocessing import Postprocessing
+from ray.rllib.utils.annotations import override
+from ray.rllib.utils.torch_utils import explained_variance
+from ray.rllib.utils.typing import ModuleID
+
+from bidirpen_ray import metrics
+from bidirpen_ray.algorithms.bidir_ppo.target_policy import TargetPolicy, fit_target_policy
+from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module import (
+    FORWARD_HEAD,
+    REVERSE_HEAD,
+    DualValuePPOTorchRLModule,
+)
+from bidirpen_ray.connectors import IS_REVERSE, AddDirectionToBatch, PenaltyRewardShaping
+
+logger = logging.getLogger(__name__)
+
+
+class BidirPPOTorchLearner(PPOTorchLearner):
+    """PPO learner with in-pipeline penalty shaping, direction-wise critics and β·KL.
+
+    Everything it reads comes from ``config.learner_config_dict`` (``bridge.learner_settings``):
+    ``penalty`` (dict or None), ``bidirectional``, ``alpha``, ``beta``, ``algorithm``.
+    """
+
+    #: Whether the penalty connector writes shaped rewards (False: PPO-Lagrangian's cost mode).
+    shape_rewards = True
+
+    @override(PPOTorchLearner)
+    def build(self) -> None:
+        super().build()
+        settings = self.config.learner_config_dict
+        self.penalty: dict[str, Any] | None = settings.get("penalty")
+        self.beta = float(settings.get("beta", 0.0))
+        if self._learner_connector is not None:
+            if self.penalty is not None:
+                # First in the pipeline: sees the episodes before PPO pads them with the
+                # bootstrap step (MACHINE.md: a piece after it would see one extra step).
+                self._learner_connector.prepend(
+                    PenaltyRewardShaping(penalty=self.penalty, shape_rewards=self.shape_rewards)
+                )
+            self._learner_connector.insert_before(BatchIndividualItems, AddDirectionToBatch())
+        self.target_policy: TargetPolicy | None = None
+        if self.beta > 0:
+            self.target_policy = self._fit_target_policy(settings)
+
+    def _fit_target_policy(self, settings: dict[str, Any]) -> TargetPolicy:
+        from bidirpen_ray.demos.grid_demos import generate_grid_demos
+
+        algo = settings["algorithm"]
+        kl_target = algo["kl_target"]
+        demos = generate_grid_demos(
+            dict(self.config.env_config), kl_target["num_demos"], seed=self.config.seed or 0
+        )
+        module = next(iter(self.module.values()))
+        policy = fit_target_policy(
+            demos,
+            module.action_space,
+            hidden=algo["hidden_sizes"],
+            epochs=kl_target["bc_epochs"],
+            lr=kl_target["bc_lr"],
+            seed=self.config.seed or 0,
+        )
+        return policy.to(self._device)
+
+    @override(PPOTorchLearner)
+    def compute_loss_for_module(
+        self,
+        *,
+        module_id: ModuleID,
+        config: PPOConfig,
+        batch: dict[str, Any],
+        fwd_out: dict[str, Any],
+    ) -> torch.Tensor:
+        module = self.module[module_id].unwrapped()
+        mask = batch.get(Columns.LOSS_MASK)
+
+        def masked_mean(x: torch.Tensor) -> torch.Tensor:
+            return x.mean() if mask is None else x[mask].sum() / mask.sum()
+
+        dist_cls = module.get_train_action_dist_cls()
+        curr_dist = dist_cls.from_logits(fwd_out[Columns.ACTION_DIST_INPUTS])
+        prev_dist = module.get_exploration_action_dist_cls().from_logits(
+            batch[Columns.ACTION_DIST_INPUTS]
+        )
+        ratio = torch.exp(curr_dist.logp(batch[Columns.ACTIONS]) - batch[Columns.ACTION_LOGP])
+        advantages = self.policy_advantages(module_id, batch)
+        surrogate = torch.min(
+            advantages * ratio,
+            advantages * torch.clamp(ratio, 1 - config.clip_param, 1 + config.clip_param),
+        )
+        entropy = curr_dist.entropy()
+        kl_old = masked_mean(prev_dist.kl(curr_dist)) if config.use_kl_loss else 0.0 * ratio.sum()
+
+        # Each value head regresses on its own direction's targets (§III.C); one head when off.
+        embeddings = fwd_out.get(Columns.EMBEDDINGS)
+        if isinstance(module, DualValuePPOTorchRLModule):
+            heads = module.compute_direction_values(batch, embeddings)
+            reverse = batch[IS_REVERSE] > 0.5
+            values = torch.where(reverse, heads[..., REVERSE_HEAD], heads[..., FORWARD_HEAD])
+        else:
+            values = module.compute_values(batch, embeddings=embeddings)
+        targets = batch[Postprocessing.VALUE_TARGETS]
+        vf_loss = torch.pow(values - targets, 2.0)
+        vf_loss_clipped = torch.clamp(vf_loss, 0, config.vf_clip_param)
+
+        entropy_coeff = self.entropy_coeff_schedulers_per_module[module_id].get_current_value()
+        total = masked_mean(
+            -surrogate + config.vf_loss_coeff * vf_loss_clipped - entropy_coeff * entropy
+        )
+        if config.use_kl_loss:
+            total = total + self.curr_kl_coeffs_per_module[module_id] * kl_old
+
+        logged: dict[str, Any] = {}
+        if self.target_policy is not None:
+            # β · KL(π_θ ‖ π_target) (§III.B objective; §VI.A "PPO + KL").
+            target_dist = dist_cls.from_logits(self.target_policy(batch[Columns.OBS]))
+            kl_target = masked_mean(curr_dist.kl(target_dist))
+            total = total + self.beta * kl_target
+            logged[metrics.KL_TARGET] = kl_target
+        total = total + self.extra_loss(module_id, module, batch, fwd_out, masked_mean, logged)
+
+        self.metrics.log_dict(
+            {
+                POLICY_LOSS_KEY: -masked_mean(surrogate),
+                VF_LOSS_KEY: masked_mean(vf_loss_clipped),
+                LEARNER_RESULTS_VF_LOSS_UNCLIPPED_KEY: masked_mean(vf_loss),
+                LEARNER_RESULTS_VF_EXPLAINED_VAR_KEY: explained_variance(targets, values),
+                ENTROPY_KEY: masked_mean(entropy),
+                LEARNER_RESULTS_KL_KEY: kl_old,
+                **logged,
+            },
+            key=module_id,
+            window=1,
+        )
+        return total
+
+    def policy_advantages(self, module_id: ModuleID, batch: dict[str, Any]) -> torch.Tensor:
+        """The advantages the surrogate uses: A'_t from GAE on the shaped rewards."""
+        advantages: torch.Tensor = batch[Postprocessing.ADVANTAGES]
+        return advantages
+
+    def extra_loss(
+        self,
+        module_id: ModuleID,
+        module: Any,
+        batch: dict[str, Any],
+        fwd_out: dict[str, Any],
+        masked_mean: Any,
+        logged: dict[str, Any],
+    ) -> torch.Tensor:
+        """Hook for subclasses (PPO-Lagrangian's cost critic); adds nothing here."""
+        return torch.zeros((), device=self._device)

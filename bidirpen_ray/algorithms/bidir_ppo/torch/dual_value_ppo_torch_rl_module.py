@@ -1,0 +1,64 @@
+"""PPO RLModule with a shared trunk and two value heads, V_F and V_R (§III.C, Fig. 6).
+
+``compute_values`` (what GAE bootstraps from, RLlib's ``ValueFunctionAPI``) returns the combined
+critic ``V_C = α V_F + (1 − α) V_R``; ``compute_direction_values`` gives both heads, so the learner
+can train each head on its own direction's episodes.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from ray.rllib.algorithms.ppo.torch.default_ppo_torch_rl_module import DefaultPPOTorchRLModule
+from ray.rllib.core.models.base import CRITIC, ENCODER_OUT
+from ray.rllib.core.rl_module.apis.value_function_api import ValueFunctionAPI
+from ray.rllib.utils.annotations import override
+from torch import nn
+
+#: ``model_config`` key of α, the forward head's weight in V_C.
+ALPHA_KEY = "bidirpen_alpha"
+#: Index of each head in ``value_heads``.
+FORWARD_HEAD, REVERSE_HEAD = 0, 1
+
+
+class DualValuePPOTorchRLModule(DefaultPPOTorchRLModule):
+    """Actor + V_F + V_R on one encoder; V_C = α V_F + (1 − α) V_R (α from ``model_config``)."""
+
+    @override(DefaultPPOTorchRLModule)
+    def setup(self) -> None:
+        super().setup()
+        alpha = float(self.model_config.get(ALPHA_KEY, 0.5))
+        if not 0.0 <= alpha <= 1.0:
+            raise ValueError(f"model_config[{ALPHA_KEY!r}] = {alpha} must lie in [0, 1]")
+        self.alpha = alpha
+        # V_F is the stock head (so inherited code that touches `self.vf` stays correct);
+        # V_R is a second head of the same architecture. Both registered in a ModuleList.
+        self.value_heads = nn.ModuleList(
+            [self.vf, self.catalog.build_vf_head(framework=self.framework)]
+        )
+
+    @override(DefaultPPOTorchRLModule)
+    def get_non_inference_attributes(self) -> list[str]:
+        return [*super().get_non_inference_attributes(), "value_heads"]
+
+    def critic_embeddings(self, batch: dict[str, Any]) -> torch.Tensor:
+        """The critic's encoder output for ``batch`` (shared or separate encoder)."""
+        if hasattr(self.encoder, "critic_encoder"):
+            return self.encoder.critic_encoder(batch)[ENCODER_OUT]
+        return self.encoder(batch)[ENCODER_OUT][CRITIC]
+
+    def compute_direction_values(
+        self, batch: dict[str, Any], embeddings: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """``[N, 2]``: column 0 is V_F(s), column 1 is V_R(s)."""
+        if embeddings is None:
+            embeddings = self.critic_embeddings(batch)
+        return torch.cat([head(embeddings) for head in self.value_heads], dim=-1)
+
+    @override(ValueFunctionAPI)
+    def compute_values(self, batch: dict[str, Any], embeddings: Any | None = None) -> torch.Tensor:
+        values = self.compute_direction_values(batch, embeddings)
+        return (
+            self.alpha * values[..., FORWARD_HEAD] + (1.0 - self.alpha) * values[..., REVERSE_HEAD]
+        )

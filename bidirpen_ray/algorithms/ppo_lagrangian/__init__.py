@@ -1,0 +1,1 @@
+"""PPO-Lagrangian baseline (§VI.A)."""

@@ -1,0 +1,117 @@
+"""Learner connector: the stored penalty data of replayed transitions as batch columns (§VI.E).
+
+Off-policy placement (DESIGN.md "RLlib"): the env wrapper
+(:class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper`) shapes every reward on the
+EnvRunner side and writes the step's penalty into its info. The replay buffer hands the learner
+one-transition n-step episodes ``(o_t, a_t, Σ r', o_{t+n})`` whose two infos are those of o_t and
+o_{t+n} -- RLlib 2.60's ``EpisodeReplayBuffer`` keeps both, its ``PrioritizedEpisodeReplayBuffer``
+drops them unless ``include_infos=True``, which DQN/SAC's ``training_step`` never passes. So the
+SAC-family configs use ``EpisodeReplayBuffer`` and this piece reads:
+
+* ``OPTIMAL_ACTIONS``: A*_{s_t}, the optimal-action mask of the state the transition *starts*
+  from (the start info; for t = 0 the reset info), ``bool [B, A]``, the input of the §VI.E policy
+  term ``Σ_a π(a|s_t) · C_unused · 1(a ∉ A*_{s_t})``;
+* ``STEP_PENALTY``: p of the transition's last step (the end info; for n = 1 exactly p_t, before
+  ρ), ``float32 [B]``, 0 where the env has no penalty wrapper. The reward column already holds
+  r' = r − ρ·p, so this column is only logged (it proves the penalty reached the learner).
+
+Works for whole episodes as well (every step t of an episode of length T: start info t, end info
+t + 1). Placed before ``BatchIndividualItems``, where columns are still per-episode lists.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from ray.rllib.connectors.connector_v2 import ConnectorV2
+from ray.rllib.utils.annotations import override
+
+from bidirpen_ray.envs import info_keys
+
+#: Batch column: A*_{s_t} of each transition's start state, ``bool [B, A]``.
+OPTIMAL_ACTIONS = "optimal_actions"
+#: Batch column: the stored per-step penalty p of each transition (before ρ), ``float32 [B]``.
+STEP_PENALTY = "step_penalty"
+#: Info key written by :class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper`.
+PENALTY_INFO_KEY = "penalty"
+
+
+class AddTransitionPenaltyToBatch(ConnectorV2):
+    """Write ``OPTIMAL_ACTIONS`` (optional) and ``STEP_PENALTY`` for every replayed transition.
+
+    Args:
+        input_observation_space: Passed to ``ConnectorV2``.
+        input_action_space: Passed to ``ConnectorV2``.
+        num_actions: |A| of the discrete action set; ``None`` (continuous actions, or no policy
+            penalty) skips the ``OPTIMAL_ACTIONS`` column.
+
+    Raises:
+        ValueError: at call time, when ``num_actions`` is set and a start info lacks
+            ``optimal_actions`` or holds a mask of another length (the env does not implement
+            the penalty info contract of :mod:`bidirpen_ray.envs.info_keys`).
+    """
+
+    def __init__(
+        self,
+        input_observation_space: Any = None,
+        input_action_space: Any = None,
+        *,
+        num_actions: int | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(input_observation_space, input_action_space, **kwargs)
+        self.num_actions = num_actions
+
+    @override(ConnectorV2)
+    def __call__(
+        self,
+        *,
+        rl_module: Any,
+        batch: dict[str, Any],
+        episodes: list[Any],
+        explore: bool | None = None,
+        shared_data: dict[str, Any] | None = None,
+        **kwargs: Any,
+    ) -> Any:
+        for episode in self.single_agent_episode_iterator(episodes, agents_that_stepped_only=False):
+            n = len(episode)
+            start_infos = episode.get_infos(slice(0, n))
+            end_infos = episode.get_infos(slice(1, n + 1))
+            penalties = np.asarray(
+                [float(info.get(PENALTY_INFO_KEY, 0.0)) for info in end_infos], dtype=np.float32
+            )
+            self.add_n_batch_items(
+                batch,
+                STEP_PENALTY,
+                items_to_add=penalties,
+                num_items=n,
+                single_agent_episode=episode,
+            )
+            if self.num_actions is not None:
+                self.add_n_batch_items(
+                    batch,
+                    OPTIMAL_ACTIONS,
+                    items_to_add=self._optimal_masks(start_infos),
+                    num_items=n,
+                    single_agent_episode=episode,
+                )
+        return batch
+
+    def _optimal_masks(self, infos: list[dict[str, Any]]) -> np.ndarray:
+        masks = np.zeros((len(infos), int(self.num_actions or 0)), dtype=bool)
+        for i, info in enumerate(infos):
+            if info_keys.OPTIMAL_ACTIONS not in info:
+                raise ValueError(
+                    f"a replayed transition's start info has no {info_keys.OPTIMAL_ACTIONS!r} "
+                    f"(keys: {sorted(info)}); the SAC policy penalty (§VI.E) needs A*_s from the "
+                    "env. Use an env that reports it, or set algorithm.sac.policy_penalty: false"
+                )
+            mask = np.asarray(info[info_keys.OPTIMAL_ACTIONS], dtype=bool)
+            if mask.shape != (self.num_actions,):
+                raise ValueError(
+                    f"{info_keys.OPTIMAL_ACTIONS!r} must have shape ({self.num_actions},), "
+                    f"got {mask.shape}"
+                )
+            masks[i] = mask
+        return masks

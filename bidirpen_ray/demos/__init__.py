@@ -1,0 +1,1 @@
+"""Demonstrations: optimal reference trajectories generated offline."""
