@@ -122,16 +122,25 @@ class BidirPPOTorchLearner(PPOTorchLearner):
         entropy = curr_dist.entropy()
         kl_old = masked_mean(prev_dist.kl(curr_dist)) if config.use_kl_loss else 0.0 * ratio.sum()
 
-        # Each value head regresses on its own direction's targets (§III.C); one head when off.
+        # Critic (§III.C, Fig. 6): each head regresses on its own direction's targets, and the
+        # combined V_C = α V_F + (1 − α) V_R -- the critic GAE bootstraps from -- on all of them
+        # ("Φ ← Φ + η ∇ MSE(V_C(s), returns)"). Without the V_C term the head of the *other*
+        # direction is never trained on a state yet still enters V_C there (measured: 0 %
+        # success on the 8x8 maze at 60k steps, against 100 % for single-head PPO).
         embeddings = fwd_out.get(Columns.EMBEDDINGS)
+        targets = batch[Postprocessing.VALUE_TARGETS]
         if isinstance(module, DualValuePPOTorchRLModule):
             heads = module.compute_direction_values(batch, embeddings)
             reverse = batch[IS_REVERSE] > 0.5
-            values = torch.where(reverse, heads[..., REVERSE_HEAD], heads[..., FORWARD_HEAD])
+            own = torch.where(reverse, heads[..., REVERSE_HEAD], heads[..., FORWARD_HEAD])
+            values = (
+                module.alpha * heads[..., FORWARD_HEAD]
+                + (1 - module.alpha) * heads[..., REVERSE_HEAD]
+            )
+            vf_loss = 0.5 * (torch.pow(values - targets, 2.0) + torch.pow(own - targets, 2.0))
         else:
             values = module.compute_values(batch, embeddings=embeddings)
-        targets = batch[Postprocessing.VALUE_TARGETS]
-        vf_loss = torch.pow(values - targets, 2.0)
+            vf_loss = torch.pow(values - targets, 2.0)
         vf_loss_clipped = torch.clamp(vf_loss, 0, config.vf_clip_param)
 
         entropy_coeff = self.entropy_coeff_schedulers_per_module[module_id].get_current_value()

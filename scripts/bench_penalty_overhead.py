@@ -1,0 +1,161 @@
+"""Throughput cost of penalties + bidirectional learning against stock RLlib, as ratios in one run.
+
+For each algorithm family, two algorithms are built on the same env and hyper-parameters:
+
+* stock: RLlib's own ``PPOConfig`` / ``SACConfig`` on the unshaped env, forward starts only;
+* ours:  ``bidirpen`` in the ``penalty_bidirectional`` configuration (PPO: learner-side penalty
+  connector + dual value heads; SAC: in-env penalty + policy-objective term).
+
+Their ``train()`` calls alternate (stock, ours, stock, ours, ...) so load changes on a shared
+machine hit both alike; after warm-up iterations, each iteration's RLlib timers give env steps per
+second of sampling time and env steps trained per second of learner time. Reported: medians and
+ours/stock ratios (1.0 = no cost; the target is ≥ 0.90).
+
+Usage:
+    python scripts/bench_penalty_overhead.py [--iterations 8] [--warmup 2] [--algos ppo sac]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import platform
+import statistics
+from typing import Any
+
+import ray
+from ray.rllib.algorithms.ppo import PPOConfig
+from ray.rllib.algorithms.sac import SACConfig
+from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+
+from bidirpen_ray.config import load_config
+from bidirpen_ray.config.bridge import RLLIB_ENV_NAME, build_algorithm_config, env_config_for
+from bidirpen_ray.config.schema import ExperimentConfig
+
+logger = logging.getLogger("bench_penalty_overhead")
+
+COMMON = [
+    "env.name=GridMaze-8x8-v0",
+    "env.num_envs_per_env_runner=8",
+    "tracking.enabled=false",
+    "penalty.enabled=true",
+    "curriculum.bidirectional=true",
+]
+
+
+def stock_config(exp: ExperimentConfig) -> Any:
+    """RLlib's own algorithm with the same hyper-parameters, unshaped env, forward starts."""
+    baseline = exp.model_copy(deep=True)
+    baseline.penalty.enabled = False
+    baseline.curriculum.bidirectional = False
+    algo = exp.algorithm
+    model = DefaultModelConfig(fcnet_hiddens=list(algo.hidden_sizes))
+    if algo.name == "ppo":
+        config: Any = PPOConfig().training(
+            lr=algo.lr,
+            gamma=algo.gamma,
+            lambda_=algo.gae_lambda,
+            train_batch_size_per_learner=algo.train_batch_size,
+            minibatch_size=algo.minibatch_size,
+            num_epochs=algo.num_epochs,
+            entropy_coeff=algo.entropy_coeff,
+            clip_param=algo.clip_param,
+        )
+    else:
+        sac = algo.sac
+        config = SACConfig().training(
+            actor_lr=sac.actor_lr,
+            critic_lr=sac.critic_lr,
+            alpha_lr=sac.alpha_lr,
+            gamma=algo.gamma,
+            tau=sac.tau,
+            n_step=sac.n_step,
+            train_batch_size_per_learner=sac.train_batch_size,
+            num_steps_sampled_before_learning_starts=sac.learning_starts,
+            replay_buffer_config={
+                "type": "PrioritizedEpisodeReplayBuffer",
+                "capacity": sac.replay_capacity,
+            },
+        )
+    return (
+        config.environment(RLLIB_ENV_NAME, env_config=env_config_for(baseline))
+        .env_runners(num_env_runners=0, num_envs_per_env_runner=exp.env.num_envs_per_env_runner)
+        .learners(num_learners=0)
+        .rl_module(model_config=model)
+        .debugging(seed=exp.seed, log_level="ERROR")
+    )
+
+
+def rates(result: dict[str, Any]) -> tuple[float, float]:
+    """(env steps / s of sampling, env steps trained / s of learner update) of one iteration."""
+    timers = result["timers"]
+    sampled = result["env_runners"]["num_env_steps_sampled"]
+    trained = result["learners"]["__all_modules__"].get("num_env_steps_trained", sampled)
+    return sampled / timers["env_runner_sampling_timer"], trained / timers["learner_update_timer"]
+
+
+def measure(name: str, iterations: int, warmup: int) -> dict[str, Any]:
+    extra = ["algorithm.sac.learning_starts=256"] if name == "sac" else []
+    exp = load_config(None, [*COMMON, f"algorithm.name={name}", *extra])
+    ours = build_algorithm_config(exp).build_algo()
+    stock = stock_config(exp).build_algo()
+    samples: dict[str, list[tuple[float, float]]] = {"stock": [], "ours": []}
+    try:
+        for i in range(warmup + iterations):
+            for label, algo in (("stock", stock), ("ours", ours)):
+                measured = rates(algo.train())
+                if i >= warmup:
+                    samples[label].append(measured)
+    finally:
+        ours.stop()
+        stock.stop()
+    out: dict[str, Any] = {"algorithm": name}
+    for label, rows in samples.items():
+        out[f"{label}_sample_steps_per_s"] = statistics.median(r[0] for r in rows)
+        out[f"{label}_learn_steps_per_s"] = statistics.median(r[1] for r in rows)
+    out["sample_ratio"] = out["ours_sample_steps_per_s"] / out["stock_sample_steps_per_s"]
+    out["learn_ratio"] = out["ours_learn_steps_per_s"] / out["stock_learn_steps_per_s"]
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--iterations", type=int, default=8)
+    parser.add_argument("--warmup", type=int, default=2)
+    parser.add_argument("--algos", nargs="+", default=["ppo", "sac"], choices=["ppo", "sac"])
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+    logging.getLogger("ray.rllib").setLevel(logging.ERROR)
+    results = [measure(name, args.iterations, args.warmup) for name in args.algos]
+    ray.shutdown()
+    if args.json:
+        logger.info(json.dumps({"machine": platform.node(), "results": results}, indent=2))
+        return
+    logger.info(
+        "%-5s %14s %14s %7s %14s %14s %7s",
+        "algo",
+        "stock sample/s",
+        "ours sample/s",
+        "ratio",
+        "stock learn/s",
+        "ours learn/s",
+        "ratio",
+    )
+    for r in results:
+        logger.info(
+            "%-5s %14.0f %14.0f %7.3f %14.0f %14.0f %7.3f",
+            r["algorithm"],
+            r["stock_sample_steps_per_s"],
+            r["ours_sample_steps_per_s"],
+            r["sample_ratio"],
+            r["stock_learn_steps_per_s"],
+            r["ours_learn_steps_per_s"],
+            r["learn_ratio"],
+        )
+
+
+if __name__ == "__main__":
+    main()
