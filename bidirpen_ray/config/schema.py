@@ -149,7 +149,15 @@ class AlgorithmConfig(_Section):
     entropy_coeff: NonNegative = 0.01
     clip_param: Annotated[float, Field(gt=0.0)] = 0.2
     vf_loss_coeff: NonNegative = 1.0
+    vf_clip_param: Annotated[float, Field(gt=0.0)] = Field(
+        10.0, description="PPO: clip of the squared value error (RLlib's default 10)."
+    )
     hidden_sizes: list[PositiveInt] = Field(default_factory=lambda: [64, 64])
+    vf_share_layers: bool = Field(
+        False,
+        description="PPO: actor and critics share one encoder. Off: the critic trunk is shared "
+        "only by V_F and V_R (§III.C).",
+    )
     num_env_runners: Annotated[int, Field(ge=0)] = 0
     sac: SACConfig = Field(default_factory=SACConfig)
     rlpd: RLPDConfig = Field(default_factory=RLPDConfig)

@@ -15,7 +15,10 @@ from bidirpen_ray.config.schema import ExperimentConfig
 
 def model_config_for(exp: ExperimentConfig) -> dict[str, Any]:
     """RLlib's default model config with our hidden sizes, plus α for the dual-value module."""
-    base = DefaultModelConfig(fcnet_hiddens=list(exp.algorithm.hidden_sizes))
+    base = DefaultModelConfig(
+        fcnet_hiddens=list(exp.algorithm.hidden_sizes),
+        vf_share_layers=exp.algorithm.vf_share_layers,
+    )
     return {**dataclasses.asdict(base), ALPHA_KEY: exp.curriculum.alpha}
 
 
@@ -34,6 +37,7 @@ def ppo_training(config: BidirPPOConfig, exp: ExperimentConfig) -> BidirPPOConfi
         entropy_coeff=algo.entropy_coeff,
         clip_param=algo.clip_param,
         vf_loss_coeff=algo.vf_loss_coeff,
+        vf_clip_param=algo.vf_clip_param,
         learner_config_dict=learner_settings(exp),
     )
     config.rl_module(model_config=model_config_for(exp))
