@@ -1,7 +1,8 @@
 """PPO learns the paper's 8x8 grid maze (§III.A): success measured on 100 evaluation episodes.
 
-Thresholds are what these budgets reached when measured (closing note of the foundation issue):
-baseline 100 % at 60k steps, penalty + bidirectional 95 % at 60k steps (seed 0).
+Thresholds sit below what these budgets reached when measured (seed 0, 2-core machine):
+baseline 100 % at 60k steps; penalty + bidirectional (dual critic on its own encoder) 99 % at 60k
+steps. The training curve of the latter reached forward success 1.0 at ≈ 44k steps.
 """
 
 from __future__ import annotations
@@ -34,4 +35,4 @@ def test_penalty_bidirectional_ppo_solves_the_maze(ray_local: None) -> None:
     assert exp.variant == "penalty_bidirectional"
     result = train(exp)
     assert result.evaluation.episodes == 100
-    assert result.evaluation.success_rate >= 0.8, result.evaluation
+    assert result.evaluation.success_rate >= 0.9, result.evaluation

@@ -86,7 +86,7 @@ class PPOLagrangianTorchLearner(BidirPPOTorchLearner):
         if key not in self.metrics:
             return
         episode_cost = float(self.metrics.peek(key))
-        for module_id in self.module:
+        for module_id in self.module.keys():  # noqa: SIM118 -- MultiRLModule is not a dict
             lam = self._multiplier(module_id)
             step = self.lagrangian["multiplier_lr"] * (episode_cost - self.lagrangian["cost_limit"])
             lam.copy_(torch.clamp(lam + step, 0.0, self.lagrangian["multiplier_max"]))

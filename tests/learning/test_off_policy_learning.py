@@ -1,0 +1,30 @@
+"""SAC (§VI.E) learns the open 5x5 grid maze (§III.D) with penalty + bidirectional learning.
+
+Success is measured by the protocol: 100 deterministic evaluation episodes from the ordinary
+initial distribution (random forward starts ≥ 4 moves from the goal), after a fixed budget of
+3,000 env steps (``tune_configs/grid_maze_5x5_sac.yaml``).
+
+Measured on the 2-core machine (train + evaluation ≈ 67 s each): success 1.00 with seeds 0, 1, 2,
+3 and 4 at 3,000 steps (mean episode length 4.0–4.9, optimal ≥ 4); at 2,000 steps MARGIN. The
+threshold, 0.9, sits a little below what was measured at 3,000 steps (seed 0 is the default).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from bidirpen_ray.config import load_config
+from bidirpen_ray.training import train
+
+CONFIG = Path(__file__).resolve().parents[2] / "tune_configs" / "grid_maze_5x5_sac.yaml"
+THRESHOLD = 0.9
+
+
+def test_penalty_bidirectional_sac_solves_the_5x5_maze(ray_local: None) -> None:
+    exp = load_config(CONFIG, ["tracking.enabled=false"])
+    assert exp.variant == "penalty_bidirectional"
+    assert exp.algorithm.name == "sac"
+    result = train(exp)
+    assert result.history[-1].env_steps <= exp.stop.env_steps + 100
+    assert result.evaluation.episodes == 100
+    assert result.evaluation.success_rate >= THRESHOLD, result.evaluation
