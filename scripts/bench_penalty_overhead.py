@@ -50,8 +50,11 @@ def stock_config(exp: ExperimentConfig) -> Any:
     baseline.penalty.enabled = False
     baseline.curriculum.bidirectional = False
     algo = exp.algorithm
-    model = DefaultModelConfig(fcnet_hiddens=list(algo.hidden_sizes))
     if algo.name == "ppo":
+        # Same network as ours (critic on its own encoder); only the dual heads differ.
+        model: Any = DefaultModelConfig(
+            fcnet_hiddens=list(algo.hidden_sizes), vf_share_layers=algo.vf_share_layers
+        )
         config: Any = PPOConfig().training(
             lr=algo.lr,
             gamma=algo.gamma,
@@ -63,6 +66,9 @@ def stock_config(exp: ExperimentConfig) -> Any:
             clip_param=algo.clip_param,
         )
     else:
+        from bidirpen_ray.algorithms.bidir_sac.builder import sac_model_config
+
+        model = sac_model_config(exp)
         sac = algo.sac
         config = SACConfig().training(
             actor_lr=sac.actor_lr,

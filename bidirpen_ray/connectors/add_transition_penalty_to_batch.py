@@ -6,7 +6,7 @@ EnvRunner side and writes the step's penalty into its info. The replay buffer ha
 one-transition n-step episodes ``(o_t, a_t, Σ r', o_{t+n})`` whose two infos are those of o_t and
 o_{t+n} -- RLlib 2.60's ``EpisodeReplayBuffer`` keeps both, its ``PrioritizedEpisodeReplayBuffer``
 drops them unless ``include_infos=True``, which DQN/SAC's ``training_step`` never passes. So the
-SAC-family configs use ``EpisodeReplayBuffer`` and this piece reads:
+SAC-family configs replay from an ``EpisodeReplayBuffer`` (subclass) and this piece reads:
 
 * ``OPTIMAL_ACTIONS``: A*_{s_t}, the optimal-action mask of the state the transition *starts*
   from (the start info; for t = 0 the reset info), ``bool [B, A]``, the input of the §VI.E policy

@@ -17,6 +17,7 @@ against the optimal actions of the state it started from (info t).
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import numpy as np
@@ -88,7 +89,11 @@ class PenaltyRewardShaping(ConnectorV2):
             episode.custom_data[_SHAPED] = True
             shaped = penalties.adjusted_rewards(raw, p_t, rho=self.penalty["rho"])
             if self.shape_rewards:
-                episode.set_rewards(new_data=shaped.astype(np.float32), at_indices=slice(0, n))
+                with warnings.catch_warnings():
+                    # RLlib checks a numpy scalar against the reward Box on every set_rewards,
+                    # which gymnasium answers with a "Casting input x" warning per episode.
+                    warnings.filterwarnings("ignore", message=".*Casting input x to numpy array")
+                    episode.set_rewards(new_data=shaped.astype(np.float32), at_indices=slice(0, n))
             if episode.t_started == 0 and episode.is_done:
                 # Returns only of whole episodes: a chunk's sum is not an episode return.
                 raw_returns.append(float(raw.sum()))
