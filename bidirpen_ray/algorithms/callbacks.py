@@ -20,15 +20,25 @@ METRICS_WINDOW = 100
 class EpisodeOutcomeCallback(RLlibCallback):
     """Log success rate (overall and per direction), raw/adjusted return and penalty sums."""
 
-    def on_episode_end(self, *, episode: Any, metrics_logger: Any = None, **kwargs: Any) -> None:
+    def on_episode_end(
+        self,
+        *,
+        episode: Any,
+        prev_episode_chunks: list[Any] | None = None,
+        metrics_logger: Any = None,
+        **kwargs: Any,
+    ) -> None:
         if metrics_logger is None:
             return
-        infos = episode.get_infos()
-        if not infos:
+        # Off-policy EnvRunners sample in short fragments: the episode arrives as chunks, and
+        # `episode` is only the last one. Sums run over all of them.
+        chunks = [*(prev_episode_chunks or []), episode]
+        first_infos = chunks[0].get_infos()
+        last_infos = episode.get_infos()
+        if not first_infos or not last_infos:
             return
-        first, last = infos[0], infos[-1]
-        success = float(bool(last.get("success", False)))
-        is_reverse = bool(first.get("is_reverse", False))
+        success = float(bool(last_infos[-1].get("success", False)))
+        is_reverse = bool(first_infos[0].get("is_reverse", False))
         log = metrics_logger.log_value
         log(metrics.SUCCESS_RATE, success, reduce="mean", window=METRICS_WINDOW)
         log(
@@ -40,8 +50,9 @@ class EpisodeOutcomeCallback(RLlibCallback):
         direction_key = metrics.SUCCESS_RATE_REVERSE if is_reverse else metrics.SUCCESS_RATE_FORWARD
         log(direction_key, success, reduce="mean", window=METRICS_WINDOW)
 
-        step_infos = infos[1:]  # infos[0] is the reset info
-        adjusted_return = float(episode.get_return())
+        # Each chunk's infos[0] belongs to the state it started from (the previous chunk's end).
+        step_infos = [info for chunk in chunks for info in chunk.get_infos()[1:]]
+        adjusted_return = float(sum(chunk.get_return() for chunk in chunks))
         if step_infos and "raw_reward" in step_infos[0]:
             raw_return = sum(float(info["raw_reward"]) for info in step_infos)
             dev = sum(float(info.get("penalty_dev", 0.0)) for info in step_infos)

@@ -1,6 +1,16 @@
 """RLlib ConnectorV2 pieces that add the paper's penalties (one class per file)."""
 
+from bidirpen_ray.connectors.add_demo_flag_to_batch import IS_DEMO, AddDemoFlagToBatch
 from bidirpen_ray.connectors.add_direction_to_batch import IS_REVERSE, AddDirectionToBatch
+from bidirpen_ray.connectors.add_transition_penalty_to_batch import (
+    STEP_PENALTY,
+    AddTransitionPenaltyToBatch,
+)
+from bidirpen_ray.connectors.cost_advantage_estimation import (
+    COST_ADVANTAGES,
+    COST_VALUE_TARGETS,
+    CostAdvantageEstimation,
+)
 from bidirpen_ray.connectors.penalty_reward_shaping import (
     RAW_REWARDS,
     STEP_PENALTIES,
@@ -9,10 +19,17 @@ from bidirpen_ray.connectors.penalty_reward_shaping import (
 )
 
 __all__ = [
+    "COST_ADVANTAGES",
+    "COST_VALUE_TARGETS",
+    "IS_DEMO",
     "IS_REVERSE",
     "RAW_REWARDS",
     "STEP_PENALTIES",
+    "STEP_PENALTY",
+    "AddDemoFlagToBatch",
     "AddDirectionToBatch",
+    "AddTransitionPenaltyToBatch",
+    "CostAdvantageEstimation",
     "PenaltyRewardShaping",
     "episode_penalties",
 ]

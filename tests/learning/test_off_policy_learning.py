@@ -2,11 +2,13 @@
 
 Success is measured by the protocol: 100 deterministic evaluation episodes from the ordinary
 initial distribution (random forward starts ≥ 4 moves from the goal), after a fixed budget of
-3,000 env steps (``tune_configs/grid_maze_5x5_sac.yaml``).
+4,000 env steps (``tune_configs/grid_maze_5x5_sac.yaml``).
 
-Measured on the 2-core machine (train + evaluation ≈ 67 s each): success 1.00 with seeds 0, 1, 2,
-3 and 4 at 3,000 steps (mean episode length 4.0–4.9, optimal ≥ 4); at 2,000 steps MARGIN. The
-threshold, 0.9, sits a little below what was measured at 3,000 steps (seed 0 is the default).
+Measured on the 2-core machine, 4,000 steps, train + evaluation 82–95 s per run: success 1.00,
+0.95, 1.00, 1.00, 1.00 with seeds 0–4 (mean episode length 4.0–5.8; the optimum is ≥ 4). At
+3,000 steps seed 3 reached only 0.54 (the others 1.00), at 2,000 steps 0.14–1.00, hence the
+4,000-step budget. The threshold, 0.9, sits a little below the measured rates; the test runs
+seed 0 (1.00).
 """
 
 from __future__ import annotations

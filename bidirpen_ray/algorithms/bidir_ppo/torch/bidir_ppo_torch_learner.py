@@ -41,6 +41,7 @@ from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module impo
     REVERSE_HEAD,
     DualValuePPOTorchRLModule,
 )
+from bidirpen_ray.algorithms.local_learner import limit_local_torch_threads
 from bidirpen_ray.connectors import IS_REVERSE, AddDirectionToBatch, PenaltyRewardShaping
 
 logger = logging.getLogger(__name__)
@@ -59,6 +60,7 @@ class BidirPPOTorchLearner(PPOTorchLearner):
     @override(PPOTorchLearner)
     def build(self) -> None:
         super().build()
+        limit_local_torch_threads(self.config)
         settings = self.config.learner_config_dict
         self.penalty: dict[str, Any] | None = settings.get("penalty")
         self.beta = float(settings.get("beta", 0.0))

@@ -1,0 +1,25 @@
+"""``ExperimentConfig`` → :class:`BidirRLPDConfig` (registered in ``config/bridge.py``)."""
+
+from __future__ import annotations
+
+from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
+
+from bidirpen_ray.algorithms.bidir_rlpd.bidir_rlpd import BidirRLPDConfig
+from bidirpen_ray.algorithms.bidir_sac.builder import sac_training
+from bidirpen_ray.config.schema import ExperimentConfig
+
+
+def bidir_rlpd_config(exp: ExperimentConfig) -> AlgorithmConfig:
+    """BidirRLPD for ``algorithm.name: rlpd``: SAC's settings plus ``algorithm.rlpd``."""
+    rlpd = exp.algorithm.rlpd
+    config = sac_training(BidirRLPDConfig(), exp)
+    config.training(
+        critic_ensemble_size=rlpd.critic_ensemble_size,
+        critic_subset_size=rlpd.critic_subset_size,
+        critic_layer_norm=rlpd.layer_norm,
+        demo_fraction=rlpd.demo_fraction,
+        num_demos=rlpd.num_demos,
+        demo_seed=exp.seed,
+        utd_ratio=rlpd.utd_ratio,
+    )
+    return config

@@ -1,0 +1,177 @@
+"""Bidirectional-penalty SAC (§VI.E): RLlib's SAC with the penalty in the reward and in J_π.
+
+The four configurations of Table I come from two switches:
+
+* penalty: the EnvRunner-side :class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper`
+  stores r' = r − ρ·p_t with every transition (``env_config["penalty"]``), so the critic target
+  ``y_t = r'_t + γ E[Q − α log π]`` of §VI.E is shaped; with ``policy_penalty`` the learner also
+  adds the expected unused-action share of P_total to the policy loss
+  (:mod:`~bidirpen_ray.algorithms.bidir_sac.policy_penalty`). The learner reads the weights from
+  ``learner_config_dict["penalty"]``.
+* bidirectional: a share 1 − λ of the episodes starts in reverse (the env's
+  ``reverse_probability``). SAC keeps one critic -- its Q(s, a) conditions on the observation,
+  which carries the direction and target -- and logs Q and the batch share per direction.
+
+Replay: uniform (as in Haarnoja et al. 2018), :class:`~bidirpen_ray.algorithms.bidir_sac.
+transition_replay_buffer.TransitionReplayBuffer` (an ``EpisodeReplayBuffer`` with a fast
+transition sampler). RLlib 2.60's ``PrioritizedEpisodeReplayBuffer`` (SAC's default) drops the
+infos of sampled transitions, and the policy term needs A*_s from them (see
+:mod:`~bidirpen_ray.connectors.add_transition_penalty_to_batch`).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
+from ray.rllib.algorithms.sac import SAC, SACConfig
+from ray.rllib.utils.annotations import override
+
+from bidirpen_ray.algorithms.bidir_sac.policy_penalty import POLICY_TERM_UNUSED_MODE
+from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
+
+logger = logging.getLogger(__name__)
+
+#: RLlib's name of the uniform episode buffer (keeps the infos of sampled transitions).
+EPISODE_REPLAY_BUFFER = "EpisodeReplayBuffer"
+
+#: Keys the learner reads from ``learner_config_dict["penalty"]``.
+PENALTY_KEYS: tuple[str, ...] = (
+    "rho",
+    "omega_f",
+    "omega_r",
+    "omega_dev",
+    "omega_unused",
+    "c_unused",
+    "unused_mode",
+)
+
+
+def keeps_infos(buffer_type: object) -> bool:
+    """Whether replay buffer ``type`` hands out sampled transitions with both infos (2.60).
+
+    Of the names ``SACConfig.validate`` accepts, only ``EpisodeReplayBuffer`` does: the
+    prioritized buffers drop the infos unless sampled with ``include_infos=True``.
+    """
+    return buffer_type == EPISODE_REPLAY_BUFFER
+
+
+class BidirSACConfig(SACConfig):
+    """``SACConfig`` plus the §VI.E policy-penalty switch; learner :class:`BidirSACTorchLearner`.
+
+    Attributes:
+        policy_penalty: Add ρ · E_π[P_total] to the policy loss (§VI.E); only acts when
+            ``learner_config_dict["penalty"]`` is set and its ``unused_mode`` is
+            ``off_reference``.
+        fast_transition_sampling: With replay type ``"EpisodeReplayBuffer"``, build the buffer
+            as :class:`TransitionReplayBuffer` (same contents and transitions, ~3x faster
+            sampling). A name, not the class, goes into ``replay_buffer_config``: RLlib 2.60's
+            ``SACConfig.validate`` and ``Algorithm`` accept only its own buffer names there.
+    """
+
+    def __init__(self, algo_class: type | None = None) -> None:
+        super().__init__(algo_class=algo_class or BidirSAC)
+        self.policy_penalty = True
+        self.fast_transition_sampling = True
+        self.replay_buffer_config = {"type": "EpisodeReplayBuffer", "capacity": 100_000}
+
+    @override(SACConfig)
+    def training(
+        self,
+        *,
+        policy_penalty: bool | Any = NotProvided,
+        fast_transition_sampling: bool | Any = NotProvided,
+        **kwargs: Any,
+    ) -> Any:
+        """SAC's ``training()`` plus ``policy_penalty``, ``fast_transition_sampling``."""
+        super().training(**kwargs)
+        if policy_penalty is not NotProvided:
+            self.policy_penalty = bool(policy_penalty)
+        if fast_transition_sampling is not NotProvided:
+            self.fast_transition_sampling = bool(fast_transition_sampling)
+        return self
+
+    @override(SACConfig)
+    def get_default_learner_class(self) -> Any:
+        if self.framework_str != "torch":
+            raise ValueError(
+                f"BidirSAC supports framework 'torch' only, got {self.framework_str!r}"
+            )
+        from bidirpen_ray.algorithms.bidir_sac.torch.bidir_sac_torch_learner import (
+            BidirSACTorchLearner,
+        )
+
+        return BidirSACTorchLearner
+
+    @override(SACConfig)
+    def validate(self) -> None:
+        """SAC's checks plus the penalty contract; every violation is a ``ValueError``."""
+        super().validate()
+        buffer_type = self.replay_buffer_config.get("type")
+        if not keeps_infos(buffer_type):
+            raise ValueError(
+                f"replay_buffer_config type {buffer_type!r} is not supported: the penalty "
+                "columns are read from the infos of replayed transitions, which RLlib 2.60 keeps "
+                "in EpisodeReplayBuffer, not in PrioritizedEpisodeReplayBuffer; use "
+                "{'type': 'EpisodeReplayBuffer'} (the default)"
+            )
+        settings = self.learner_config_dict
+        penalty = settings.get("penalty")
+        if penalty is not None:
+            missing = [key for key in PENALTY_KEYS if key not in penalty]
+            if missing:
+                raise ValueError(
+                    f"learner_config_dict['penalty'] lacks {missing}; build it with "
+                    "bidirpen_ray.config.bridge.learner_settings"
+                )
+            if float(penalty["rho"]) < 0:
+                raise ValueError(f"penalty rho = {penalty['rho']} must be >= 0")
+        env_penalty = self.env_config.get("penalty") if self.env_config else None
+        if self.env_config and "name" in self.env_config and env_penalty != penalty:
+            # The reward term (env side) and the policy term (learner side) must use one penalty.
+            raise ValueError(
+                "the penalty in env_config (reward shaping on the EnvRunner) differs from "
+                "learner_config_dict['penalty'] (the §VI.E policy term): "
+                f"{env_penalty!r} vs {penalty!r}"
+            )
+        if (
+            self.policy_penalty
+            and penalty is not None
+            and penalty["unused_mode"] != POLICY_TERM_UNUSED_MODE
+        ):
+            logger.warning(
+                "policy_penalty is on but penalty.unused_mode=%r has no per-state unused term; "
+                "the §VI.E policy term is 0 (the reward term stays)",
+                penalty["unused_mode"],
+            )
+
+
+class BidirSAC(SAC):
+    """SAC with bidirectional penalties (§VI.E); see :class:`BidirSACConfig`."""
+
+    @classmethod
+    @override(SAC)
+    def get_default_config(cls) -> AlgorithmConfig:
+        return BidirSACConfig()
+
+    @override(SAC)
+    def _create_local_replay_buffer_if_necessary(self, config: Any) -> Any:
+        buffer_config = config.get("replay_buffer_config") or {}
+        if (
+            getattr(self.config, "fast_transition_sampling", False)
+            and buffer_config.get("type") == EPISODE_REPLAY_BUFFER
+        ):
+            return make_transition_buffer(
+                buffer_config, self.config.metrics_num_episodes_for_smoothing
+            )
+        return super()._create_local_replay_buffer_if_necessary(config)
+
+
+def make_transition_buffer(
+    buffer_config: dict[str, Any], metrics_num_episodes_for_smoothing: int
+) -> TransitionReplayBuffer:
+    """The :class:`TransitionReplayBuffer` an ``EpisodeReplayBuffer`` config describes."""
+    kwargs = {key: value for key, value in buffer_config.items() if key != "type"}
+    kwargs["metrics_num_episodes_for_smoothing"] = metrics_num_episodes_for_smoothing
+    return TransitionReplayBuffer(**kwargs)

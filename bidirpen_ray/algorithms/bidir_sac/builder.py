@@ -1,0 +1,54 @@
+"""``ExperimentConfig`` → :class:`BidirSACConfig` (registered in ``config/bridge.py``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, TypeVar
+
+from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
+from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
+
+from bidirpen_ray.algorithms.bidir_sac.bidir_sac import EPISODE_REPLAY_BUFFER, BidirSACConfig
+from bidirpen_ray.config.schema import ExperimentConfig
+
+ConfigT = TypeVar("ConfigT", bound=BidirSACConfig)
+
+
+def sac_model_config(exp: ExperimentConfig) -> dict[str, Any]:
+    """RLlib's default model config with our hidden sizes; linear heads (π logits, Q(s, ·))."""
+    base = DefaultModelConfig(
+        fcnet_hiddens=list(exp.algorithm.hidden_sizes),
+        fcnet_activation="relu",
+        head_fcnet_hiddens=[],
+    )
+    return dataclasses.asdict(base)
+
+
+def sac_training(config: ConfigT, exp: ExperimentConfig) -> ConfigT:
+    """Apply ``exp.algorithm.sac`` (§VI.E; paper defaults §V) and the learner settings."""
+    from bidirpen_ray.config.bridge import learner_settings
+
+    sac = exp.algorithm.sac
+    config.training(
+        gamma=exp.algorithm.gamma,
+        actor_lr=sac.actor_lr,
+        critic_lr=sac.critic_lr,
+        alpha_lr=sac.alpha_lr,
+        initial_alpha=sac.initial_alpha,
+        target_entropy=sac.target_entropy,
+        tau=sac.tau,
+        n_step=sac.n_step,
+        train_batch_size_per_learner=sac.train_batch_size,
+        replay_buffer_config={"type": EPISODE_REPLAY_BUFFER, "capacity": sac.replay_capacity},
+        num_steps_sampled_before_learning_starts=sac.learning_starts,
+        training_intensity=sac.training_intensity,
+        policy_penalty=sac.policy_penalty,
+    )
+    config.rl_module(model_config=sac_model_config(exp))
+    config.learners(learner_config_dict=learner_settings(exp))
+    return config
+
+
+def bidir_sac_config(exp: ExperimentConfig) -> AlgorithmConfig:
+    """BidirSAC for ``algorithm.name: sac``; the bridge adds env, runners, callbacks, seed."""
+    return sac_training(BidirSACConfig(), exp)

@@ -1,0 +1,148 @@
+"""Learner of bidirectional-penalty SAC (§VI.E, Haarnoja et al. 2018).
+
+Per update, top to bottom:
+
+1. (learner connector, inserted in :meth:`build`) ``AddDirectionToBatch`` tags each replayed
+   transition with its episode's direction and ``AddTransitionPenaltyToBatch`` adds its stored
+   per-step penalty p and the optimal-action mask A*_s of its start state (both from the infos
+   the ``EpisodeReplayBuffer`` keeps).
+2. RLlib's SAC loss: the critic regresses on ``y_t = r'_t + γ^n E_{a'∼π}[Q_targ(s', a') −
+   α log π(a'|s')]``, where r' = r − ρ·p was shaped on the EnvRunner (the "adjusted reward" of
+   §VI.E), and the actor minimises ``E_s Σ_a π(a|s) (α log π(a|s) − min(Q_1, Q_2)(s, a))``.
+3. §VI.E's ``+ P_total`` in J_π (discrete actions, ``policy_penalty`` on): the policy loss gets
+   ``ρ · E_s[ω_D · ω_unused · C_unused · Σ_a π(a|s) · 1(a ∉ A*_s)]``; the deviation share of
+   P_total depends on the next state only and is constant w.r.t. π, so it adds nothing
+   (:mod:`~bidirpen_ray.algorithms.bidir_sac.policy_penalty`).
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any
+
+import gymnasium as gym
+import torch
+from ray.rllib.algorithms.sac.sac_learner import ACTION_PROBS, QF_PREDS
+from ray.rllib.algorithms.sac.torch.sac_torch_learner import SACTorchLearner
+from ray.rllib.connectors.learner import BatchIndividualItems
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core.columns import Columns
+from ray.rllib.core.learner.learner import POLICY_LOSS_KEY
+from ray.rllib.utils.annotations import override
+from ray.rllib.utils.typing import ModuleID, TensorType
+
+from bidirpen_ray import metrics
+from bidirpen_ray.algorithms.bidir_sac.policy_penalty import (
+    policy_penalty_is_active,
+    sac_policy_penalty,
+)
+from bidirpen_ray.algorithms.local_learner import limit_local_torch_threads
+from bidirpen_ray.connectors.add_direction_to_batch import IS_REVERSE, AddDirectionToBatch
+from bidirpen_ray.connectors.add_transition_penalty_to_batch import (
+    OPTIMAL_ACTIONS,
+    STEP_PENALTY,
+    AddTransitionPenaltyToBatch,
+)
+
+logger = logging.getLogger(__name__)
+
+
+class BidirSACTorchLearner(SACTorchLearner):
+    """SAC learner with the §VI.E policy penalty and per-direction diagnostics.
+
+    Reads ``config.learner_config_dict["penalty"]`` (dict or None, ``bridge.learner_settings``)
+    and ``config.policy_penalty`` (:class:`~bidirpen_ray.algorithms.bidir_sac.BidirSACConfig`).
+    """
+
+    @override(SACTorchLearner)
+    def build(self) -> None:
+        super().build()
+        limit_local_torch_threads(self.config)
+        self.penalty: dict[str, Any] | None = self.config.learner_config_dict.get("penalty")
+        self.policy_penalty_active = policy_penalty_is_active(
+            self.penalty, bool(getattr(self.config, "policy_penalty", False))
+        )
+        action_space = self.module[DEFAULT_MODULE_ID].action_space
+        discrete = isinstance(action_space, gym.spaces.Discrete)
+        num_actions = int(action_space.n) if discrete and self.policy_penalty_active else None
+        if self._learner_connector is not None:
+            for piece in (
+                AddDirectionToBatch(),
+                AddTransitionPenaltyToBatch(num_actions=num_actions),
+            ):
+                self._learner_connector.insert_before(BatchIndividualItems, piece)
+        logger.debug(
+            "BidirSAC learner: penalty %s, policy term %s",
+            "on" if self.penalty else "off",
+            "on" if self.policy_penalty_active else "off",
+        )
+
+    @override(SACTorchLearner)
+    def compute_loss_for_module(
+        self,
+        *,
+        module_id: ModuleID,
+        config: Any,
+        batch: dict[str, Any],
+        fwd_out: dict[str, TensorType],
+    ) -> TensorType:
+        loss = super().compute_loss_for_module(
+            module_id=module_id, config=config, batch=batch, fwd_out=fwd_out
+        )
+        self._log_direction_metrics(module_id, batch, fwd_out)
+        return loss
+
+    @override(SACTorchLearner)
+    def _compute_loss_for_module_discrete(
+        self,
+        *,
+        module_id: ModuleID,
+        config: Any,
+        batch: dict[str, Any],
+        fwd_out: dict[str, TensorType],
+    ) -> TensorType:
+        total_loss = super()._compute_loss_for_module_discrete(
+            module_id=module_id, config=config, batch=batch, fwd_out=fwd_out
+        )
+        term = self.policy_penalty_term(batch, fwd_out[ACTION_PROBS])
+        if term is None:
+            return total_loss
+        # The actor's own loss (its optimizer reads it in compute_gradients) gets J_π's P_total.
+        policy_loss = self._temp_losses[(module_id, POLICY_LOSS_KEY)] + term
+        self._temp_losses[(module_id, POLICY_LOSS_KEY)] = policy_loss
+        self.metrics.log_dict(
+            {POLICY_LOSS_KEY: policy_loss, metrics.SAC_POLICY_PENALTY: term},
+            key=module_id,
+            window=1,
+        )
+        return total_loss + term
+
+    def policy_penalty_term(
+        self, batch: dict[str, Any], action_probs: torch.Tensor
+    ) -> torch.Tensor | None:
+        """Batch mean of ρ · E_π[P_total] (§VI.E), or None where the term is inactive."""
+        if not self.policy_penalty_active or self.penalty is None:
+            return None
+        per_state = sac_policy_penalty(
+            action_probs, batch[OPTIMAL_ACTIONS], batch[IS_REVERSE], self.penalty
+        )
+        return per_state.mean()
+
+    def _log_direction_metrics(
+        self, module_id: ModuleID, batch: dict[str, Any], fwd_out: dict[str, TensorType]
+    ) -> None:
+        """Share of reverse transitions, mean Q(s, a) per direction, mean stored p_t."""
+        reverse = batch[IS_REVERSE] > 0.5
+        values: dict[str, Any] = {metrics.SAC_BATCH_REVERSE_FRACTION: reverse.float().mean()}
+        q = fwd_out[QF_PREDS]
+        if q.dim() == 2:  # discrete: Q(s, ·) → Q(s, a_t)
+            actions = batch[Columns.ACTIONS].to(dtype=torch.int64).unsqueeze(-1)
+            q = q.gather(dim=-1, index=actions).squeeze(-1)
+        q = q.detach()
+        if bool(reverse.any()):
+            values[metrics.SAC_QF_MEAN_REVERSE] = q[reverse].mean()
+        if bool((~reverse).any()):
+            values[metrics.SAC_QF_MEAN_FORWARD] = q[~reverse].mean()
+        if self.penalty is not None:
+            values[metrics.SAC_BATCH_STEP_PENALTY] = batch[STEP_PENALTY].float().mean()
+        self.metrics.log_dict(values, key=module_id, window=1)

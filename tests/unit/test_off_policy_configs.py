@@ -1,0 +1,92 @@
+"""BidirSAC / BidirRLPD configs: what validation rejects, and what the builders set (no Ray
+started; RLlib is only imported)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import pytest
+
+from bidirpen_ray.algorithms.bidir_rlpd import BidirRLPDConfig
+from bidirpen_ray.algorithms.bidir_rlpd.builder import bidir_rlpd_config
+from bidirpen_ray.algorithms.bidir_sac import BidirSACConfig
+from bidirpen_ray.algorithms.bidir_sac.builder import bidir_sac_config
+from bidirpen_ray.config import load_config
+from bidirpen_ray.config.bridge import env_config_for, penalty_settings
+
+
+def test_prioritized_replay_is_rejected_because_it_drops_infos() -> None:
+    config = BidirSACConfig().training(
+        replay_buffer_config={"type": "PrioritizedEpisodeReplayBuffer"}
+    )
+    with pytest.raises(ValueError, match="EpisodeReplayBuffer"):
+        config.validate()
+
+
+def test_learner_and_env_penalties_must_agree() -> None:
+    exp = load_config(None, ["algorithm.name=sac", "penalty.enabled=true"])
+    env_config: dict[str, Any] = {**env_config_for(exp), "penalty": None}
+    config = bidir_sac_config(exp).environment("bidirpen-env", env_config=env_config)
+    with pytest.raises(ValueError, match="differs"):
+        config.validate()
+
+
+def test_incomplete_learner_penalty_is_rejected() -> None:
+    config = BidirSACConfig().learners(learner_config_dict={"penalty": {"rho": 0.1}})
+    with pytest.raises(ValueError, match="lacks"):
+        config.validate()
+
+
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"critic_ensemble_size": 3, "critic_subset_size": 4}, "critic_subset_size"),
+        ({"critic_ensemble_size": 1}, "critic_ensemble_size"),
+        ({"demo_fraction": 1.5}, "demo_fraction"),
+        ({"utd_ratio": 0}, "utd_ratio"),
+        ({"twin_q": True}, "twin_q"),
+    ],
+)
+def test_rlpd_rejects_bad_settings(settings: dict[str, Any], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        BidirRLPDConfig().training(**settings).validate()
+
+
+def test_rlpd_rejects_continuous_actions_by_name() -> None:
+    config = BidirRLPDConfig().environment(
+        observation_space=gym.spaces.Box(0.0, 1.0, (3,)),
+        action_space=gym.spaces.Box(-1.0, 1.0, (2,)),
+    )
+    with pytest.raises(ValueError, match=r"Discrete action spaces only.*Box"):
+        config.validate()
+
+
+def test_builders_carry_the_experiment() -> None:
+    exp = load_config(
+        None,
+        [
+            "algorithm.name=rlpd",
+            "penalty.enabled=true",
+            "algorithm.sac.policy_penalty=false",
+            "algorithm.sac.train_batch_size=48",
+            "algorithm.rlpd.critic_ensemble_size=4",
+            "algorithm.rlpd.utd_ratio=3",
+            "algorithm.rlpd.demo_fraction=0.25",
+        ],
+    )
+    rlpd = bidir_rlpd_config(exp)
+    assert isinstance(rlpd, BidirRLPDConfig)
+    assert (rlpd.critic_ensemble_size, rlpd.utd_ratio, rlpd.demo_fraction) == (4, 3, 0.25)
+    assert rlpd.model_config["critic_ensemble_size"] == 4
+    assert rlpd.train_batch_size_per_learner == 48
+    assert rlpd.policy_penalty is False
+    assert rlpd.learner_config_dict["penalty"] == penalty_settings(exp)
+    assert rlpd.replay_buffer_config["type"] == "EpisodeReplayBuffer"
+    assert rlpd.fast_transition_sampling
+    sac = bidir_sac_config(load_config(None, ["algorithm.name=sac"]))
+    assert isinstance(sac, BidirSACConfig)
+    assert not isinstance(sac, BidirRLPDConfig)
+    assert sac.twin_q
+    assert sac.policy_penalty
+    assert sac.learner_config_dict["penalty"] is None
