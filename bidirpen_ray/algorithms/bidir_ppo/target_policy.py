@@ -84,7 +84,7 @@ def fit_target_policy(
             optimizer.step()
     finally:
         torch.random.set_rng_state(generator_state)
-    logger.info("π_target fit on %d demo steps: final NLL %.4f", len(obs), float(loss))
+    logger.info("π_target fit on %d demo steps: final NLL %.4f", len(obs), float(loss.detach()))
     policy.requires_grad_(False)
     policy.eval()
     return policy
