@@ -1,0 +1,447 @@
+"""ManiSkill3 tasks as plain single-env gymnasium envs for RLlib (DESIGN.md "envs/").
+
+:class:`ManiSkillEnv` builds one ManiSkill3 task (any registered task id) with one parallel env
+and presents it the way RLlib's single-agent EnvRunners expect: ``float32`` numpy observations
+(ManiSkill's flattened ``state``), numpy actions, Python ``float`` rewards and ``bool``
+termination flags. On the CPU backend the numpy conversion is ManiSkill's own
+:class:`~mani_skill.utils.wrappers.gymnasium.CPUGymWrapper`; the GPU backend (one env, only when
+CUDA exists) is converted here.
+
+Every ``reset``/``step`` info follows the contract of :mod:`bidirpen_ray.envs.info_keys`:
+
+* ``info["success"]``: ``bool``, ManiSkill's ``success`` of the current state;
+* ``info["is_reverse"]``: ``False`` (reverse episodes for ManiSkill come later);
+* ``info["elapsed_steps"]``: ``int``, steps taken in this episode;
+* ``info["position"]``: ``float64[F]``, the deviation features φ(s) named by
+  ``deviation_features``, concatenated in the given order (see :data:`DEVIATION_FEATURES`).
+
+Rewards: ``reward_mode="sparse"`` gives ``1.0`` on a success step and ``0.0`` otherwise (ManiSkill
+itself is then asked for no reward at all, so nothing dense is computed); ``"dense"`` passes
+ManiSkill's dense reward through. Episodes terminate on success (and on ManiSkill's ``fail`` for
+tasks that define one) and truncate at ``max_episode_steps`` (the task's registered default when
+``None``).
+
+ManiSkill needs a Vulkan device even for state observations; on a machine without a GPU that is
+software Vulkan (lavapipe, Mesa >= 23). Construction turns SAPIEN's Vulkan error into a
+``RuntimeError`` that says what to install.
+
+``mani_skill`` is imported only when an env is built, so importing this module is cheap.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any, Final, Literal, SupportsFloat, TypeAlias
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from bidirpen_ray.envs import info_keys
+
+logger = logging.getLogger(__name__)
+
+RewardMode: TypeAlias = Literal["sparse", "dense"]
+REWARD_MODES: Final[tuple[str, ...]] = ("sparse", "dense")
+SimBackend: TypeAlias = Literal["cpu", "gpu"]
+SIM_BACKENDS: Final[tuple[str, ...]] = ("cpu", "gpu")
+
+FeatureGetter: TypeAlias = Callable[[Any], Any]
+"""Reads one deviation feature from the unwrapped ManiSkill env: a tensor ``[1, d]`` or ``[d]``."""
+
+
+def _tcp_pos(env: Any) -> Any:
+    return env.agent.tcp.pose.p
+
+
+def _qpos(env: Any) -> Any:
+    return env.agent.robot.get_qpos()
+
+
+GENERIC_FEATURES: Final[Mapping[str, FeatureGetter]] = {
+    "tcp_pos": _tcp_pos,
+    "qpos": _qpos,
+}
+"""Features of the robot itself, offered for every task (``tcp_pos`` needs an agent with a TCP)."""
+
+DEVIATION_FEATURES: Final[Mapping[str, Mapping[str, FeatureGetter]]] = {
+    "PickCube-v1": {
+        "obj_pos": lambda env: env.cube.pose.p,
+        "goal_pos": lambda env: env.goal_site.pose.p,
+    },
+    "PushCube-v1": {
+        "obj_pos": lambda env: env.obj.pose.p,
+        "goal_pos": lambda env: env.goal_region.pose.p,
+    },
+    "StackCube-v1": {
+        "cubeA_pos": lambda env: env.cubeA.pose.p,
+        "cubeB_pos": lambda env: env.cubeB.pose.p,
+    },
+    "PegInsertionSide-v1": {
+        "peg_pos": lambda env: env.peg.pose.p,
+        "peg_head_pos": lambda env: env.peg_head_pos,
+        "hole_pos": lambda env: env.box_hole_pose.p,
+        "goal_pos": lambda env: env.goal_pose.p,
+    },
+}
+"""Task-specific deviation features (world-frame positions, 3 values each), by task id.
+
+Every task also offers :data:`GENERIC_FEATURES` (``tcp_pos``: 3 values, ``qpos``: the robot's
+joint positions). A task not listed here has the generic ones only.
+"""
+
+DEFAULT_DEVIATION_FEATURES: Final[Mapping[str, tuple[str, ...]]] = {
+    "PickCube-v1": ("tcp_pos", "obj_pos"),
+    "PushCube-v1": ("tcp_pos", "obj_pos"),
+    "StackCube-v1": ("tcp_pos", "cubeA_pos"),
+    "PegInsertionSide-v1": ("tcp_pos", "peg_head_pos"),
+}
+"""Features used when ``deviation_features`` is None; other tasks default to ``("tcp_pos",)``."""
+
+
+def feature_table(task_id: str) -> dict[str, FeatureGetter]:
+    """All deviation features of ``task_id``: the generic ones plus the task's own."""
+    return {**GENERIC_FEATURES, **DEVIATION_FEATURES.get(task_id, {})}
+
+
+def resolve_features(task_id: str, names: Sequence[str] | None) -> tuple[str, ...]:
+    """Validate feature names for ``task_id``; ``None`` gives the task's defaults.
+
+    Raises:
+        ValueError: A name the task does not offer (the message lists the valid ones), a
+            duplicate, or a bare string instead of a list of names.
+    """
+    if names is None:
+        return DEFAULT_DEVIATION_FEATURES.get(task_id, ("tcp_pos",))
+    if isinstance(names, str):
+        raise ValueError(f"deviation_features must be a list of names, got the string {names!r}")
+    table = feature_table(task_id)
+    resolved = tuple(str(n) for n in names)
+    unknown = [n for n in resolved if n not in table]
+    if unknown:
+        raise ValueError(
+            f"unknown deviation feature(s) {unknown} for {task_id!r}; valid: {sorted(table)}"
+        )
+    if len(set(resolved)) != len(resolved):
+        raise ValueError(f"deviation_features has duplicates: {list(resolved)}")
+    return resolved
+
+
+def _debian_codename() -> str:
+    try:
+        for line in Path("/etc/os-release").read_text().splitlines():
+            if line.startswith("VERSION_CODENAME="):
+                return line.split("=", 1)[1].strip().strip('"') or "<codename>"
+    except OSError:
+        pass
+    return "<codename>"
+
+
+_VULKAN_ERROR_MARKERS: Final = (
+    "vk::",
+    "vulkan",
+    "rendering device",
+    "ErrorIncompatibleDriver",
+    "ErrorInitializationFailed",
+    "descriptorBindingPartiallyBound",
+)
+
+
+def _is_vulkan_error(err: BaseException) -> bool:
+    text = str(err).lower()
+    return any(marker.lower() in text for marker in _VULKAN_ERROR_MARKERS)
+
+
+def vulkan_help(err: BaseException) -> str:
+    """The message of the ``RuntimeError`` raised when SAPIEN finds no Vulkan device."""
+    codename = _debian_codename()
+    return (
+        f"ManiSkill/SAPIEN could not create a Vulkan device ({err}). ManiSkill needs Vulkan even "
+        "for state observations; without a GPU use software Vulkan (lavapipe) from Mesa >= 23: "
+        f"`apt-get install -t {codename}-backports mesa-vulkan-drivers libvulkan1` (add the "
+        f"{codename}-backports suite to apt's sources first), or run scripts/setup.sh as root. "
+        "Check with `python -c 'import sapien; sapien.render.get_device_summary()'`, which "
+        "should list llvmpipe as supported."
+    )
+
+
+def _to_numpy(value: Any) -> Any:
+    """Tensors (and dicts of them) to numpy, leaving numpy and Python values alone."""
+    if isinstance(value, dict):
+        return {k: _to_numpy(v) for k, v in value.items()}
+    if hasattr(value, "detach"):
+        return value.detach().cpu().numpy()
+    return value
+
+
+def _unbatch(value: Any) -> Any:
+    """Drop the leading batch axis of length 1 (GPU backend with one env)."""
+    if isinstance(value, dict):
+        return {k: _unbatch(v) for k, v in value.items()}
+    if isinstance(value, np.ndarray) and value.ndim > 0 and value.shape[0] == 1:
+        return value[0]
+    return value
+
+
+def _scalar(value: Any) -> Any:
+    """0-d arrays to Python scalars; other arrays stay arrays."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        return value.item()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def _maniskill_tasks() -> Mapping[str, Any]:
+    """ManiSkill's task table (``REGISTERED_ENVS``), importing its tasks on first use.
+
+    Importing ``mani_skill.envs`` registers every task id with gymnasium, replacing rows this
+    project registered under the same ids (``PickCube-v1`` → this adapter); those rows are put
+    back afterwards (and the project's ``maniskill`` rows registered), so
+    ``make_env``/``gymnasium.make`` keep building :class:`ManiSkillEnv`. Only one order is left
+    that this cannot repair: ``mani_skill.envs`` imported by someone else *before* the project
+    registers its rows (``register_envs`` then sees the ids taken and keeps ManiSkill's).
+    """
+    import warnings
+
+    ours = {
+        env_id: spec
+        for env_id, spec in gym.registry.items()
+        if isinstance(spec.entry_point, str) and spec.entry_point.startswith(__name__ + ":")
+    }
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*Overriding environment")
+        import mani_skill.envs  # noqa: F401  (registers the ManiSkill tasks)
+    gym.registry.update(ours)
+    from bidirpen_ray.envs.registry import ENV_REGISTRY, add_env
+
+    for entry in list(ENV_REGISTRY.values()):
+        spec = gym.registry.get(entry.name)
+        if entry.family == "maniskill" and (spec is None or spec.entry_point != entry.entry_point):
+            add_env(entry, overwrite=True)
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    return REGISTERED_ENVS
+
+
+class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
+    """One ManiSkill3 task as a single, unbatched gymnasium env.
+
+    Args:
+        task_id: A ManiSkill3 task id, e.g. ``"PickCube-v1"``.
+        max_episode_steps: Truncation horizon; ``None`` keeps the task's registered default.
+        reward_mode: ``"sparse"`` (1.0 on a success step, else 0.0) or ``"dense"``
+            (ManiSkill's dense reward).
+        control_mode: ManiSkill controller, ``"pd_joint_delta_pos"`` by default.
+        sim_backend: ``"cpu"`` (default) or ``"gpu"`` (only when CUDA is available).
+        deviation_features: Names from :func:`feature_table` reported, concatenated, as
+            ``info["position"]``; ``None`` gives :data:`DEFAULT_DEVIATION_FEATURES`.
+        render_mode: Passed to ManiSkill (``None``: no rendering).
+        **maniskill_kwargs: Further kwargs for ``gymnasium.make(task_id, ...)`` (e.g.
+            ``robot_uids``); ``obs_mode`` is always ``"state"`` and ``num_envs`` always 1.
+
+    Raises:
+        ValueError: Bad ``reward_mode``/``sim_backend``, ``"gpu"`` without CUDA, unknown
+            deviation feature, or a task id ManiSkill does not know.
+        RuntimeError: SAPIEN cannot create a Vulkan device (the message says what to install).
+
+    Example:
+        >>> env = ManiSkillEnv("PickCube-v1", deviation_features=["tcp_pos", "goal_pos"])
+        >>> obs, info = env.reset(seed=0)
+        >>> obs.shape, obs.dtype, info["position"].shape
+        ((42,), dtype('float32'), (6,))
+    """
+
+    # Not ClassVar: gym.Env declares ``metadata`` as an instance attribute (as in grid_maze).
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array", "human", "sensors", "all"]}  # noqa: RUF012
+
+    def __init__(
+        self,
+        task_id: str = "PickCube-v1",
+        *,
+        max_episode_steps: int | None = None,
+        reward_mode: RewardMode = "sparse",
+        control_mode: str = "pd_joint_delta_pos",
+        sim_backend: SimBackend = "cpu",
+        deviation_features: Sequence[str] | None = None,
+        render_mode: str | None = None,
+        **maniskill_kwargs: Any,
+    ) -> None:
+        if reward_mode not in REWARD_MODES:
+            raise ValueError(f"reward_mode must be one of {REWARD_MODES}, got {reward_mode!r}")
+        if sim_backend not in SIM_BACKENDS:
+            raise ValueError(f"sim_backend must be one of {SIM_BACKENDS}, got {sim_backend!r}")
+        if max_episode_steps is not None and int(max_episode_steps) <= 0:
+            raise ValueError(f"max_episode_steps must be positive, got {max_episode_steps}")
+        for fixed in ("obs_mode", "num_envs"):
+            if fixed in maniskill_kwargs:
+                raise ValueError(f"{fixed!r} is fixed by ManiSkillEnv and cannot be passed")
+        if sim_backend == "gpu":
+            import torch
+
+            if not torch.cuda.is_available():
+                raise ValueError(
+                    "sim_backend='gpu' needs CUDA (torch.cuda.is_available()); use 'cpu'"
+                )
+        self.task_id = task_id
+        self.reward_mode: RewardMode = reward_mode
+        self.control_mode = control_mode
+        self.sim_backend: SimBackend = sim_backend
+        self.feature_names: tuple[str, ...] = resolve_features(task_id, deviation_features)
+        self.render_mode = render_mode
+
+        registered = _maniskill_tasks()
+        if task_id not in registered:
+            raise ValueError(
+                f"unknown ManiSkill task {task_id!r}; e.g. {sorted(DEVIATION_FEATURES)}"
+            )
+        from mani_skill.utils.registration import TimeLimitWrapper
+
+        if max_episode_steps is None:
+            max_episode_steps = registered[task_id].max_episode_steps
+        self.max_episode_steps: int | None = (
+            None if max_episode_steps is None else int(max_episode_steps)
+        )
+        make_kwargs: dict[str, Any] = {
+            "obs_mode": "state",
+            "control_mode": control_mode,
+            # Sparse reward is read from `success` here; asking ManiSkill for none skips its
+            # reward computation entirely.
+            "reward_mode": "dense" if reward_mode == "dense" else "none",
+            "sim_backend": sim_backend,
+            "render_mode": render_mode,
+            "num_envs": 1,
+            **maniskill_kwargs,
+        }
+        # Built from ManiSkill's own task table, not through gymnasium's registry: this
+        # project registers the same ids there for this adapter.
+        try:
+            base = registered[task_id].make(**make_kwargs)
+        except RuntimeError as err:
+            if _is_vulkan_error(err):
+                raise RuntimeError(vulkan_help(err)) from err
+            raise
+        inner: gym.Env[Any, Any] = TimeLimitWrapper(base, self.max_episode_steps)
+        if sim_backend == "cpu":
+            from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+            inner = CPUGymWrapper(inner)
+        self._env = inner
+        self._base: Any = base
+        self._getters = [feature_table(task_id)[n] for n in self.feature_names]
+
+        obs_space = self._base.single_observation_space
+        act_space = self._base.single_action_space
+        if not isinstance(obs_space, spaces.Box) or not isinstance(act_space, spaces.Box):
+            raise ValueError(
+                f"{task_id}: expected Box observation and action spaces, got "
+                f"{obs_space} and {act_space}"
+            )
+        self.observation_space = spaces.Box(
+            low=np.asarray(obs_space.low, dtype=np.float32),
+            high=np.asarray(obs_space.high, dtype=np.float32),
+            shape=obs_space.shape,
+            dtype=np.float32,
+        )
+        self.action_space = spaces.Box(
+            low=np.asarray(act_space.low, dtype=np.float32),
+            high=np.asarray(act_space.high, dtype=np.float32),
+            shape=act_space.shape,
+            dtype=np.float32,
+        )
+        self._obs_shape: tuple[int, ...] = tuple(obs_space.shape)
+        self._act_shape: tuple[int, ...] = tuple(act_space.shape)
+        # Resolve the features once now (ManiSkill has reset the env while building it), so a
+        # task without one of them fails at construction.
+        try:
+            dims = [self._read_feature(g).shape[0] for g in self._getters]
+        except AttributeError as err:
+            self._env.close()
+            raise ValueError(
+                f"{task_id}: a deviation feature in {list(self.feature_names)} does not exist on "
+                f"this task ({err})"
+            ) from err
+        self.feature_dims: tuple[int, ...] = tuple(dims)
+        logger.debug(
+            "built %s (%s, %s backend), obs %s, action %s, features %s",
+            task_id,
+            control_mode,
+            sim_backend,
+            self.observation_space.shape,
+            self.action_space.shape,
+            dict(zip(self.feature_names, self.feature_dims, strict=True)),
+        )
+
+    # ------------------------------------------------------------------ helpers
+
+    @property
+    def base_env(self) -> Any:
+        """The unwrapped ManiSkill ``BaseEnv`` (actors, agent, scene)."""
+        return self._base
+
+    def _read_feature(self, getter: FeatureGetter) -> NDArray[np.float64]:
+        value = _to_numpy(getter(self._base))
+        arr = np.asarray(value, dtype=np.float64)
+        if arr.ndim == 2:
+            arr = arr[0]
+        return arr.reshape(-1)
+
+    def position(self) -> NDArray[np.float64]:
+        """φ(s): the deviation features of the current state, ``float64[F]``."""
+        if not self._getters:
+            return np.zeros(0, dtype=np.float64)
+        return np.concatenate([self._read_feature(g) for g in self._getters])
+
+    def _convert(self, value: Any) -> Any:
+        value = _to_numpy(value)
+        return _unbatch(value) if self.sim_backend == "gpu" else value
+
+    def _obs(self, obs: Any) -> NDArray[np.float32]:
+        return np.asarray(self._convert(obs), dtype=np.float32).reshape(self._obs_shape)
+
+    def _info(self, raw: Mapping[str, Any]) -> dict[str, Any]:
+        info = {k: _scalar(v) for k, v in self._convert(dict(raw)).items()}
+        info[info_keys.SUCCESS] = bool(info.get("success", False))
+        info[info_keys.IS_REVERSE] = False
+        info[info_keys.ELAPSED_STEPS] = int(self._base.elapsed_steps.reshape(-1)[0].item())
+        info[info_keys.POSITION] = self.position()
+        return info
+
+    # ------------------------------------------------------------------ gym API
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        super().reset(seed=seed)
+        obs, info = self._env.reset(seed=seed, options=options)
+        return self._obs(obs), self._info(info)
+
+    def step(
+        self, action: Any
+    ) -> tuple[NDArray[np.float32], SupportsFloat, bool, bool, dict[str, Any]]:
+        act = np.asarray(action, dtype=np.float32).reshape(self._act_shape)
+        if self.sim_backend == "gpu":
+            import torch
+
+            act_in: Any = torch.as_tensor(act[None], device=self._base.device)
+        else:
+            act_in = act
+        obs, reward, terminated, truncated, raw_info = self._env.step(act_in)
+        info = self._info(raw_info)
+        success = info[info_keys.SUCCESS]
+        if self.reward_mode == "sparse":
+            rew = 1.0 if success else 0.0
+        else:
+            rew = float(np.asarray(self._convert(reward)).reshape(-1)[0])
+        term = bool(np.asarray(self._convert(terminated)).reshape(-1)[0]) or success
+        trunc = bool(np.asarray(self._convert(truncated)).reshape(-1)[0])
+        return self._obs(obs), rew, term, trunc, info
+
+    def render(self) -> Any:
+        return self._convert(self._env.render())
+
+    def close(self) -> None:
+        self._env.close()

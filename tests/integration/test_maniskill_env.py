@@ -1,0 +1,145 @@
+"""ManiSkill3 adapter: spaces, seeding, the info contract, the feature table (CPU sim).
+
+Needs ManiSkill with a working Vulkan device (lavapipe on machines without a GPU; see
+scripts/setup.sh). Every env here is PickCube-v1 on the CPU backend; the first build takes ~5 s.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Iterator
+
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+pytest.importorskip("mani_skill")
+
+from bidirpen_ray.envs import info_keys
+from bidirpen_ray.envs.maniskill import (
+    DEFAULT_DEVIATION_FEATURES,
+    DEVIATION_FEATURES,
+    ManiSkillEnv,
+    feature_table,
+    resolve_features,
+)
+
+TASK = "PickCube-v1"
+FEATURES = ["tcp_pos", "obj_pos", "goal_pos"]
+
+
+@pytest.fixture(scope="module")
+def env() -> Iterator[ManiSkillEnv]:
+    built = ManiSkillEnv(TASK, deviation_features=FEATURES)
+    yield built
+    built.close()
+
+
+def test_spaces_and_env_checker(env: ManiSkillEnv) -> None:
+    assert env.observation_space.shape == (42,)
+    assert env.observation_space.dtype == np.float32
+    assert env.action_space.shape == (8,)  # pd_joint_delta_pos: 7 joints + gripper
+    assert env.action_space.dtype == np.float32
+    assert env.max_episode_steps == 50  # PickCube's registered horizon
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*Box observation space (min|max)imum")
+        check_env(env, skip_render_check=True)
+
+
+def test_seeded_resets_reproduce(env: ManiSkillEnv) -> None:
+    first, info = env.reset(seed=7)
+    again, _ = env.reset(seed=7)
+    other, _ = env.reset(seed=8)
+    assert first.dtype == np.float32
+    assert first.shape == (42,)
+    np.testing.assert_array_equal(first, again)
+    assert not np.array_equal(first, other)
+    assert info[info_keys.SUCCESS] is False
+    assert info[info_keys.IS_REVERSE] is False
+    assert info[info_keys.ELAPSED_STEPS] == 0
+
+
+def test_random_steps_keep_the_info_contract(env: ManiSkillEnv) -> None:
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    for k in range(1, 21):
+        obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+        assert obs.dtype == np.float32
+        assert obs.shape == (42,)
+        assert np.all(np.isfinite(obs))
+        assert isinstance(info[info_keys.SUCCESS], bool)
+        assert isinstance(terminated, bool)
+        assert isinstance(truncated, bool)
+        assert isinstance(reward, float)
+        assert reward == (1.0 if info[info_keys.SUCCESS] else 0.0)  # sparse
+        assert info[info_keys.IS_REVERSE] is False
+        assert info[info_keys.ELAPSED_STEPS] == k
+        position = info[info_keys.POSITION]
+        assert position.dtype == np.float64
+        assert position.shape == (9,)
+        assert np.all(np.isfinite(position))
+        if terminated or truncated:
+            break
+
+
+def test_deviation_features_read_the_scene(env: ManiSkillEnv) -> None:
+    _, info = env.reset(seed=1)
+    base = env.base_env
+    expected = np.concatenate(
+        [
+            base.agent.tcp.pose.p.numpy()[0],
+            base.cube.pose.p.numpy()[0],
+            base.goal_site.pose.p.numpy()[0],
+        ]
+    )
+    np.testing.assert_allclose(info[info_keys.POSITION], expected)
+    assert env.feature_names == tuple(FEATURES)
+    assert env.feature_dims == (3, 3, 3)
+
+
+def test_unknown_feature_is_rejected_with_the_valid_names() -> None:
+    with pytest.raises(ValueError, match=r"valid: \[.*'goal_pos'.*'obj_pos'.*'tcp_pos'"):
+        ManiSkillEnv(TASK, deviation_features=["tcp_pos", "nope"])
+    with pytest.raises(ValueError, match="list of names"):
+        resolve_features(TASK, "tcp_pos")
+    assert set(DEVIATION_FEATURES[TASK]) <= set(feature_table(TASK))
+    assert resolve_features(TASK, None) == DEFAULT_DEVIATION_FEATURES[TASK]
+
+
+def test_bad_settings_are_rejected() -> None:
+    import torch
+
+    with pytest.raises(ValueError, match="reward_mode"):
+        ManiSkillEnv(TASK, reward_mode="normalized_dense")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown ManiSkill task"):
+        ManiSkillEnv("NoSuchTask-v0")
+    if not torch.cuda.is_available():
+        with pytest.raises(ValueError, match="CUDA"):
+            ManiSkillEnv(TASK, sim_backend="gpu")
+
+
+def test_vulkan_failure_says_what_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    def fail(**_: object) -> None:
+        raise RuntimeError("vk::createInstanceUnique: ErrorIncompatibleDriver")
+
+    monkeypatch.setattr(REGISTERED_ENVS[TASK], "make", fail)
+    with pytest.raises(RuntimeError, match=r"apt-get install -t \S+-backports mesa-vulkan-drivers"):
+        ManiSkillEnv(TASK)
+
+
+def test_truncation_and_dense_reward() -> None:
+    env = ManiSkillEnv(TASK, max_episode_steps=5, reward_mode="dense")
+    try:
+        env.reset(seed=0)
+        rewards = []
+        for _ in range(5):
+            _, reward, terminated, truncated, _ = env.step(np.zeros(8, dtype=np.float32))
+            rewards.append(reward)
+        assert truncated
+        assert not terminated
+        assert all(np.isfinite(rewards))
+        assert any(r != 0.0 for r in rewards)  # dense: reaching reward is positive
+    finally:
+        env.close()
