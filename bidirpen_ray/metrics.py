@@ -51,7 +51,6 @@ EVAL_EPISODES = "evaluation/episodes"
 #: RLlib's own result keys we read.
 RLLIB_ENV_STEPS_LIFETIME = "num_env_steps_sampled_lifetime"
 RLLIB_EPISODE_RETURN_MEAN = "episode_return_mean"
-RLLIB_EPISODE_LEN_MEAN = "episode_len_mean"
 
 
 LEARNERS = "learners"

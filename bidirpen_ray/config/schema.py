@@ -245,7 +245,11 @@ class Distribution(_Section):
 
 
 class TuneConfig(_Section):
-    """Search over penalty weights with Ray Tune (used by `bidirpen tune`)."""
+    """Search over penalty weights with Ray Tune.
+
+    Validated with every config so files can already carry it; the command that reads it,
+    ``bidirpen tune``, arrives with the tune issue (#5) and does not exist yet.
+    """
 
     num_samples: PositiveInt = 8
     max_concurrent_trials: PositiveInt = 2

@@ -198,30 +198,14 @@ def _scalar(value: Any) -> Any:
 def _maniskill_tasks() -> Mapping[str, Any]:
     """ManiSkill's task table (``REGISTERED_ENVS``), importing its tasks on first use.
 
-    Importing ``mani_skill.envs`` registers every task id with gymnasium, replacing rows this
-    project registered under the same ids (``PickCube-v1`` → this adapter); those rows are put
-    back afterwards (and the project's ``maniskill`` rows registered), so
-    ``make_env``/``gymnasium.make`` keep building :class:`ManiSkillEnv`. Only one order is left
-    that this cannot repair: ``mani_skill.envs`` imported by someone else *before* the project
-    registers its rows (``register_envs`` then sees the ids taken and keeps ManiSkill's).
+    Tasks are built from this table rather than through ``gymnasium.make``, so the adapter does
+    not depend on what gymnasium's registry holds under ManiSkill's ids.
     """
     import warnings
 
-    ours = {
-        env_id: spec
-        for env_id, spec in gym.registry.items()
-        if isinstance(spec.entry_point, str) and spec.entry_point.startswith(__name__ + ":")
-    }
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*Overriding environment")
         import mani_skill.envs  # noqa: F401  (registers the ManiSkill tasks)
-    gym.registry.update(ours)
-    from bidirpen_ray.envs.registry import ENV_REGISTRY, add_env
-
-    for entry in list(ENV_REGISTRY.values()):
-        spec = gym.registry.get(entry.name)
-        if entry.family == "maniskill" and (spec is None or spec.entry_point != entry.entry_point):
-            add_env(entry, overwrite=True)
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     return REGISTERED_ENVS
@@ -316,8 +300,8 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "num_envs": 1,
             **maniskill_kwargs,
         }
-        # Built from ManiSkill's own task table, not through gymnasium's registry: this
-        # project registers the same ids there for this adapter.
+        # Built from ManiSkill's own task table, not through gymnasium's registry: once this
+        # project registers the same ids for this adapter (issue #4), gym.make would recurse.
         try:
             base = registered[task_id].make(**make_kwargs)
         except RuntimeError as err:

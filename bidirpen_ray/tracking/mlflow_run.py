@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 import mlflow
-from mlflow.tracking import MlflowClient
+import ray
 
 from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
@@ -53,8 +53,7 @@ def git_commit(path: Path | None = None) -> str:
 class RunRecorder:
     """Thin handle on an active MLflow run; finite metrics only (NaN marks "no episode yet")."""
 
-    def __init__(self, client: MlflowClient, run_id: str) -> None:
-        self.client = client
+    def __init__(self, run_id: str) -> None:
         self.run_id = run_id
 
     def log_metrics(self, values: Mapping[str, float], step: int) -> None:
@@ -72,8 +71,6 @@ def recorded_run(exp: ExperimentConfig, run_name: str | None = None) -> Iterator
             logging.getLogger(name).setLevel(logging.WARNING)
     mlflow.set_tracking_uri(exp.tracking.tracking_uri)
     mlflow.set_experiment(exp.tracking.experiment_name)
-    import ray  # local import: tags only
-
     tags = {
         "git_commit": git_commit(),
         "algorithm": exp.algorithm.name,
@@ -89,4 +86,4 @@ def recorded_run(exp: ExperimentConfig, run_name: str | None = None) -> Iterator
         }
         mlflow.log_params(params)
         mlflow.log_text(config_to_yaml(exp), "config.yaml")
-        yield RunRecorder(MlflowClient(), run.info.run_id)
+        yield RunRecorder(run.info.run_id)
