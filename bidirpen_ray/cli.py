@@ -194,12 +194,23 @@ def _flag_overrides(
 def _preflight(exp: ExperimentConfig) -> None:
     """Build the trial env once before Ray starts, so env/penalty mismatches are user errors."""
     from bidirpen_ray.config.bridge import env_config_for
+    from bidirpen_ray.curriculum.callback import CURRICULUM_KEY
+    from bidirpen_ray.demos.cache import ensure_demos
+    from bidirpen_ray.demos.motion_planning import DemoGenerationError
     from bidirpen_ray.envs.factory import make_training_env
 
     try:
-        env = make_training_env(env_config_for(exp))
-    except ValueError as err:
+        env_config = env_config_for(exp)
+        if env_config[CURRICULUM_KEY]:
+            with console.status(f"preparing {exp.env.name} demos"):
+                ensure_demos(exp)
+        env = make_training_env(env_config)
+    except (ValueError, DemoGenerationError) as err:
         raise _user_error(f"config error: {err}") from None
+    except RuntimeError as err:
+        if "Vulkan" in str(err):
+            raise _user_error(str(err)) from None
+        raise
     env.close()
 
 
@@ -223,7 +234,12 @@ def _print_learning_progress(history: list[Any]) -> None:
     if not history:
         return
     table = Table(title="Learning progress (training episodes, last 100)")
-    for name in ("iteration", "env steps", "return", "success rate", "seconds"):
+    pointer_key = "env_runners/curriculum/reverse/mean_relative_pointer"
+    curriculum = pointer_key in history[-1].metrics
+    names = ["iteration", "env steps", "return", "success rate", "seconds"]
+    if curriculum:
+        names += ["mean t_i/T_i", "demos solved"]
+    for name in names:
         table.add_column(name, justify="right")
     # At most ~12 rows: every k-th iteration plus the last one.
     stride = max(1, len(history) // 12)
@@ -237,7 +253,115 @@ def _print_learning_progress(history: list[Any]) -> None:
             f"{report.episode_return_mean:.3f}",
             f"{report.success_rate:.2f}",
             f"{report.seconds:.1f}",
+            *(
+                [
+                    f"{report.metrics.get(pointer_key, float('nan')):.3f}",
+                    f"{report.metrics.get(_SOLVED_KEY, float('nan')):.2f}",
+                ]
+                if curriculum
+                else []
+            ),
         )
+    stdout.print(table)
+
+
+_SOLVED_KEY = "env_runners/curriculum/reverse/solved_fraction"
+
+
+@main.group()
+def demos() -> None:
+    """Make and inspect demonstrations (ManiSkill's trajectory format, .h5 + .json)."""
+
+
+@demos.command("generate")
+@click.option("--env", "env_id", required=True, help="ManiSkill task id, e.g. PickCube-v1.")
+@click.option("-n", "--num", "num_demos", type=click.IntRange(min=1), default=20, show_default=True)
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    default=Path("demos"),
+    show_default=True,
+    help="An .h5 path, or a directory: DIR/<task>/motionplanning/trajectory.h5.",
+)
+@click.option("--seed", "start_seed", type=int, default=0, show_default=True, help="First seed.")
+@click.option("--max-attempts", type=click.IntRange(min=1), help="Seeds to try (default 3n+10).")
+@click.option(
+    "--control-mode",
+    help="Also convert to this controller (e.g. pd_joint_delta_pos) with ManiSkill's "
+    "replay_trajectory.",
+)
+@click.option("--overwrite", is_flag=True, help="Replace existing files.")
+def demos_generate(
+    env_id: str,
+    num_demos: int,
+    out: Path,
+    start_seed: int,
+    max_attempts: int | None,
+    control_mode: str | None,
+    overwrite: bool,
+) -> None:
+    """Generate demos offline with ManiSkill's motion-planning solutions (CPU simulator).
+
+    One demo per reset seed; a seed whose plan fails is reported and the next one is tried.
+    """
+    from bidirpen_ray.demos.motion_planning import DemoGenerationError, generate_demos
+
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.completed}/{task.total} demos · {task.fields[failed]} failed plans"),
+        TimeElapsedColumn(),
+        console=console,
+    ) as progress:
+        task = progress.add_task(f"planning {env_id}", total=num_demos, failed=0)
+
+        def on_attempt(seed: int, stored: bool, count: int) -> None:
+            failed = progress.tasks[task].fields["failed"] + (0 if stored else 1)
+            progress.update(task, completed=count, failed=failed)
+
+        try:
+            report = generate_demos(
+                env_id,
+                num_demos,
+                out,
+                start_seed=start_seed,
+                max_attempts=max_attempts,
+                control_mode=control_mode,
+                overwrite=overwrite,
+                on_attempt=on_attempt,
+            )
+        except (ValueError, DemoGenerationError) as err:
+            raise _user_error(str(err)) from None
+    stdout.print(
+        f"{len(report.saved_seeds)} demos of {env_id} -> {report.h5_path} "
+        f"({report.plan_success_rate:.0%} of {report.attempts} plans succeeded, "
+        f"{report.demos_per_minute:.1f} demos/min)"
+    )
+    if report.failed_seeds:
+        reasons = ", ".join(f"{s}: {r}" for s, r in sorted(report.failed_seeds.items()))
+        stdout.print(f"failed seeds (not stored): {reasons}")
+    if report.converted_path is not None:
+        stdout.print(
+            f"converted to {control_mode}: {report.converted_count} demos -> "
+            f"{report.converted_path} ({report.conversion_seconds:.1f} s)"
+        )
+
+
+@demos.command("info")
+@click.argument("file", type=click.Path(path_type=Path))
+def demos_info(file: Path) -> None:
+    """Summarise a demo file (ours or a ManiSkill dataset)."""
+    from bidirpen_ray.demos.maniskill_format import DemoFileError, load_demos
+
+    try:
+        summary = load_demos(file, require_env_states=False).summary()
+    except DemoFileError as err:
+        raise _user_error(str(err)) from None
+    table = Table(title=f"Demos: {file}", show_header=False)
+    for key, value in summary.items():
+        if key == "seeds":
+            value = ", ".join(map(str, value)) if len(value) <= 20 else f"{len(value)} seeds"
+        table.add_row(key, str(value))
     stdout.print(table)
 
 

@@ -23,6 +23,8 @@ from ray.rllib.core.rl_module.rl_module import RLModule
 from bidirpen_ray import metrics
 from bidirpen_ray.config.bridge import build_algorithm_config, env_config_for
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.curriculum.callback import CURRICULUM_KEY
+from bidirpen_ray.demos.cache import ensure_demos
 from bidirpen_ray.envs.factory import make_training_env
 
 logger = logging.getLogger(__name__)
@@ -95,8 +97,11 @@ def train(
         exp: A validated experiment.
         on_iteration: Called after every training iteration (progress reporting).
     """
-    ensure_ray()
     start = time.perf_counter()
+    if env_config_for(exp)[CURRICULUM_KEY]:
+        # Demos are made (or validated) on the driver before any EnvRunner needs them.
+        ensure_demos(exp)
+    ensure_ray()
     algo = build_algorithm_config(exp).build_algo()
     history: list[IterationReport] = []
     try:

@@ -31,3 +31,26 @@ def ray_local() -> Iterator[None]:
         yield
     finally:
         ray.shutdown()
+
+
+@pytest.fixture(scope="session")
+def pickcube_demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """Four PickCube-v1 demos made in the test run by motion planning (CPU simulator), in
+    ManiSkill's layout under ``<dir>/PickCube-v1/motionplanning/``: the ``pd_joint_pos``
+    original ``trajectory.h5`` and its ``pd_joint_delta_pos`` conversion."""
+    from bidirpen_ray.demos.motion_planning import generate_demos
+
+    root = tmp_path_factory.mktemp("demos")
+    generate_demos("PickCube-v1", 4, root, control_mode="pd_joint_delta_pos")
+    return root
+
+
+@pytest.fixture(scope="session")
+def pickcube_demos(pickcube_demo_dir: Path) -> Path:
+    """The ``pd_joint_delta_pos`` PickCube demo file (the training controller)."""
+    return (
+        pickcube_demo_dir
+        / "PickCube-v1"
+        / "motionplanning"
+        / "trajectory.state.pd_joint_delta_pos.physx_cpu.h5"
+    )

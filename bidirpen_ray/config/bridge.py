@@ -15,7 +15,10 @@ from ray.tune.registry import register_env
 
 from bidirpen_ray.algorithms.callbacks import EpisodeOutcomeCallback
 from bidirpen_ray.config.schema import OFF_POLICY_ALGORITHMS, ExperimentConfig
+from bidirpen_ray.curriculum.callback import CURRICULUM_KEY, CurriculumCallback
+from bidirpen_ray.demos.cache import demo_path_for
 from bidirpen_ray.envs.factory import make_training_env
+from bidirpen_ray.envs.registry import get_entry, is_known_env
 
 #: Name under which the training env creator is registered with Ray Tune.
 RLLIB_ENV_NAME = "bidirpen-env"
@@ -39,21 +42,51 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
         evaluation: Build the protocol's evaluation env instead: forward starts only, from the
             task's ordinary initial distribution, no penalty shaping (DESIGN.md protocol).
     """
-    env_kwargs: dict[str, Any] = {
-        "random_start": exp.env.random_start,
-        "min_start_distance": exp.env.min_start_distance,
-        "observation": exp.env.observation,
-    }
-    if exp.env.max_episode_steps is not None:
-        env_kwargs["max_episode_steps"] = exp.env.max_episode_steps
     bidirectional = exp.curriculum.bidirectional and not evaluation
-    # q_c = λ q_F + (1 − λ) q_R (§III.C): the reverse share is 1 − λ.
-    env_kwargs["reverse_probability"] = (
-        1.0 - exp.curriculum.forward_fraction if bidirectional else 0.0
-    )
     in_env = exp.algorithm.name in OFF_POLICY_ALGORITHMS and not evaluation
     penalty = penalty_settings(exp) if in_env else None
-    return {"name": exp.env.name, "env_kwargs": env_kwargs, "penalty": penalty}
+    curriculum: dict[str, Any] | None = None
+    env_kwargs: dict[str, Any] = {}
+    if exp.env.max_episode_steps is not None:
+        env_kwargs["max_episode_steps"] = exp.env.max_episode_steps
+    if get_entry(exp.env.name).family == "maniskill":
+        env_kwargs.update(
+            control_mode=exp.env.control_mode,
+            reward_mode=exp.env.reward_mode,
+            sim_backend=exp.env.sim_backend,
+            deviation_features=exp.env.deviation_features,
+        )
+        # Demos are needed for the references of the penalty and for reverse starts.
+        if not evaluation and (exp.penalty.enabled or exp.curriculum.bidirectional):
+            curriculum = curriculum_settings(exp)
+    else:
+        env_kwargs.update(
+            random_start=exp.env.random_start,
+            min_start_distance=exp.env.min_start_distance,
+            observation=exp.env.observation,
+        )
+        # q_c = λ q_F + (1 − λ) q_R (§III.C): the reverse share is 1 − λ.
+        env_kwargs["reverse_probability"] = (
+            1.0 - exp.curriculum.forward_fraction if bidirectional else 0.0
+        )
+    return {
+        "name": exp.env.name,
+        "env_kwargs": env_kwargs,
+        "penalty": penalty,
+        CURRICULUM_KEY: curriculum,
+    }
+
+
+def curriculum_settings(exp: ExperimentConfig) -> dict[str, Any]:
+    """The curriculum wrapper's settings as plain data (ManiSkill tasks, §III.C)."""
+    return {
+        "demos": str(demo_path_for(exp)),
+        "bidirectional": exp.curriculum.bidirectional,
+        "forward_fraction": exp.curriculum.forward_fraction,
+        "reverse": exp.curriculum.reverse.model_dump(),
+        "forward": exp.curriculum.forward.model_dump(),
+        "seed": exp.seed,
+    }
 
 
 def learner_settings(exp: ExperimentConfig) -> dict[str, Any]:
@@ -96,15 +129,20 @@ def algorithm_builder(name: str) -> Callable[[ExperimentConfig], AlgorithmConfig
 def build_algorithm_config(exp: ExperimentConfig) -> AlgorithmConfig:
     """Turn ``exp`` into a ready-to-build RLlib config (new API stack, local-mode friendly)."""
     register_env(RLLIB_ENV_NAME, make_training_env)
+    is_known_env(exp.env.name)  # adds a row for a ManiSkill id outside the table
+    env_config = env_config_for(exp)
+    callbacks: list[type] = [EpisodeOutcomeCallback]
+    if env_config[CURRICULUM_KEY]:
+        callbacks.append(CurriculumCallback)
     return (
         algorithm_builder(exp.algorithm.name)(exp)
-        .environment(RLLIB_ENV_NAME, env_config=env_config_for(exp))
+        .environment(RLLIB_ENV_NAME, env_config=env_config)
         .env_runners(
             num_env_runners=exp.algorithm.num_env_runners,
             num_envs_per_env_runner=exp.env.num_envs_per_env_runner,
         )
         .learners(num_learners=0)
-        .callbacks(EpisodeOutcomeCallback)
+        .callbacks(callbacks)
         .debugging(seed=exp.seed, log_level="WARN")
         .reporting(metrics_num_episodes_for_smoothing=100)
     )

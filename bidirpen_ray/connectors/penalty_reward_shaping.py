@@ -128,10 +128,21 @@ def episode_penalties(
     feature_dim = np.asarray(first_infos[0][info_keys.POSITION]).shape[-1]
     states = np.zeros((B, T, feature_dim))
     aligned = np.zeros((B, T, feature_dim))
-    actions = np.zeros((B, T), dtype=np.int64)
+    unused_mode = penalty["unused_mode"]
+    off_reference = unused_mode == "off_reference"
+    discrete = info_keys.OPTIMAL_ACTIONS in first_infos[0]
+    if off_reference and not discrete and info_keys.REFERENCE_ACTION not in first_infos[0]:
+        raise ValueError(
+            "penalty.unused_mode 'off_reference' needs the env to report optimal_actions "
+            "(discrete actions) or reference_action (demos recorded in the env's control mode); "
+            "use penalty.unused_mode: none, or demos in the training control mode"
+        )
+    if unused_mode == "coverage" and not discrete:
+        raise ValueError("penalty.unused_mode 'coverage' needs a discrete action set (§III.D)")
+    actions: np.ndarray | None = None
+    reference_actions: np.ndarray | None = None
     optimal: np.ndarray | None = None
     coverage = np.zeros(B)
-    unused_mode = penalty["unused_mode"]
     for b, ep in enumerate(episodes):
         n = int(lengths[b])
         infos = ep.get_infos()  # n + 1 infos for n steps
@@ -140,27 +151,44 @@ def episode_penalties(
         k = np.minimum([info[info_keys.ELAPSED_STEPS] for info in after], len(reference) - 1)
         states[b, :n] = [info[info_keys.POSITION] for info in after]
         aligned[b, :n] = reference[k]
-        actions[b, :n] = np.asarray(ep.get_actions()).reshape(n)
-        if unused_mode == "off_reference":
+        taken = np.asarray(ep.get_actions())
+        if actions is None:
+            actions = np.zeros((B, T, *taken.shape[1:]), dtype=taken.dtype)
+        actions[b, :n] = taken.reshape(n, *taken.shape[1:])
+        if off_reference and discrete:
             masks = np.asarray([info[info_keys.OPTIMAL_ACTIONS] for info in infos[:-1]])
             if optimal is None:
                 optimal = np.zeros((B, T, masks.shape[-1]), dtype=bool)
             optimal[b, :n] = masks
+        elif off_reference:
+            # a*_t of the state step t started from (info t), §VI.D continuous reading.
+            ref_a = np.asarray([info[info_keys.REFERENCE_ACTION] for info in infos[:-1]])
+            if reference_actions is None:
+                reference_actions = np.zeros((B, T, *ref_a.shape[1:]))
+            reference_actions[b, :n] = ref_a
         elif unused_mode == "coverage" and (ep.is_terminated or ep.is_truncated):
             # §III.D: counted once, at the episode's end, over the whole episode's actions.
-            taken = np.flatnonzero(after[-1][info_keys.ACTIONS_TAKEN])
+            used = np.flatnonzero(after[-1][info_keys.ACTIONS_TAKEN])
             n_actions = len(after[-1][info_keys.ACTIONS_TAKEN])
             coverage[b] = penalties.unused_action_coverage(
-                taken[None], n_actions, c_unused=penalty["c_unused"]
+                used[None], n_actions, c_unused=penalty["c_unused"]
             )[0]
 
     dev = penalties.deviation_per_step(
         states, aligned, norm=penalty["norm"], threshold=penalty["threshold"], mask=mask
     )
     unused = None
-    if optimal is not None:
+    if optimal is not None and actions is not None:
         unused = penalties.unused_action_off_reference_discrete(
-            actions, optimal, c_unused=penalty["c_unused"], mask=mask
+            actions.astype(np.int64), optimal, c_unused=penalty["c_unused"], mask=mask
+        )
+    elif reference_actions is not None and actions is not None:
+        unused = penalties.unused_action_off_reference_continuous(
+            actions.astype(np.float64),
+            reference_actions,
+            c_unused=penalty["c_unused"],
+            tol=penalty.get("action_tolerance", 0.1),
+            mask=mask,
         )
     per_step = penalties.per_step_shares(
         dev,

@@ -1,8 +1,10 @@
 """Build the env of a trial from its ``env_config`` (the RLlib env creator).
 
 ``env_config`` is the plain dict made by :func:`bidirpen_ray.config.bridge.env_config_for`:
-``{"name": str, "env_kwargs": dict, "penalty": dict | None}``; plain data, so Tune can search it
-and remote EnvRunners rebuild the same env.
+``{"name": str, "env_kwargs": dict, "penalty": dict | None, "curriculum": dict | None}``; plain
+data, so Tune can search it and remote EnvRunners rebuild the same env. Wrapping order: the task,
+then the curriculum's reset wrapper (ManiSkill: demo-state resets, references, direction tags),
+then the penalty shaping (off-policy algorithms), which reads those tags.
 """
 
 from __future__ import annotations
@@ -17,8 +19,13 @@ from bidirpen_ray.envs.registry import make_env
 
 
 def make_training_env(env_config: Mapping[str, Any]) -> gym.Env[Any, Any]:
-    """The registered env ``env_config["name"]``, wrapped for penalty shaping when enabled."""
+    """The registered env ``env_config["name"]`` with the curriculum and penalty wrappers it needs."""
     env = make_env(env_config["name"], **dict(env_config.get("env_kwargs") or {}))
+    curriculum = env_config.get("curriculum")
+    if curriculum:
+        from bidirpen_ray.curriculum.reset_wrapper import CurriculumResetWrapper
+
+        env = CurriculumResetWrapper(env, curriculum)
     penalty = env_config.get("penalty")
     if penalty:
         env = PenaltyRewardWrapper(env, penalty)

@@ -24,3 +24,12 @@ ACTIONS_TAKEN: Final = "actions_taken"
 IS_REVERSE: Final = "is_reverse"
 #: Success flag of the current state (success-at-end is read from the last step).
 SUCCESS: Final = "success"
+#: a*_t: the reference action for the current state (continuous off-reference term, §VI.D);
+#: present only where the demos were recorded in the env's control mode.
+REFERENCE_ACTION: Final = "reference_action"
+#: Demo the episode's reference comes from (-1 when there is none).
+DEMO_ID: Final = "demo_id"
+#: Demo state index the episode was reset to (0 for forward episodes).
+START_INDEX: Final = "start_index"
+#: Reset seed of the episode's initial scene.
+RESET_SEED: Final = "reset_seed"

@@ -10,7 +10,8 @@ CUDA exists) is converted here.
 Every ``reset``/``step`` info follows the contract of :mod:`bidirpen_ray.envs.info_keys`:
 
 * ``info["success"]``: ``bool``, ManiSkill's ``success`` of the current state;
-* ``info["is_reverse"]``: ``False`` (reverse episodes for ManiSkill come later);
+* ``info["is_reverse"]``: ``False`` (reverse episodes are started by
+  :class:`bidirpen_ray.curriculum.reset_wrapper.CurriculumResetWrapper`, which overrides it);
 * ``info["elapsed_steps"]``: ``int``, steps taken in this episode;
 * ``info["position"]``: ``float64[F]``, the deviation features φ(s) named by
   ``deviation_features``, concatenated in the given order (see :data:`DEVIATION_FEATURES`).
@@ -209,6 +210,11 @@ def _maniskill_tasks() -> Mapping[str, Any]:
     from mani_skill.utils.registration import REGISTERED_ENVS
 
     return REGISTERED_ENVS
+
+
+def maniskill_task_ids() -> frozenset[str]:
+    """Every task id ManiSkill3 registers (imports ManiSkill's tasks)."""
+    return frozenset(_maniskill_tasks())
 
 
 class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
@@ -423,6 +429,32 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         term = bool(np.asarray(self._convert(terminated)).reshape(-1)[0]) or success
         trunc = bool(np.asarray(self._convert(truncated)).reshape(-1)[0])
         return self._obs(obs), rew, term, trunc, info
+
+    def episode_seed(self) -> int | None:
+        """The reset seed of the current episode (ManiSkill draws one when reset gets none)."""
+        seed = getattr(self._base, "_episode_seed", None)
+        if seed is None:
+            return None
+        arr = np.asarray(_to_numpy(seed)).reshape(-1)
+        return int(arr[0]) if arr.size else None
+
+    def reset_to_state(
+        self, seed: int, state: Mapping[str, Any]
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Reset with ``seed`` (scene, goal), then restore ``state`` (a demo's ``env_states[k]``).
+
+        The episode starts there: elapsed steps are 0 and the time limit counts from here.
+        ManiSkill's contact-derived observation entries (PickCube's ``is_grasped``) are computed
+        from the last simulation step's contacts, so they describe the restored state only
+        after the first step; every other entry equals the demo's observation at k.
+        """
+        from mani_skill.utils import common
+
+        self.reset(seed=seed)
+        self._base.set_state_dict(common.batch(dict(state)))
+        obs = _unbatch(_to_numpy(self._base.get_obs()))
+        raw_info = _unbatch(_to_numpy(self._base.get_info()))
+        return self._obs(obs), self._info(raw_info)
 
     def render(self) -> Any:
         return self._convert(self._env.render())

@@ -5,10 +5,11 @@ on-policy batches and replayed n-step samples alike (DESIGN.md "RLlib": the off-
 The wrapper only gathers the step's state, action, direction and reference and calls the pure
 functions of :mod:`bidirpen_ray.penalties`.
 
-Contract with the wrapped env (the grid maze implements it; ManiSkill tasks get it from
-``reference.py``): ``reset``/``step`` infos carry ``position`` (the deviation features φ(s)),
-``optimal_actions`` (bool mask A*_t of the current state) and ``is_reverse``; the unwrapped env
-has ``reference_trajectory()`` returning τ* as ``[T* + 1, F]`` features from this episode's start.
+Contract with the wrapped env (the grid maze implements it; ManiSkill tasks get it from the
+curriculum's reset wrapper and ``reference.py``): ``reset``/``step`` infos carry ``position``
+(the deviation features φ(s)), ``is_reverse``, ``reference`` (τ* as ``[T* + 1, F]`` features from
+this episode's start) and, for the off-reference term, ``optimal_actions`` (bool mask A*_t,
+discrete actions) or ``reference_action`` (a*_t, continuous actions).
 """
 
 from __future__ import annotations
@@ -41,14 +42,13 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
 
     def __init__(self, env: gym.Env[Any, Any], penalty: dict[str, Any]) -> None:
         super().__init__(env)
-        if (
-            not isinstance(env.action_space, gym.spaces.Discrete)
-            and penalty["unused_mode"] != "none"
-        ):
+        self._discrete = isinstance(env.action_space, gym.spaces.Discrete)
+        if not self._discrete and penalty["unused_mode"] == "coverage":
             raise ValueError(
-                f"penalty.unused_mode={penalty['unused_mode']!r} on this env needs a discrete "
-                "action set; use penalty.unused_mode: none"
+                "penalty.unused_mode='coverage' needs a discrete action set (§III.D); use "
+                "off_reference or none"
             )
+        self._tol = float(penalty.get("action_tolerance", 0.1))
         self._weights = penalties.StepPenaltyWeights(
             omega_dev=penalty["omega_dev"],
             omega_unused=penalty["omega_unused"],
@@ -70,20 +70,37 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
-        reference = self.env.unwrapped.reference_trajectory()  # type: ignore[attr-defined]
-        self._reference = np.asarray(reference, dtype=np.float64)
-        self._optimal_now = np.asarray(info["optimal_actions"], dtype=bool)
+        self._reference = np.asarray(info["reference"], dtype=np.float64)
+        self._check_unused_inputs(info)
+        self._optimal_now = np.asarray(
+            info.get("optimal_actions", info.get("reference_action", ())),
+            dtype=bool if self._discrete else np.float64,
+        )
         self._is_reverse = bool(info["is_reverse"])
         self._t = 0
         self._dev_sum = 0.0
         self._used = set()
         return obs, info
 
+    def _check_unused_inputs(self, info: dict[str, Any]) -> None:
+        if self._unused_mode != "off_reference":
+            return
+        key = "optimal_actions" if self._discrete else "reference_action"
+        if key not in info:
+            raise ValueError(
+                f"penalty.unused_mode='off_reference' needs the env to report {key!r}"
+                + (
+                    ""
+                    if self._discrete
+                    else " (demos recorded in the env's control mode); use penalty.unused_mode: "
+                    "none or such demos"
+                )
+            )
+
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
         self._t += 1
         done = terminated or truncated
-        a = int(action)
 
         aligned = self._reference[min(self._t, len(self._reference) - 1)]
         dev = penalties.step_deviation(
@@ -95,12 +112,16 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
             dev = self._dev_sum / self._t if done else 0.0
 
         unused = 0.0
-        if self._unused_mode == "off_reference":
+        if self._unused_mode == "off_reference" and self._discrete:
             unused = penalties.step_unused_off_reference(
-                a, self._optimal_now, c_unused=self._weights.c_unused
+                int(action), self._optimal_now, c_unused=self._weights.c_unused
             )
+        elif self._unused_mode == "off_reference":
+            # ||a_t − a*_t||_∞ > tol (§VI.D, continuous reading).
+            off = np.max(np.abs(np.asarray(action, dtype=np.float64) - self._optimal_now))
+            unused = self._weights.c_unused if off > self._tol else 0.0
         elif self._unused_mode == "coverage":
-            self._used.add(a)
+            self._used.add(int(action))
             if done:
                 n_actions = int(self.action_space.n)  # type: ignore[attr-defined]
                 unused = float(
@@ -108,7 +129,11 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
                         np.array([sorted(self._used)]), n_actions, c_unused=self._weights.c_unused
                     )[0]
                 )
-        self._optimal_now = np.asarray(info["optimal_actions"], dtype=bool)
+        if self._unused_mode == "off_reference":
+            self._optimal_now = np.asarray(
+                info.get("optimal_actions", info.get("reference_action", ())),
+                dtype=bool if self._discrete else np.float64,
+            )
 
         p_t = penalties.step_penalty(
             dev, unused, is_reverse=self._is_reverse, weights=self._weights

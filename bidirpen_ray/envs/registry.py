@@ -3,8 +3,9 @@
 One table, ``ENV_REGISTRY``, maps every task name this project knows to a gymnasium entry point
 and its default kwargs. ``register_envs`` puts them into gymnasium's registry (idempotent),
 ``make_env`` builds one by name, and ``env_creator`` is the same thing in the shape RLlib's
-``tune.register_env`` wants. Adapters for other simulators (the ManiSkill3 adapter comes later)
-add rows with :func:`add_env`; nothing here imports them, so this module stays cheap to import.
+``tune.register_env`` wants. The paper's ManiSkill3 tasks have rows of their own; any other
+ManiSkill3 task id gets a row on first use (:func:`is_known_env`). Nothing here imports an
+adapter until an env is built, so this module stays cheap to import.
 
 Example:
     >>> env = make_env("GridMaze-5x5-v0", reverse_probability=0.5)
@@ -15,6 +16,7 @@ Example:
 from __future__ import annotations
 
 import dataclasses
+import importlib
 import logging
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -29,6 +31,7 @@ EnvFamily: TypeAlias = Literal["grid_maze", "maniskill"]
 """Which adapter an entry belongs to; lets callers (demos, configs) dispatch by table lookup."""
 
 _GRID_MAZE_ENTRY_POINT: Final = "bidirpen_ray.envs.grid_maze:GridMazeEnv"
+_MANISKILL_ENTRY_POINT: Final = "bidirpen_ray.envs.maniskill:ManiSkillEnv"
 
 ENV_CONFIG_NAME_KEY: Final = "name"
 """Key of the task name in an RLlib ``env_config`` (see :func:`env_creator`)."""
@@ -83,6 +86,15 @@ ENV_REGISTRY: dict[str, EnvEntry] = {
             {"layout": "maze12"},
             "12x12 maze with dead ends and a loop, 34-move optimal path (§III.A)",
         ),
+        *(
+            EnvEntry(task, _MANISKILL_ENTRY_POINT, "maniskill", {"task_id": task}, text)
+            for task, text in (
+                ("PickCube-v1", "ManiSkill3: grasp a cube and move it to a goal (CPU sim, state)"),
+                ("PushCube-v1", "ManiSkill3: push a cube onto a goal region (CPU sim, state)"),
+                ("StackCube-v1", "ManiSkill3: stack one cube on another (CPU sim, state)"),
+                ("PegInsertionSide-v1", "ManiSkill3: insert a peg into a side hole (CPU sim)"),
+            )
+        ),
     )
 }
 """All tasks by name. Extend with :func:`add_env`, not by editing other modules."""
@@ -105,6 +117,23 @@ def get_entry(name: str) -> EnvEntry:
         raise ValueError(f"unknown env {name!r}; valid names: {available_envs()}") from None
 
 
+def is_known_env(name: str) -> bool:
+    """Whether ``name`` is registered here, or is a ManiSkill3 task id (then it is added).
+
+    Only names shaped like gymnasium ids that are not in the table import ManiSkill.
+    """
+    if name in ENV_REGISTRY:
+        return True
+    if "-v" not in name:
+        return False
+    from bidirpen_ray.envs.maniskill import maniskill_task_ids
+
+    if name not in maniskill_task_ids():
+        return False
+    add_env(EnvEntry(name, _MANISKILL_ENTRY_POINT, "maniskill", {"task_id": name}, "ManiSkill3"))
+    return True
+
+
 def add_env(entry: EnvEntry, *, overwrite: bool = False) -> None:
     """Add a task to ``ENV_REGISTRY`` (and to gymnasium's registry).
 
@@ -121,6 +150,9 @@ def add_env(entry: EnvEntry, *, overwrite: bool = False) -> None:
 
 
 def _register_one(entry: EnvEntry) -> None:
+    if entry.family == "maniskill":
+        # ManiSkill registers these ids in gymnasium itself; ours are built directly.
+        return
     if entry.name in gym.registry:
         return
     # No max_episode_steps here: the envs truncate themselves, and a TimeLimit wrapper on top
@@ -146,7 +178,14 @@ def make_env(name: str, **kwargs: Any) -> gym.Env[Any, Any]:
     Raises:
         ValueError: Unknown ``name`` (the message lists the valid ones), or bad kwargs.
     """
+    if not is_known_env(name):
+        get_entry(name)  # raises the error listing the valid names
     entry = get_entry(name)
+    if entry.family == "maniskill":
+        module_name, _, attr = entry.entry_point.partition(":")
+        factory = getattr(importlib.import_module(module_name), attr)
+        env: gym.Env[Any, Any] = factory(**{**entry.kwargs, **kwargs})
+        return env
     register_envs()
     spec = gym.spec(entry.name)
     spec = dataclasses.replace(spec, kwargs={**spec.kwargs, **kwargs})

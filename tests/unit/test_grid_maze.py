@@ -54,7 +54,9 @@ def _cell(array: np.ndarray) -> Cell:
 # -- gymnasium API -----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("name", available_envs())
+@pytest.mark.parametrize(
+    "name", [n for n in available_envs() if ENV_REGISTRY[n].family == "grid_maze"]
+)
 @pytest.mark.parametrize(
     "kwargs",
     [{}, {"reverse_probability": 0.5, "random_start": True, "render_mode": "ansi"}],
@@ -519,7 +521,10 @@ def test_env_constructor_validation(kwargs: dict[str, object], match: str) -> No
 
 
 def test_registry_names() -> None:
-    assert available_envs() == ["GridMaze-12x12-v0", "GridMaze-5x5-v0", "GridMaze-8x8-v0"]
+    grid = [n for n in available_envs() if ENV_REGISTRY[n].family == "grid_maze"]
+    assert grid == ["GridMaze-12x12-v0", "GridMaze-5x5-v0", "GridMaze-8x8-v0"]
+    maniskill = {n for n in available_envs() if ENV_REGISTRY[n].family == "maniskill"}
+    assert maniskill == {"PickCube-v1", "PushCube-v1", "StackCube-v1", "PegInsertionSide-v1"}
     assert ENV_REGISTRY["GridMaze-8x8-v0"].kwargs["layout"] == "maze8"
 
 

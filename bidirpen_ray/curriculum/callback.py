@@ -1,0 +1,140 @@
+"""The RLlib callback that drives the curricula from the driver (DESIGN.md "Bidirectional learning").
+
+The driver holds the master :class:`~bidirpen_ray.curriculum.reverse.ReverseCurriculum` and
+:class:`~bidirpen_ray.curriculum.forward.ForwardCurriculum`. After every training iteration
+(``on_train_result``) :class:`CurriculumCallback`
+
+1. collects the finished episodes' outcomes from every EnvRunner's
+   :class:`~bidirpen_ray.curriculum.reset_wrapper.CurriculumResetWrapper` (through
+   ``VectorEnv.call``, which reaches each sub-env under any wrappers);
+2. records them in the master curricula (reverse: the frontier rule at t_i; forward: PLR scores);
+3. pushes the new state to every EnvRunner (``foreach_env_runner``), and again to recreated
+   EnvRunners (``on_env_runners_recreated``), so a restarted runner resumes from the frontier;
+4. writes the progress into the result under ``env_runners/curriculum/...``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from typing import Any
+
+from ray.rllib.callbacks.callbacks import RLlibCallback
+
+from bidirpen_ray.curriculum.forward import ForwardCurriculum
+from bidirpen_ray.curriculum.reset_wrapper import FORWARD, REVERSE, build_curricula
+from bidirpen_ray.curriculum.reverse import ReverseCurriculum
+from bidirpen_ray.demos.maniskill_format import load_demos
+
+logger = logging.getLogger(__name__)
+
+#: ``env_config`` key of the curriculum settings (set by ``config.bridge.env_config_for``).
+CURRICULUM_KEY = "curriculum"
+#: Prefix of the progress metrics inside ``result["env_runners"]``.
+METRICS_PREFIX = "curriculum/"
+
+
+def _vector_env(env_runner: Any) -> Any:
+    """The runner's Sync/AsyncVectorEnv (RLlib's vector wrappers do not forward ``call``)."""
+    env = getattr(env_runner, "env", None)
+    return None if env is None else env.unwrapped
+
+
+def _pop_outcomes(env_runner: Any) -> list[dict[str, Any]]:
+    env = _vector_env(env_runner)
+    if env is None:
+        return []
+    return [o for sub in env.call("pop_curriculum_outcomes") for o in sub]
+
+
+def _load_state(env_runner: Any, state: Mapping[str, Any]) -> None:
+    env = _vector_env(env_runner)
+    if env is not None:
+        env.call("load_curriculum_state", dict(state))
+
+
+class CurriculumCallback(RLlibCallback):
+    """Advance the reverse and forward curricula on the driver and broadcast their state."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.reverse: ReverseCurriculum | None = None
+        self.forward: ForwardCurriculum | None = None
+        self._forward_seeds: frozenset[int] = frozenset()
+        self._bidirectional = False
+        self.episodes_recorded = 0
+
+    def on_algorithm_init(self, *, algorithm: Any, metrics_logger: Any = None, **kwargs: Any) -> None:
+        settings = (algorithm.config.env_config or {}).get(CURRICULUM_KEY)
+        if not settings:
+            return
+        demos = load_demos(settings["demos"])
+        lengths = tuple(t.length for t in demos.trajectories)
+        self.reverse, self.forward = build_curricula(settings, lengths)
+        self._forward_seeds = frozenset(self.forward.seeds)
+        self._bidirectional = bool(settings["bidirectional"])
+        self._broadcast(algorithm.env_runner_group)
+
+    def on_env_runners_recreated(
+        self, *, algorithm: Any, env_runner_group: Any, env_runner_indices: list[int], **kwargs: Any
+    ) -> None:
+        if self.reverse is None:
+            return
+        state = self._state()
+        env_runner_group.foreach_env_runner(
+            lambda er: _load_state(er, state),
+            remote_worker_ids=env_runner_indices,
+            local_env_runner=False,
+        )
+        logger.info("curriculum state pushed to recreated EnvRunners %s", env_runner_indices)
+
+    def on_train_result(
+        self, *, algorithm: Any, metrics_logger: Any = None, result: dict[str, Any], **kwargs: Any
+    ) -> None:
+        if self.reverse is None or self.forward is None:
+            return
+        group = algorithm.env_runner_group
+        gathered = group.foreach_env_runner(_pop_outcomes, local_env_runner=True)
+        moved = 0
+        for outcome in (o for batch in gathered for o in batch):
+            self.episodes_recorded += 1
+            if outcome["direction"] == REVERSE:
+                update = self.reverse.record(
+                    outcome["demo_id"], outcome["start_index"], outcome["success"]
+                )
+                moved += int(update.moved)
+            elif (
+                outcome["direction"] == FORWARD
+                and self._bidirectional
+                and outcome["seed"] in self._forward_seeds
+            ):
+                self.forward.record(outcome["seed"], outcome["episode_return"], outcome["success"])
+        self._broadcast(group)
+        runners = result.setdefault("env_runners", {})
+        for key, value in self.progress().items():
+            runners[f"{METRICS_PREFIX}{key}"] = value
+        runners[f"{METRICS_PREFIX}reverse/pointer_moves"] = moved
+
+    def progress(self) -> dict[str, Any]:
+        """Reverse and forward progress (numbers only; t_i as min / mean / max)."""
+        if self.reverse is None or self.forward is None:
+            return {}
+        rev = self.reverse.progress()
+        pointers = rev.pop("reverse/start_pointers")
+        rev["reverse/stage_done"] = float(rev["reverse/stage_done"])
+        return {
+            **rev,
+            "reverse/min_start_pointer": float(min(pointers)),
+            "reverse/mean_start_pointer": float(sum(pointers) / len(pointers)),
+            "reverse/max_start_pointer": float(max(pointers)),
+            **self.forward.progress(),
+            "episodes_recorded": float(self.episodes_recorded),
+        }
+
+    def _state(self) -> dict[str, Any]:
+        assert self.reverse is not None and self.forward is not None
+        return {REVERSE: self.reverse.state_dict(), FORWARD: self.forward.state_dict()}
+
+    def _broadcast(self, group: Any) -> None:
+        state = self._state()
+        group.foreach_env_runner(lambda er: _load_state(er, state), local_env_runner=True)

@@ -1,0 +1,240 @@
+"""The gymnasium wrapper that performs the bidirectional curriculum's resets (§III.C, Fig. 6).
+
+:class:`CurriculumResetWrapper` wraps a :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv` and its
+demonstrations. Every reset picks a direction: with probability 1 − λ a **reverse** start (the
+:class:`~bidirpen_ray.curriculum.reverse.ReverseCurriculum` picks demo i and state index k; the
+scene is reset with the demo's seed and restored to ``env_states[k]`` with ``set_state_dict``;
+the episode gets RFCL's shorter time limit), else a **forward** start from the task's ordinary
+initial distribution (with ``bidirectional`` on, the seed comes from the
+:class:`~bidirpen_ray.curriculum.forward.ForwardCurriculum`; off, from a plain seeded generator).
+
+Every info of the episode carries its tags (:mod:`bidirpen_ray.envs.info_keys`): ``is_reverse``,
+``demo_id``, ``start_index``, ``reset_seed``, and the reference τ* (``reference``: the demo
+suffix from k for reverse episodes, the seed's demo or the nearest by φ(s_0) for forward ones)
+plus ``reference_action`` a*_t where the demo's controller is the env's. Finished episodes'
+outcomes queue up until the driver's :class:`~bidirpen_ray.curriculum.callback.CurriculumCallback`
+collects them (:meth:`pop_curriculum_outcomes`) and pushes the advanced state back
+(:meth:`load_curriculum_state`).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+
+from bidirpen_ray.curriculum.forward import ForwardCurriculum
+from bidirpen_ray.curriculum.reverse import ReverseCurriculum
+from bidirpen_ray.demos.maniskill_format import DemoDataset, load_demos
+from bidirpen_ray.envs import info_keys
+from bidirpen_ray.reference import ReferenceSet, ReferenceTrajectory
+
+logger = logging.getLogger(__name__)
+
+FORWARD = "forward"
+REVERSE = "reverse"
+
+
+@dataclass(frozen=True)
+class EpisodeOutcome:
+    """One finished curriculum episode, as the callback records it."""
+
+    direction: str
+    demo_id: int
+    start_index: int
+    seed: int
+    success: bool
+    episode_return: float
+
+
+def build_curricula(
+    settings: Mapping[str, Any], demo_lengths: tuple[int, ...]
+) -> tuple[ReverseCurriculum, ForwardCurriculum]:
+    """The two state machines configured by ``settings`` (the env_config's curriculum dict)."""
+    rev = dict(settings["reverse"])
+    fwd = dict(settings["forward"])
+    seed = int(settings.get("seed", 0))
+    reverse = ReverseCurriculum(
+        demo_lengths,
+        step_size=rev["step_size"],
+        success_streak=rev["success_streak"],
+        start_weights=rev["start_weights"],
+        solved_fraction=rev["solved_fraction"],
+        base_time_limit=rev["base_time_limit"],
+        time_limit_divisor=rev["time_limit_divisor"],
+        rng_seed=seed,
+    )
+    first = int(fwd["first_seed"])
+    forward = ForwardCurriculum(
+        range(first, first + int(fwd["num_seeds"])),
+        temperature=fwd["temperature"],
+        staleness_coef=fwd["staleness_coef"],
+        score_window=fwd["score_window"],
+        rng_seed=seed,
+    )
+    return reverse, forward
+
+
+def demo_features(env: Any, demos: DemoDataset) -> list[np.ndarray]:
+    """φ(s*_k) for every state of every demo: restore each ``env_states[k]`` and read φ.
+
+    ``env`` is the unwrapped :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv`.
+    """
+    from mani_skill.utils import common
+
+    features = []
+    for traj in demos.trajectories:
+        env.reset(seed=traj.seed)
+        rows = []
+        for k in range(traj.length + 1):
+            env.base_env.set_state_dict(common.batch(traj.env_state(k)))
+            rows.append(env.position())
+        features.append(np.stack(rows))
+    return features
+
+
+class CurriculumResetWrapper(gym.Wrapper[Any, Any, Any, Any]):
+    """Reverse / forward curriculum resets on a ManiSkill task (RFCL, Tao et al. 2024).
+
+    Args:
+        env: A :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv` (possibly wrapped by
+            gymnasium's checkers).
+        settings: Plain dict: ``demos`` (path of the ``.h5``), ``bidirectional``,
+            ``forward_fraction`` (λ), ``reverse`` and ``forward`` (curriculum options, see
+            :func:`build_curricula`), ``seed``.
+
+    Raises:
+        ValueError: The demos are of another task, or lack env states.
+    """
+
+    def __init__(self, env: gym.Env[Any, Any], settings: Mapping[str, Any]) -> None:
+        super().__init__(env)
+        base = env.unwrapped
+        if not hasattr(base, "reset_to_state"):
+            raise ValueError(
+                f"CurriculumResetWrapper needs a ManiSkillEnv, got {type(base).__name__}"
+            )
+        self._base: Any = base
+        tick = time.perf_counter()
+        self.demos = load_demos(settings["demos"], env_id=base.task_id)
+        same_controller = all(t.control_mode == base.control_mode for t in self.demos.trajectories)
+        self.references = ReferenceSet.from_features(
+            demo_features(base, self.demos),
+            [t.seed for t in self.demos.trajectories],
+            [t.actions if same_controller else None for t in self.demos.trajectories],
+        )
+        self.has_reference_actions = same_controller
+        logger.debug(
+            "curriculum wrapper: %d demos of %s in %.2fs",
+            len(self.references),
+            base.task_id,
+            time.perf_counter() - tick,
+        )
+        self.bidirectional = bool(settings["bidirectional"])
+        self.reverse_probability = (
+            1.0 - float(settings["forward_fraction"]) if self.bidirectional else 0.0
+        )
+        self.reverse, self.forward = build_curricula(settings, self.references.demo_lengths)
+        self._rng = np.random.default_rng(int(settings.get("seed", 0)))
+        self._outcomes: list[EpisodeOutcome] = []
+        self._tags: dict[str, Any] = {}
+        self._reference = ReferenceTrajectory(np.zeros((1, 1)))
+        self._reference_tuple: tuple[tuple[float, ...], ...] = ()
+        self._time_limit: int | None = None
+        self._steps = 0
+        self._return = 0.0
+
+    # -- curriculum state (called through VectorEnv.call by the RLlib callback) -------------
+    def curriculum_state(self) -> dict[str, Any]:
+        return {"reverse": self.reverse.state_dict(), "forward": self.forward.state_dict()}
+
+    def load_curriculum_state(self, state: Mapping[str, Any]) -> None:
+        """Adopt the driver's curricula (pointers t_i, PLR windows); the local rng is kept."""
+        for machine, key in ((self.reverse, REVERSE), (self.forward, FORWARD)):
+            if key in state:
+                own_rng = machine.state_dict()["rng_state"]
+                machine.load_state_dict({**state[key], "rng_state": own_rng})
+
+    def pop_curriculum_outcomes(self) -> list[dict[str, Any]]:
+        """Outcomes of the episodes finished since the last call (then forgotten here)."""
+        out = [asdict(o) for o in self._outcomes]
+        self._outcomes = []
+        return out
+
+    # -- gym API ----------------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Any, dict[str, Any]]:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+        self._steps = 0
+        self._return = 0.0
+        if self._rng.random() < self.reverse_probability:
+            choice = self.reverse.sample_start(self._rng)
+            traj = self.demos.trajectories[choice.demo_id]
+            obs, info = self._base.reset_to_state(traj.seed, traj.env_state(choice.start_index))
+            self._reference = self.references.reverse(choice.demo_id, choice.start_index)
+            self._time_limit = choice.time_limit
+            self._tags = {
+                info_keys.IS_REVERSE: True,
+                info_keys.DEMO_ID: choice.demo_id,
+                info_keys.START_INDEX: choice.start_index,
+                info_keys.RESET_SEED: traj.seed,
+            }
+        else:
+            if self.bidirectional:
+                episode_seed = self.forward.sample_seed(self._rng)
+            else:
+                episode_seed = int(self._rng.integers(2**31 - 1))
+            obs, info = self.env.reset(seed=episode_seed, options=options)
+            self._reference = self.references.forward(episode_seed, info[info_keys.POSITION])
+            self._time_limit = None
+            self._tags = {
+                info_keys.IS_REVERSE: False,
+                info_keys.DEMO_ID: int(self._reference.demo_id or 0),
+                info_keys.START_INDEX: 0,
+                info_keys.RESET_SEED: episode_seed,
+            }
+        self._reference_tuple = tuple(map(tuple, self._reference.states.tolist()))
+        return obs, self._tag(info)
+
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._steps += 1
+        self._return += float(reward)
+        if self._time_limit is not None and self._steps >= self._time_limit:
+            truncated = True
+        if terminated or truncated:
+            self._outcomes.append(
+                EpisodeOutcome(
+                    direction=REVERSE if self._tags[info_keys.IS_REVERSE] else FORWARD,
+                    demo_id=int(self._tags[info_keys.DEMO_ID]),
+                    start_index=int(self._tags[info_keys.START_INDEX]),
+                    seed=int(self._tags[info_keys.RESET_SEED]),
+                    success=bool(info.get(info_keys.SUCCESS, False)),
+                    episode_return=self._return,
+                )
+            )
+        return obs, reward, terminated, truncated, self._tag(info)
+
+    def reference_trajectory(self) -> np.ndarray:
+        """τ* of the current episode as features ``[T* + 1, F]``."""
+        return self._reference.states
+
+    def _tag(self, info: dict[str, Any]) -> dict[str, Any]:
+        info = dict(info)
+        info.update(self._tags)
+        info[info_keys.REFERENCE] = self._reference_tuple
+        if self.has_reference_actions:
+            # a*_t from the whole demo, so a reverse start at its final state (an empty
+            # suffix) still has one: past the demo's end its last action is repeated.
+            demo = self.references[int(self._tags[info_keys.DEMO_ID])]
+            info[info_keys.REFERENCE_ACTION] = demo.aligned_actions(
+                self._reference.start_index + self._steps
+            )
+        return info

@@ -1,0 +1,172 @@
+"""Demos by motion planning in ManiSkill's trajectory format, on the real CPU simulator (#4)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from bidirpen_ray.demos.maniskill_format import DemoFileError, load_demos
+from bidirpen_ray.demos.motion_planning import (
+    DemoGenerationError,
+    generate_demos,
+    supported_tasks,
+)
+from bidirpen_ray.envs.maniskill import ManiSkillEnv
+
+#: PickCube-v1's state observation: index of ``is_grasped``, computed by ManiSkill from the
+#: last simulation step's contacts, so it is stale right after a state is restored.
+PICKCUBE_IS_GRASPED = 18
+#: Tolerance of a restored observation against the recorded one (float32 round trip).
+OBS_ATOL = 1e-5
+#: Tolerance one simulated step after a restore (see the test).
+STEP_ATOL = 0.02
+
+
+def _original(demo_dir: Path) -> Path:
+    return demo_dir / "PickCube-v1" / "motionplanning" / "trajectory.h5"
+
+
+def test_generated_pair_is_maniskill_trajectory_format(pickcube_demo_dir: Path) -> None:
+    h5_path = _original(pickcube_demo_dir)
+    meta = json.loads(h5_path.with_suffix(".json").read_text())
+    assert meta["env_info"]["env_id"] == "PickCube-v1"
+    assert meta["source_type"] == "motionplanning"
+    episodes = meta["episodes"]
+    assert [e["reset_kwargs"]["seed"] for e in episodes] == [0, 1, 2, 3]
+    with h5py.File(h5_path) as f:
+        for e in episodes:
+            group = f[f"traj_{e['episode_id']}"]
+            T = e["elapsed_steps"]
+            assert group["actions"].shape == (T, 8)
+            assert group["obs"].shape == (T + 1, 42)
+            assert group["success"].shape == (T,)
+            assert group["env_states/actors/cube"].shape[0] == T + 1
+            assert bool(group["success"][-1])
+    demos = load_demos(h5_path, env_id="PickCube-v1", control_mode="pd_joint_pos")
+    assert demos.seeds == (0, 1, 2, 3)
+    assert all(t.succeeded for t in demos.trajectories)
+
+
+def test_maniskill_replay_tool_converted_our_demos(pickcube_demos: Path) -> None:
+    # The pd_joint_delta_pos file was written by ManiSkill's replay_trajectory from ours.
+    demos = load_demos(pickcube_demos, env_id="PickCube-v1", control_mode="pd_joint_delta_pos")
+    assert len(demos.trajectories) >= 3
+    assert all(t.succeeded for t in demos.trajectories)
+
+
+@pytest.mark.parametrize("control_mode", ["pd_joint_pos", "pd_joint_delta_pos"])
+def test_replaying_demo_actions_from_its_seed_succeeds(
+    pickcube_demo_dir: Path, pickcube_demos: Path, control_mode: str
+) -> None:
+    path = pickcube_demos if control_mode == "pd_joint_delta_pos" else _original(pickcube_demo_dir)
+    demo = load_demos(path).trajectories[0]
+    env = ManiSkillEnv("PickCube-v1", control_mode=control_mode, max_episode_steps=500)
+    try:
+        obs, info = env.reset(seed=demo.seed)
+        for action in demo.actions:
+            obs, _, terminated, truncated, info = env.step(action)
+            if terminated or truncated:
+                break
+        assert info["success"], f"replay of seed {demo.seed} did not succeed"
+    finally:
+        env.close()
+
+
+def test_reset_to_demo_state_reproduces_the_demo_observation(pickcube_demos: Path) -> None:
+    demo = load_demos(pickcube_demos).trajectories[1]
+    assert demo.obs is not None
+    env = ManiSkillEnv("PickCube-v1", max_episode_steps=500)
+    others = np.arange(demo.obs.shape[1]) != PICKCUBE_IS_GRASPED
+    try:
+        for k in (0, demo.length // 3, 2 * demo.length // 3, demo.length - 1):
+            obs, info = env.reset_to_state(demo.seed, demo.env_state(k))
+            assert info["elapsed_steps"] == 0
+            np.testing.assert_allclose(obs[others], demo.obs[k][others], atol=OBS_ATOL)
+            # One step with the demo's action lands near the demo's next observation, the
+            # contact flag included. Not exactly: PhysX's contact warm-start cache is not part
+            # of the env state, so once the cube is held, velocities differ by up to ~0.01
+            # and poses by ~2 mm (measured); before contact the step is exact.
+            obs, *_ = env.step(demo.actions[k])
+            np.testing.assert_allclose(obs, demo.obs[k + 1], atol=STEP_ATOL)
+    finally:
+        env.close()
+
+
+def test_failed_plans_are_skipped_and_reported(tmp_path: Path) -> None:
+    # PegInsertionSide's solution fails on some seeds; those must not be stored.
+    report = generate_demos("PegInsertionSide-v1", 1, tmp_path, max_attempts=8)
+    stored = load_demos(report.h5_path, env_id="PegInsertionSide-v1")
+    assert stored.seeds == report.saved_seeds
+    assert len(report.saved_seeds) == 1
+    assert not set(report.failed_seeds) & set(stored.seeds)
+    assert report.attempts == len(report.failed_seeds) + 1
+    assert all(t.succeeded for t in stored.trajectories)
+
+
+def test_task_without_solution_lists_the_supported_ones(tmp_path: Path) -> None:
+    with pytest.raises(DemoGenerationError, match="PickCube-v1.*") as err:
+        generate_demos("OpenCabinetDrawer-v1", 1, tmp_path)
+    for task in ("PushCube-v1", "StackCube-v1", "PegInsertionSide-v1"):
+        assert task in str(err.value)
+        assert task in supported_tasks()
+    assert not any(tmp_path.iterdir())
+
+
+def test_existing_demos_are_not_overwritten(pickcube_demo_dir: Path) -> None:
+    before = _original(pickcube_demo_dir).read_bytes()
+    with pytest.raises(ValueError, match="exists"):
+        generate_demos("PickCube-v1", 1, pickcube_demo_dir)
+    assert _original(pickcube_demo_dir).read_bytes() == before
+
+
+def _copy_pair(src: Path, dst_dir: Path) -> Path:
+    dst = dst_dir / src.name
+    shutil.copy(src, dst)
+    shutil.copy(src.with_suffix(".json"), dst.with_suffix(".json"))
+    return dst
+
+
+def test_loading_rejects_another_task(pickcube_demos: Path) -> None:
+    with pytest.raises(DemoFileError, match=r"env_id is 'PickCube-v1'.*'PushCube-v1'"):
+        load_demos(pickcube_demos, env_id="PushCube-v1")
+
+
+def test_loading_rejects_a_missing_key(pickcube_demos: Path, tmp_path: Path) -> None:
+    path = _copy_pair(pickcube_demos, tmp_path)
+    meta = json.loads(path.with_suffix(".json").read_text())
+    del meta["episodes"][0]["elapsed_steps"]
+    path.with_suffix(".json").write_text(json.dumps(meta))
+    with pytest.raises(DemoFileError, match=r"\.json: episodes\[0\]: missing key.*elapsed_steps"):
+        load_demos(path)
+
+
+def test_loading_rejects_wrong_shapes(pickcube_demos: Path, tmp_path: Path) -> None:
+    path = _copy_pair(pickcube_demos, tmp_path)
+    with h5py.File(path, "r+") as f:
+        actions = f["traj_0/actions"][()]
+        del f["traj_0/actions"]
+        f["traj_0/actions"] = actions[:-3]
+    with pytest.raises(DemoFileError, match=r"traj_0/actions has shape .*elapsed_steps"):
+        load_demos(path)
+
+
+def test_loading_rejects_missing_env_states(pickcube_demos: Path, tmp_path: Path) -> None:
+    path = _copy_pair(pickcube_demos, tmp_path)
+    with h5py.File(path, "r+") as f:
+        del f["traj_2/env_states"]
+    with pytest.raises(DemoFileError, match="traj_2: 'env_states' is missing"):
+        load_demos(path)
+    # Inspection does not need the states.
+    assert load_demos(path, require_env_states=False).summary()["num_trajectories"] >= 3
+
+
+def test_loading_rejects_a_missing_partner_file(pickcube_demos: Path, tmp_path: Path) -> None:
+    lone = tmp_path / "lone.h5"
+    shutil.copy(pickcube_demos, lone)
+    with pytest.raises(DemoFileError, match=r"lone\.json: file not found"):
+        load_demos(lone)
