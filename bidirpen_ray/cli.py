@@ -398,15 +398,25 @@ def config_validate(files: tuple[Path, ...]) -> None:
 
 @main.command()
 def envs() -> None:
-    """List the registered tasks."""
+    """List the registered tasks and, for ManiSkill tasks, their deviation features.
+
+    Any other ManiSkill3 task id also works as env.name (generic features tcp_pos, qpos).
+    """
+    from bidirpen_ray.envs.maniskill import DEFAULT_DEVIATION_FEATURES, feature_table
     from bidirpen_ray.envs.registry import ENV_REGISTRY
 
     table = Table(title="Registered tasks")
     table.add_column("name")
     table.add_column("family")
     table.add_column("description")
+    table.add_column("deviation features (default first)")
     for entry in ENV_REGISTRY.values():
-        table.add_row(entry.name, entry.family, entry.description)
+        features = ""
+        if entry.family == "maniskill":
+            default = DEFAULT_DEVIATION_FEATURES.get(entry.name, ("tcp_pos",))
+            rest = [f for f in feature_table(entry.name) if f not in default]
+            features = f"{', '.join(default)} | {', '.join(rest)}"
+        table.add_row(entry.name, entry.family, entry.description, features)
     stdout.print(table)
 
 

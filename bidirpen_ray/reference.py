@@ -47,7 +47,9 @@ class ReferenceTrajectory:
     def __post_init__(self) -> None:
         states = np.asarray(self.states, dtype=np.float64)
         if states.ndim != 2 or states.shape[0] < 1:
-            raise ValueError(f"reference states must be [T* + 1, F] with T* >= 0, got {states.shape}")
+            raise ValueError(
+                f"reference states must be [T* + 1, F] with T* >= 0, got {states.shape}"
+            )
         object.__setattr__(self, "states", states)
         if self.actions is not None:
             actions = np.asarray(self.actions)
@@ -179,7 +181,9 @@ class ReferenceSet:
         acts = list(actions) if actions is not None else [None] * len(features)
         return cls(
             [
-                ReferenceTrajectory(np.asarray(f, dtype=np.float64), a, int(s))
+                ReferenceTrajectory(
+                    np.asarray(f, dtype=np.float64), None if a is None else np.asarray(a), int(s)
+                )
                 for f, s, a in zip(features, seeds, acts, strict=True)
             ]
         )

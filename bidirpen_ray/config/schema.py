@@ -191,6 +191,11 @@ class AlgorithmConfig(_Section):
         description="PPO: actor and critics share one encoder. Off: the critic trunk is shared "
         "only by V_F and V_R (§III.C).",
     )
+    initial_log_std: float | None = Field(
+        None,
+        description="PPO, continuous actions: a state-independent Gaussian log σ starting at "
+        "this value; None keeps RLlib's state-dependent σ (starts near 1).",
+    )
     num_env_runners: Annotated[int, Field(ge=0)] = 0
     sac: SACConfig = Field(default_factory=SACConfig)
     rlpd: RLPDConfig = Field(default_factory=RLPDConfig)
@@ -274,7 +279,9 @@ class ForwardCurriculumConfig(_Section):
 
     num_seeds: PositiveInt = Field(1000, description="Size of the replayed reset-seed pool.")
     first_seed: Annotated[int, Field(ge=0)] = Field(0, description="Seeds first_seed, +1, ...")
-    temperature: Annotated[float, Field(gt=0.0)] = Field(0.1, description="β of the rank transform.")
+    temperature: Annotated[float, Field(gt=0.0)] = Field(
+        0.1, description="β of the rank transform."
+    )
     staleness_coef: UnitInterval = Field(0.1, description="ρ of the staleness mixture.")
     score_window: PositiveInt = Field(5, description="Recent episodes per seed in its score.")
 

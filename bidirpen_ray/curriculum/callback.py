@@ -1,4 +1,5 @@
-"""The RLlib callback that drives the curricula from the driver (DESIGN.md "Bidirectional learning").
+"""The RLlib callback that drives the curricula from the driver (DESIGN.md "Bidirectional
+learning").
 
 The driver holds the master :class:`~bidirpen_ray.curriculum.reverse.ReverseCurriculum` and
 :class:`~bidirpen_ray.curriculum.forward.ForwardCurriculum`. After every training iteration
@@ -64,7 +65,9 @@ class CurriculumCallback(RLlibCallback):
         self._bidirectional = False
         self.episodes_recorded = 0
 
-    def on_algorithm_init(self, *, algorithm: Any, metrics_logger: Any = None, **kwargs: Any) -> None:
+    def on_algorithm_init(
+        self, *, algorithm: Any, metrics_logger: Any = None, **kwargs: Any
+    ) -> None:
         settings = (algorithm.config.env_config or {}).get(CURRICULUM_KEY)
         if not settings:
             return
@@ -132,7 +135,8 @@ class CurriculumCallback(RLlibCallback):
         }
 
     def _state(self) -> dict[str, Any]:
-        assert self.reverse is not None and self.forward is not None
+        assert self.reverse is not None
+        assert self.forward is not None
         return {REVERSE: self.reverse.state_dict(), FORWARD: self.forward.state_dict()}
 
     def _broadcast(self, group: Any) -> None:

@@ -114,7 +114,7 @@ class CurriculumResetWrapper(gym.Wrapper[Any, Any, Any, Any]):
 
     def __init__(self, env: gym.Env[Any, Any], settings: Mapping[str, Any]) -> None:
         super().__init__(env)
-        base = env.unwrapped
+        base: Any = env.unwrapped
         if not hasattr(base, "reset_to_state"):
             raise ValueError(
                 f"CurriculumResetWrapper needs a ManiSkillEnv, got {type(base).__name__}"

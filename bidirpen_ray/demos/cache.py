@@ -43,7 +43,10 @@ def ensure_demos(exp: ExperimentConfig) -> Path:
     if exp.env.demos is None and not path.exists():
         target = path.parent / "trajectory.h5"
         logger.info(
-            "generating %d %s demos by motion planning into %s", exp.env.num_demos, exp.env.name, target
+            "generating %d %s demos by motion planning into %s",
+            exp.env.num_demos,
+            exp.env.name,
+            target,
         )
         overwrite = target.exists()  # an original without the converted file: redo both
         report = generate_demos(

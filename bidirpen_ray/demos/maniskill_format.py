@@ -140,7 +140,7 @@ class DemoDataset:
 
 
 def demo_file_pair(path: str | Path) -> tuple[Path, Path]:
-    """The ``(.h5, .json)`` pair for ``path`` (either file of the pair, or the path without suffix)."""
+    """The ``(.h5, .json)`` pair for ``path`` (either file, or the path without a suffix)."""
     p = Path(path)
     stem = p.with_suffix("") if p.suffix in (".h5", ".json") else p
     return stem.with_name(stem.name + ".h5"), stem.with_name(stem.name + ".json")
@@ -174,7 +174,8 @@ def load_demos(
     file_env_id = _require(env_info, "env_id", str, json_path, "env_info.")
     if env_id is not None and file_env_id != env_id:
         raise DemoFileError(
-            f"{json_path}: env_info.env_id is {file_env_id!r}, but demos of {env_id!r} were asked for"
+            f"{json_path}: env_info.env_id is {file_env_id!r}, but demos of {env_id!r} "
+            "were asked for"
         )
     env_kwargs = env_info.get("env_kwargs") or {}
     if not isinstance(env_kwargs, dict):
@@ -231,9 +232,7 @@ def _read_json(path: Path) -> dict[str, Any]:
     return data
 
 
-def _require(
-    data: Mapping[str, Any], key: str, kind: type, path: Path, prefix: str = ""
-) -> Any:
+def _require(data: Mapping[str, Any], key: str, kind: type, path: Path, prefix: str = "") -> Any:
     if key not in data:
         raise DemoFileError(f"{path}: missing key {prefix}{key!r}")
     value = data[key]

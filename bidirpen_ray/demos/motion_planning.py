@@ -95,8 +95,8 @@ class GenerationReport:
 
 
 def default_output_path(out: str | Path, env_id: str) -> Path:
-    """``out`` itself when it names an ``.h5`` file, else ``out/<env_id>/motionplanning/trajectory.h5``
-    (the layout of ManiSkill's downloaded datasets)."""
+    """``out`` itself when it names an ``.h5`` file, else
+    ``out/<env_id>/motionplanning/trajectory.h5`` (the layout of ManiSkill's datasets)."""
     p = Path(out)
     if p.suffix == ".h5":
         return p
@@ -186,7 +186,9 @@ def generate_demos(
                     saved.append(seed)
                 else:
                     failed[seed] = reason
-                    logger.info("%s seed %d: plan failed (%s); trying the next seed", env_id, seed, reason)
+                    logger.info(
+                        "%s seed %d: plan failed (%s); trying the next seed", env_id, seed, reason
+                    )
                 if on_attempt is not None:
                     on_attempt(seed, ok, len(saved))
                 seed += 1

@@ -19,7 +19,7 @@ from bidirpen_ray.envs.registry import make_env
 
 
 def make_training_env(env_config: Mapping[str, Any]) -> gym.Env[Any, Any]:
-    """The registered env ``env_config["name"]`` with the curriculum and penalty wrappers it needs."""
+    """The env ``env_config["name"]`` with the curriculum and penalty wrappers it needs."""
     env = make_env(env_config["name"], **dict(env_config.get("env_kwargs") or {}))
     curriculum = env_config.get("curriculum")
     if curriculum:

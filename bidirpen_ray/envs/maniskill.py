@@ -196,6 +196,12 @@ def _scalar(value: Any) -> Any:
     return value
 
 
+def _cuda_available() -> bool:
+    import torch
+
+    return bool(torch.cuda.is_available())
+
+
 def _maniskill_tasks() -> Mapping[str, Any]:
     """ManiSkill's task table (``REGISTERED_ENVS``), importing its tasks on first use.
 
@@ -269,13 +275,8 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         for fixed in ("obs_mode", "num_envs"):
             if fixed in maniskill_kwargs:
                 raise ValueError(f"{fixed!r} is fixed by ManiSkillEnv and cannot be passed")
-        if sim_backend == "gpu":
-            import torch
-
-            if not torch.cuda.is_available():
-                raise ValueError(
-                    "sim_backend='gpu' needs CUDA (torch.cuda.is_available()); use 'cpu'"
-                )
+        if sim_backend == "gpu" and not _cuda_available():
+            raise ValueError("sim_backend='gpu' needs CUDA (torch.cuda.is_available()); use 'cpu'")
         self.task_id = task_id
         self.reward_mode: RewardMode = reward_mode
         self.control_mode = control_mode
@@ -306,6 +307,10 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             "num_envs": 1,
             **maniskill_kwargs,
         }
+        if "render_backend" not in maniskill_kwargs and not _cuda_available():
+            # ManiSkill asks for a CUDA render device first and warns on every build when
+            # there is none; lavapipe (software Vulkan) is what renders here anyway.
+            make_kwargs["render_backend"] = "cpu"
         # Built from ManiSkill's own task table, not through gymnasium's registry: once this
         # project registers the same ids for this adapter (issue #4), gym.make would recurse.
         try:

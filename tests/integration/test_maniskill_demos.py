@@ -67,9 +67,9 @@ def test_replaying_demo_actions_from_its_seed_succeeds(
     demo = load_demos(path).trajectories[0]
     env = ManiSkillEnv("PickCube-v1", control_mode=control_mode, max_episode_steps=500)
     try:
-        obs, info = env.reset(seed=demo.seed)
+        _, info = env.reset(seed=demo.seed)
         for action in demo.actions:
-            obs, _, terminated, truncated, info = env.step(action)
+            _obs, _, terminated, truncated, info = env.step(action)
             if terminated or truncated:
                 break
         assert info["success"], f"replay of seed {demo.seed} did not succeed"
@@ -109,7 +109,7 @@ def test_failed_plans_are_skipped_and_reported(tmp_path: Path) -> None:
 
 
 def test_task_without_solution_lists_the_supported_ones(tmp_path: Path) -> None:
-    with pytest.raises(DemoGenerationError, match="PickCube-v1.*") as err:
+    with pytest.raises(DemoGenerationError, match=r"supported tasks: .*PickCube-v1") as err:
         generate_demos("OpenCabinetDrawer-v1", 1, tmp_path)
     for task in ("PushCube-v1", "StackCube-v1", "PegInsertionSide-v1"):
         assert task in str(err.value)

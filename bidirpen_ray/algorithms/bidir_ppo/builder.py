@@ -9,17 +9,26 @@ from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
 from bidirpen_ray.algorithms.bidir_ppo.bidir_ppo import BidirPPOConfig
-from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module import ALPHA_KEY
+from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module import (
+    ALPHA_KEY,
+    INITIAL_LOG_STD_KEY,
+)
 from bidirpen_ray.config.schema import ExperimentConfig
 
 
 def model_config_for(exp: ExperimentConfig) -> dict[str, Any]:
     """RLlib's default model config with our hidden sizes, plus α for the dual-value module."""
+    initial_log_std = exp.algorithm.initial_log_std
     base = DefaultModelConfig(
         fcnet_hiddens=list(exp.algorithm.hidden_sizes),
         vf_share_layers=exp.algorithm.vf_share_layers,
+        free_log_std=initial_log_std is not None,
     )
-    return {**dataclasses.asdict(base), ALPHA_KEY: exp.curriculum.alpha}
+    return {
+        **dataclasses.asdict(base),
+        ALPHA_KEY: exp.curriculum.alpha,
+        INITIAL_LOG_STD_KEY: initial_log_std,
+    }
 
 
 def ppo_training(config: BidirPPOConfig, exp: ExperimentConfig) -> BidirPPOConfig:

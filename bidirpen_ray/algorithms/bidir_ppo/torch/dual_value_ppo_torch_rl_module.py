@@ -18,6 +18,8 @@ from torch import nn
 
 #: ``model_config`` key of α, the forward head's weight in V_C.
 ALPHA_KEY = "bidirpen_alpha"
+#: ``model_config`` key of the initial log std of a free (state-independent) Gaussian policy.
+INITIAL_LOG_STD_KEY = "bidirpen_initial_log_std"
 #: Index of each head in ``value_heads``.
 FORWARD_HEAD, REVERSE_HEAD = 0, 1
 
@@ -37,6 +39,12 @@ class DualValuePPOTorchRLModule(DefaultPPOTorchRLModule):
         self.value_heads = nn.ModuleList(
             [self.vf, self.catalog.build_vf_head(framework=self.framework)]
         )
+        initial_log_std = self.model_config.get(INITIAL_LOG_STD_KEY)
+        if initial_log_std is not None and hasattr(self.pi, "log_std"):
+            # RLlib's free-log-std head starts at log σ = 0 (σ = 1, i.e. nearly uniform over a
+            # [-1, 1] action box); a smaller σ keeps early episodes near the policy's mean.
+            with torch.no_grad():
+                self.pi.log_std.fill_(float(initial_log_std))
 
     @override(DefaultPPOTorchRLModule)
     def get_non_inference_attributes(self) -> list[str]:

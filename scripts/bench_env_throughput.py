@@ -1,0 +1,216 @@
+"""ManiSkill3 env throughput through each layer of this project, as ratios in one run (#4).
+
+PickCube-v1 on the CPU simulator, state observations, ``pd_joint_delta_pos``, sparse reward,
+random actions unless noted. Measured, in alternating rounds so load changes on a shared machine
+hit every layer alike:
+
+* ``raw``: ManiSkill's own stack, ``gym.make`` + ``CPUGymWrapper`` (one process);
+* ``adapter``: :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv` (numpy, info contract, φ(s));
+* ``curriculum``: the adapter under :class:`CurriculumResetWrapper` with λ = 0.5 (reverse resets
+  to demo states, forward PLR seeds, references and tags in every info);
+* ``rllib_1`` / ``rllib_2``: ``EnvRunner.sample`` of a PPO config on the curriculum env with 1 and
+  2 remote EnvRunners (policy forward pass and RLlib's connectors included; each runner one
+  process, so per core = total / runners).
+
+Plus demo generation by motion planning (demos per minute, planning + recording).
+Target (issue #4): curriculum wrapper + RLlib sampling ≥ 85 % of the raw rate per core.
+
+Usage:
+    python scripts/bench_env_throughput.py [--steps 3000] [--rounds 3] [--demos 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import statistics
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+logger = logging.getLogger("bench_env_throughput")
+
+TASK = "PickCube-v1"
+CONTROL_MODE = "pd_joint_delta_pos"
+
+
+def _run_random(env: Any, steps: int, seed: int) -> float:
+    """Steps per second of ``steps`` random-action steps, resetting at episode ends."""
+    rng = np.random.default_rng(seed)
+    low, high = env.action_space.low, env.action_space.high
+    env.reset(seed=seed)
+    tick = time.perf_counter()
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(rng.uniform(low, high).astype(np.float32))
+        if terminated or truncated:
+            env.reset()
+    return steps / (time.perf_counter() - tick)
+
+
+def make_raw() -> Any:
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401
+    from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+    env = gym.make(
+        TASK,
+        obs_mode="state",
+        control_mode=CONTROL_MODE,
+        reward_mode="none",
+        sim_backend="cpu",
+        render_backend="cpu",
+    )
+    return CPUGymWrapper(env)
+
+
+def make_adapter() -> Any:
+    from bidirpen_ray.envs.maniskill import ManiSkillEnv
+
+    return ManiSkillEnv(TASK, control_mode=CONTROL_MODE)
+
+
+def curriculum_settings(demos: Path) -> dict[str, Any]:
+    from bidirpen_ray.config.schema import ForwardCurriculumConfig, ReverseCurriculumConfig
+
+    return {
+        "demos": str(demos),
+        "bidirectional": True,
+        "forward_fraction": 0.5,
+        "reverse": ReverseCurriculumConfig().model_dump(),
+        "forward": ForwardCurriculumConfig().model_dump(),
+        "seed": 0,
+    }
+
+
+def make_curriculum(demos: Path) -> Any:
+    from bidirpen_ray.curriculum.reset_wrapper import CurriculumResetWrapper
+
+    return CurriculumResetWrapper(make_adapter(), curriculum_settings(demos))
+
+
+def rllib_rate(demos: Path, runners: int, steps: int, rounds: int) -> list[float]:
+    """Env steps per second of ``EnvRunner.sample`` summed over ``runners`` remote runners."""
+    from bidirpen_ray.config import load_config
+    from bidirpen_ray.config.bridge import build_algorithm_config
+
+    exp = load_config(
+        None,
+        [
+            f"env.name={TASK}",
+            f"env.demos={demos}",
+            "env.num_envs_per_env_runner=1",
+            "penalty.enabled=true",
+            "curriculum.bidirectional=true",
+            f"algorithm.num_env_runners={runners}",
+            "algorithm.initial_log_std=-1.6",
+            "tracking.enabled=false",
+        ],
+    )
+    algo = build_algorithm_config(exp).build_algo()
+    per_runner = steps // runners
+    try:
+        group = algo.env_runner_group
+        group.foreach_env_runner(
+            lambda er: len(er.sample(num_timesteps=200)), local_env_runner=False
+        )
+        rates = []
+        for _ in range(rounds):
+            tick = time.perf_counter()
+            counts = group.foreach_env_runner(
+                lambda er: sum(len(e) for e in er.sample(num_timesteps=per_runner)),
+                local_env_runner=False,
+            )
+            rates.append(sum(counts) / (time.perf_counter() - tick))
+        return rates
+    finally:
+        algo.stop()
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--steps", type=int, default=3000, help="Steps per measurement.")
+    parser.add_argument("--rounds", type=int, default=3, help="Alternating rounds.")
+    parser.add_argument("--demos", type=int, default=5, help="Demos generated for the rate.")
+    parser.add_argument("--json", type=Path, help="Also write the results here.")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    import torch
+
+    torch.set_num_threads(1)
+    from bidirpen_ray.demos.motion_planning import generate_demos
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tick = time.perf_counter()
+        report = generate_demos(TASK, args.demos, tmp, control_mode=CONTROL_MODE)
+        generation_seconds = time.perf_counter() - tick
+        demos = report.converted_path
+        assert demos is not None
+
+        envs = {"raw": make_raw(), "adapter": make_adapter(), "curriculum": make_curriculum(demos)}
+        rates: dict[str, list[float]] = {name: [] for name in envs}
+        for r in range(args.rounds):
+            for name, env in envs.items():
+                rates[name].append(_run_random(env, args.steps, seed=r))
+        for env in envs.values():
+            env.close()
+
+        import ray
+
+        os.environ.setdefault("RAY_TMPDIR", "/tmp")
+        ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
+        logging.getLogger("ray.rllib").setLevel(logging.ERROR)
+        try:
+            for runners in (1, 2):
+                rates[f"rllib_{runners}"] = rllib_rate(demos, runners, args.steps, args.rounds)
+        finally:
+            ray.shutdown()
+
+    medians = {name: statistics.median(values) for name, values in rates.items()}
+    raw = medians["raw"]
+    result = {
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
+        "task": TASK,
+        "steps_per_s": {k: round(v, 1) for k, v in medians.items()},
+        "ratio_to_raw_per_core": {
+            "adapter": round(medians["adapter"] / raw, 3),
+            "curriculum": round(medians["curriculum"] / raw, 3),
+            "rllib_1": round(medians["rllib_1"] / raw, 3),
+            "rllib_2": round(medians["rllib_2"] / (2 * raw), 3),
+        },
+        "demo_generation": {
+            "demos": len(report.saved_seeds),
+            "failed_plans": len(report.failed_seeds),
+            "planning_seconds": round(report.seconds, 2),
+            "conversion_seconds": round(report.conversion_seconds, 2),
+            "demos_per_minute_planning": round(report.demos_per_minute, 1),
+            "demos_per_minute_with_conversion": round(
+                60 * len(report.saved_seeds) / generation_seconds, 1
+            ),
+        },
+    }
+    logger.info("%-12s %12s %14s", "layer", "steps/s", "ratio to raw")
+    for name, value in medians.items():
+        per_core = value / (2 * raw) if name == "rllib_2" else value / raw
+        logger.info("%-12s %12.1f %13.1f%%", name, value, 100 * per_core)
+    logger.info("(rllib_2: total of 2 runners; its ratio is per core, total / (2 x raw))")
+    gen = result["demo_generation"]
+    logger.info(
+        "demo generation: %d demos, %d failed plans, %.1f demos/min planning, %.1f with conversion",
+        gen["demos"],
+        gen["failed_plans"],
+        gen["demos_per_minute_planning"],
+        gen["demos_per_minute_with_conversion"],
+    )
+    logger.info("%s", json.dumps(result))
+    if args.json is not None:
+        args.json.write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
