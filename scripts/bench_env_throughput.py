@@ -8,9 +8,9 @@ hit every layer alike:
 * ``adapter``: :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv` (numpy, info contract, φ(s));
 * ``curriculum``: the adapter under :class:`CurriculumResetWrapper` with λ = 0.5 (reverse resets
   to demo states, forward PLR seeds, references and tags in every info);
-* ``rllib_1`` / ``rllib_2``: ``EnvRunner.sample`` of a PPO config on the curriculum env with 1 and
-  2 remote EnvRunners (policy forward pass and RLlib's connectors included; each runner one
-  process, so per core = total / runners).
+* ``rllib_RxE``: ``EnvRunner.sample`` of a PPO config on the curriculum env with R remote
+  EnvRunners of E envs each (policy forward pass and RLlib's connectors included; each runner is
+  one process, so per core = total / R).
 
 Plus demo generation by motion planning (demos per minute, planning + recording).
 Target (issue #4): curriculum wrapper + RLlib sampling ≥ 85 % of the raw rate per core.
@@ -37,6 +37,8 @@ import numpy as np
 logger = logging.getLogger("bench_env_throughput")
 
 TASK = "PickCube-v1"
+#: (EnvRunners, envs per EnvRunner) of the RLlib measurements.
+RLLIB_LAYOUTS = ((1, 1), (1, 4), (2, 4))
 CONTROL_MODE = "pd_joint_delta_pos"
 
 
@@ -94,7 +96,7 @@ def make_curriculum(demos: Path) -> Any:
     return CurriculumResetWrapper(make_adapter(), curriculum_settings(demos))
 
 
-def rllib_rate(demos: Path, runners: int, steps: int, rounds: int) -> list[float]:
+def rllib_rate(demos: Path, runners: int, envs: int, steps: int, rounds: int) -> list[float]:
     """Env steps per second of ``EnvRunner.sample`` summed over ``runners`` remote runners."""
     from bidirpen_ray.config import load_config
     from bidirpen_ray.config.bridge import build_algorithm_config
@@ -104,7 +106,7 @@ def rllib_rate(demos: Path, runners: int, steps: int, rounds: int) -> list[float
         [
             f"env.name={TASK}",
             f"env.demos={demos}",
-            "env.num_envs_per_env_runner=1",
+            f"env.num_envs_per_env_runner={envs}",
             "penalty.enabled=true",
             "curriculum.bidirectional=true",
             f"algorithm.num_env_runners={runners}",
@@ -166,23 +168,25 @@ def main() -> None:
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
         logging.getLogger("ray.rllib").setLevel(logging.ERROR)
         try:
-            for runners in (1, 2):
-                rates[f"rllib_{runners}"] = rllib_rate(demos, runners, args.steps, args.rounds)
+            for runners, envs in RLLIB_LAYOUTS:
+                rates[f"rllib_{runners}x{envs}"] = rllib_rate(
+                    demos, runners, envs, args.steps, args.rounds
+                )
         finally:
             ray.shutdown()
 
     medians = {name: statistics.median(values) for name, values in rates.items()}
     raw = medians["raw"]
+
+    def per_core(name: str) -> float:
+        runners = int(name.split("_")[1].split("x")[0]) if name.startswith("rllib_") else 1
+        return medians[name] / (runners * raw)
+
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "task": TASK,
         "steps_per_s": {k: round(v, 1) for k, v in medians.items()},
-        "ratio_to_raw_per_core": {
-            "adapter": round(medians["adapter"] / raw, 3),
-            "curriculum": round(medians["curriculum"] / raw, 3),
-            "rllib_1": round(medians["rllib_1"] / raw, 3),
-            "rllib_2": round(medians["rllib_2"] / (2 * raw), 3),
-        },
+        "ratio_to_raw_per_core": {name: round(per_core(name), 3) for name in medians},
         "demo_generation": {
             "demos": len(report.saved_seeds),
             "failed_plans": len(report.failed_seeds),
@@ -196,9 +200,8 @@ def main() -> None:
     }
     logger.info("%-12s %12s %14s", "layer", "steps/s", "ratio to raw")
     for name, value in medians.items():
-        per_core = value / (2 * raw) if name == "rllib_2" else value / raw
-        logger.info("%-12s %12.1f %13.1f%%", name, value, 100 * per_core)
-    logger.info("(rllib_2: total of 2 runners; its ratio is per core, total / (2 x raw))")
+        logger.info("%-12s %12.1f %13.1f%%", name, value, 100 * per_core(name))
+    logger.info("(rllib_RxE: R EnvRunners x E envs each, steps/s summed; ratio per core)")
     gen = result["demo_generation"]
     logger.info(
         "demo generation: %d demos, %d failed plans, %.1f demos/min planning, %.1f with conversion",

@@ -194,7 +194,8 @@ class AlgorithmConfig(_Section):
     initial_log_std: float | None = Field(
         None,
         description="PPO, continuous actions: a state-independent Gaussian log σ starting at "
-        "this value; None keeps RLlib's state-dependent σ (starts near 1).",
+        "this value, and the mean head initialised near 0 (last layer x 0.01); None keeps "
+        "RLlib's state-dependent σ (starts near 1) and its default init.",
     )
     num_env_runners: Annotated[int, Field(ge=0)] = 0
     sac: SACConfig = Field(default_factory=SACConfig)

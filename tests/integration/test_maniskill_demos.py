@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import h5py
@@ -170,3 +172,54 @@ def test_loading_rejects_a_missing_partner_file(pickcube_demos: Path, tmp_path: 
     shutil.copy(pickcube_demos, lone)
     with pytest.raises(DemoFileError, match=r"lone\.json: file not found"):
         load_demos(lone)
+
+
+def _cli(*args: str, cwd: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "bidirpen_ray.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=cwd,
+    )
+
+
+def test_cli_demos_info_summarises_and_rejects_bad_files(
+    pickcube_demos: Path, tmp_path: Path
+) -> None:
+    proc = _cli("demos", "info", str(pickcube_demos), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "PickCube-v1" in proc.stdout
+    assert "pd_joint_delta_pos" in proc.stdout
+    bad = _copy_pair(pickcube_demos, tmp_path)
+    bad.with_suffix(".json").write_text("{not json")
+    proc = _cli("demos", "info", str(bad), cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "not valid JSON" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
+def test_cli_train_with_a_missing_demo_file_is_a_user_error(tmp_path: Path) -> None:
+    missing = tmp_path / "nowhere.h5"
+    proc = _cli(
+        "train",
+        "--env",
+        "PickCube-v1",
+        "--variant",
+        "penalty_bidirectional",
+        "--no-tracking",
+        "--set",
+        f"env.demos={missing}",
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 2
+    assert f"{missing}: file not found" in proc.stderr.replace("\n", "")
+    assert "Traceback" not in proc.stderr
+    assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_cli_demos_generate_refuses_an_unsupported_task(tmp_path: Path) -> None:
+    proc = _cli("demos", "generate", "--env", "OpenCabinetDrawer-v1", "-n", "1", cwd=tmp_path)
+    assert proc.returncode == 2
+    assert "supported tasks" in proc.stderr
+    assert "Traceback" not in proc.stderr

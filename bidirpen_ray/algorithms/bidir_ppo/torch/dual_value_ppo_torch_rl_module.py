@@ -45,6 +45,13 @@ class DualValuePPOTorchRLModule(DefaultPPOTorchRLModule):
             # [-1, 1] action box); a smaller σ keeps early episodes near the policy's mean.
             with torch.no_grad():
                 self.pi.log_std.fill_(float(initial_log_std))
+                # The mean starts near 0 too (last layer × 0.01, zero bias: the actor init of
+                # CleanRL's and ManiSkill's PPO baselines); RLlib's default init gives means
+                # of |μ| ≈ 0.1–0.2, enough to knock a held cube out of the gripper.
+                last = [m for m in self.pi.modules() if isinstance(m, nn.Linear)][-1]
+                last.weight.mul_(0.01)
+                if last.bias is not None:
+                    last.bias.zero_()
 
     @override(DefaultPPOTorchRLModule)
     def get_non_inference_attributes(self) -> list[str]:
