@@ -17,8 +17,9 @@ algorithm:
   minibatch_size: 250
   num_epochs: 8
   hidden_sizes: [256, 256]
-  # σ ≈ 0.2 at the start: a σ = 1 Gaussian on a [-1, 1] joint-delta box drops the cube from
-  # every demo state, so the reverse frontier never gets its first success.
+  # σ ≈ 0.2 and a near-zero mean at the start (also what `auto` picks on ManiSkill tasks): a
+  # σ = 1 Gaussian on a [-1, 1] joint-delta box drops the cube from every demo state, so the
+  # reverse frontier never gets its first success.
   initial_log_std: -1.6
 penalty:
   enabled: true

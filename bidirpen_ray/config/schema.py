@@ -30,6 +30,10 @@ ALGORITHM_NAMES: tuple[str, ...] = ("ppo", "sac", "rlpd", "ppo_lagrangian", "ppo
 #: learner from whole episodes.
 OFF_POLICY_ALGORITHMS: frozenset[str] = frozenset({"sac", "rlpd"})
 
+#: PPO's initial log σ on continuous-action (ManiSkill) tasks under ``initial_log_std: auto``:
+#: σ ≈ 0.2 on the [-1, 1] action box (README "Method").
+CONTINUOUS_INITIAL_LOG_STD = -1.6
+
 #: β of the PPO + KL baseline when the config leaves penalty.beta unset.
 DEFAULT_PPO_KL_BETA = 0.1
 
@@ -191,11 +195,12 @@ class AlgorithmConfig(_Section):
         description="PPO: actor and critics share one encoder. Off: the critic trunk is shared "
         "only by V_F and V_R (§III.C).",
     )
-    initial_log_std: float | None = Field(
-        None,
+    initial_log_std: float | Literal["auto"] | None = Field(
+        "auto",
         description="PPO, continuous actions: a state-independent Gaussian log σ starting at "
         "this value, and the mean head initialised near 0 (last layer x 0.01); None keeps "
-        "RLlib's state-dependent σ (starts near 1) and its default init.",
+        f"RLlib's state-dependent σ (starts near 1) and its default init; 'auto': "
+        f"{CONTINUOUS_INITIAL_LOG_STD} on ManiSkill tasks (continuous), None on the grid.",
     )
     num_env_runners: Annotated[int, Field(ge=0)] = 0
     sac: SACConfig = Field(default_factory=SACConfig)

@@ -13,12 +13,23 @@ from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module impo
     ALPHA_KEY,
     INITIAL_LOG_STD_KEY,
 )
-from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.config.schema import CONTINUOUS_INITIAL_LOG_STD, ExperimentConfig
+from bidirpen_ray.envs.registry import get_entry, is_known_env
+
+
+def resolved_initial_log_std(exp: ExperimentConfig) -> float | None:
+    """``algorithm.initial_log_std`` with ``auto`` resolved by the task's action space."""
+    value = exp.algorithm.initial_log_std
+    if value != "auto":
+        return None if value is None else float(value)
+    is_known_env(exp.env.name)  # a ManiSkill id outside the table gets its row
+    continuous = get_entry(exp.env.name).family == "maniskill"
+    return CONTINUOUS_INITIAL_LOG_STD if continuous else None
 
 
 def model_config_for(exp: ExperimentConfig) -> dict[str, Any]:
     """RLlib's default model config with our hidden sizes, plus α for the dual-value module."""
-    initial_log_std = exp.algorithm.initial_log_std
+    initial_log_std = resolved_initial_log_std(exp)
     base = DefaultModelConfig(
         fcnet_hiddens=list(exp.algorithm.hidden_sizes),
         vf_share_layers=exp.algorithm.vf_share_layers,
