@@ -268,6 +268,200 @@ def _print_learning_progress(history: list[Any]) -> None:
 _SOLVED_KEY = "env_runners/curriculum/reverse/solved_fraction"
 
 
+def _load_job_config(
+    config: Path | None, overrides: tuple[str, ...], tracking_uri: str | None, no_tracking: bool
+) -> ExperimentConfig:
+    extra = _flag_overrides(None, None, None, None, None, tracking_uri, no_tracking)
+    exp = _load(config, overrides, extra)
+    from bidirpen_ray.tune.search_space import check_search_space
+
+    try:
+        check_search_space(exp, str(config) if config else "<defaults>")
+    except ConfigError as err:
+        raise _user_error(str(err)) from None
+    return exp
+
+
+def _job_options(func: Any) -> Any:
+    for option in reversed(
+        [
+            click.option("--config", "config", type=click.Path(path_type=Path), help=CONFIG_HELP),
+            click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help=SET_HELP),
+            click.option(
+                "--resume", is_flag=True, help="Continue the interrupted job (Tuner.restore)."
+            ),
+            click.option(
+                "--tracking-uri", help="MLflow tracking URI (default: sqlite:///mlflow.db)."
+            ),
+            click.option("--no-tracking", is_flag=True, help="Do not record in MLflow."),
+        ]
+    ):
+        func = option(func)
+    return func
+
+
+def _run_job(exp: ExperimentConfig, job: str, resume: bool, best_out: Path | None = None) -> Any:
+    from bidirpen_ray.training import ensure_ray
+    from bidirpen_ray.tune.progress import TrialProgress
+    from bidirpen_ray.tune.runner import run_job
+
+    if job == "ablation":
+        ab = exp.ablation
+        total = len(ab.algorithms) * len(ab.variants) * len(ab.seeds)
+    else:
+        total = exp.tune.num_samples
+    ensure_ray()
+    try:
+        return run_job(
+            exp,
+            job,  # type: ignore[arg-type]
+            resume=resume,
+            best_config_out=best_out,
+            progress=None if resume else TrialProgress(total, f"{job} {exp.name}"),
+        )
+    except ValueError as err:
+        raise _user_error(str(err)) from None
+
+
+def _print_trials(result: Any) -> None:
+    table = Table(title=f"{result.job} {result.name}: trials")
+    for name in ("params", "status", "score", "evaluated"):
+        table.add_column(name)
+    for t in result.trials:
+        score = "-" if t.score is None else f"{float(t.score):.3f}"
+        table.add_row(str(t.params), t.status, score, "yes" if t.evaluated else "no (stopped)")
+    stdout.print(table)
+
+
+def _mlflow_hint(exp: ExperimentConfig) -> None:
+    uri = exp.tracking.tracking_uri
+    if exp.tracking.enabled and uri.startswith("sqlite"):
+        stdout.print(
+            f"MLflow: .venv/bin/mlflow ui --backend-store-uri {uri} (then http://127.0.0.1:5000)"
+        )
+
+
+@main.command("tune")
+@_job_options
+@click.option("--best-out", type=click.Path(path_type=Path), help="Where to write the best YAML.")
+def tune_command(
+    config: Path | None,
+    overrides: tuple[str, ...],
+    resume: bool,
+    tracking_uri: str | None,
+    no_tracking: bool,
+    best_out: Path | None,
+) -> None:
+    """Search penalty weights with Ray Tune + Optuna (seeded TPE), ASHA, retries, resume.
+
+    The search space is the config's `tune.search_space` (dotted fields -> distributions); the best
+    trial's experiment is written as a YAML that `bidirpen train --config` runs as is.
+    """
+    exp = _load_job_config(config, overrides, tracking_uri, no_tracking)
+    if not exp.tune.search_space:
+        raise _user_error(
+            f"config error in {config or '<defaults>'}: tune.search_space is empty; "
+            "declare at least one field, e.g. "
+            "penalty.rho: {type: loguniform, low: 0.001, high: 0.1}"
+        )
+    result = _run_job(exp, "tune", resume, best_out)
+    _print_trials(result)
+    if result.best_config_path is not None:
+        stdout.print(f"best weights {result.best_params} -> {result.best_config_path}")
+    _mlflow_hint(exp)
+
+
+@main.command("ablate")
+@_job_options
+def ablate_command(
+    config: Path | None,
+    overrides: tuple[str, ...],
+    resume: bool,
+    tracking_uri: str | None,
+    no_tracking: bool,
+) -> None:
+    """Run algorithms x {baseline, penalty, bidirectional, penalty_bidirectional} x seeds.
+
+    One Tune experiment (`ablation` section); every trial ends with the protocol's evaluation.
+    Then prints Table I (from MLflow, as `bidirpen report` does).
+    """
+    exp = _load_job_config(config, overrides, tracking_uri, no_tracking)
+    result = _run_job(exp, "ablation", resume)
+    _print_trials(result)
+    if exp.tracking.enabled:
+        _print_report(exp.tracking.tracking_uri, exp.tracking.experiment_name, exp.name, None)
+    _mlflow_hint(exp)
+
+
+def _print_report(uri: str, experiment_name: str, name: str, out: Path | None) -> None:
+    from bidirpen_ray.tracking.report import ReportError, build_report
+
+    out_dir = out or Path("reports") / name
+    try:
+        report = build_report(uri, experiment_name, name, out_dir)
+    except ReportError as err:
+        raise _user_error(str(err)) from None
+    table = Table(title=f"Table I — {name} (success rate, mean [95% bootstrap CI], n seeds)")
+    from bidirpen_ray.tracking.report import VARIANT_TITLES
+
+    table.add_column("Algorithm")
+    for title in VARIANT_TITLES.values():
+        table.add_column(title)
+    for algorithm, row in report.table.items():
+        cells = []
+        for variant in VARIANT_TITLES:
+            c = row.get(variant)
+            cells.append(
+                "–"
+                if c is None
+                else f"{100 * c.mean:.1f}% [{100 * c.low:.0f}, {100 * c.high:.0f}] n={c.n}"
+            )
+        table.add_row(algorithm.upper(), *cells)
+    stdout.print(table)
+    stdout.print(
+        f"report: {', '.join(str(p) for p in report.files)} (also in MLflow run "
+        f"{report.parent_run_id}, artifacts/report)"
+    )
+
+
+@main.command("report")
+@click.option("--experiment", "name", required=True, help="Ablation name (the config's name).")
+@click.option("--tracking-uri", default="sqlite:///mlflow.db", show_default=True)
+@click.option("--mlflow-experiment", default="bidirpen", show_default=True)
+@click.option("--out", type=click.Path(path_type=Path), help="Folder (default reports/NAME).")
+def report_command(name: str, tracking_uri: str, mlflow_experiment: str, out: Path | None) -> None:
+    """Regenerate Table I, heatmaps (Fig. 8-12), learning curves and a summary from MLflow."""
+    _print_report(tracking_uri, mlflow_experiment, name, out)
+
+
+@main.command("quickstart")
+@_job_options
+def quickstart_command(
+    config: Path | None,
+    overrides: tuple[str, ...],
+    resume: bool,
+    tracking_uri: str | None,
+    no_tracking: bool,
+) -> None:
+    """The main job: a small ablation (Table I) then a small penalty-weight search.
+
+    Defaults to tune_configs/quickstart.yaml; prints Table I, the best weights and how to open
+    the MLflow UI.
+    """
+    path = config or Path("tune_configs/quickstart.yaml")
+    exp = _load_job_config(path, overrides, tracking_uri, no_tracking)
+    ablation = _run_job(exp, "ablation", resume)
+    _print_trials(ablation)
+    if exp.tracking.enabled:
+        _print_report(exp.tracking.tracking_uri, exp.tracking.experiment_name, exp.name, None)
+    if exp.tune.search_space:
+        tuned = _run_job(exp, "tune", resume)
+        _print_trials(tuned)
+        if tuned.best_config_path is not None:
+            stdout.print(f"best weights {tuned.best_params} -> {tuned.best_config_path}")
+    _mlflow_hint(exp)
+
+
 @main.group()
 def demos() -> None:
     """Make and inspect demonstrations (ManiSkill's trajectory format, .h5 + .json)."""

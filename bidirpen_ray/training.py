@@ -108,7 +108,7 @@ def train(
         while True:
             tick = time.perf_counter()
             result = algo.train()
-            report = _iteration_report(len(history) + 1, result, time.perf_counter() - tick)
+            report = iteration_report(len(history) + 1, result, time.perf_counter() - tick)
             history.append(report)
             if on_iteration is not None:
                 on_iteration(report)
@@ -140,7 +140,7 @@ def _flatten_numbers(data: dict[str, Any], prefix: str) -> dict[str, float]:
     return flat
 
 
-def _iteration_report(iteration: int, result: dict[str, Any], seconds: float) -> IterationReport:
+def iteration_report(iteration: int, result: dict[str, Any], seconds: float) -> IterationReport:
     runners = result.get(metrics.ENV_RUNNERS, {})
     flat = {
         **_flatten_numbers(runners, f"{metrics.ENV_RUNNERS}/"),

@@ -338,17 +338,65 @@ class Distribution(_Section):
 
 
 class TuneConfig(_Section):
-    """Search over penalty weights with Ray Tune.
+    """``bidirpen tune``: Ray Tune + Optuna (seeded TPE) over any config field (§V weights).
 
-    Validated with every config so files can already carry it; the command that reads it,
-    ``bidirpen tune``, arrives with the tune issue (#5) and does not exist yet.
+    ``search_space`` maps dotted config fields (``penalty.rho``, ``curriculum.alpha`` ...) to
+    distributions; every bound must itself be a valid value of its field.
     """
 
     num_samples: PositiveInt = 8
     max_concurrent_trials: PositiveInt = 2
-    metric: str = "evaluation/success_rate"
+    metric: str = Field(
+        "score",
+        description="Trial metric: 'score' is the protocol's evaluation success rate at the "
+        "end of a trial (the training success rate before, for ASHA).",
+    )
     mode: Literal["max", "min"] = "max"
     search_space: dict[str, Distribution] = Field(default_factory=dict)
+    scheduler: Literal["asha", "fifo"] = Field("asha", description="ASHA early stopping or none.")
+    grace_period: PositiveInt = Field(3, description="ASHA: iterations before a trial can stop.")
+    reduction_factor: Annotated[float, Field(gt=1.0)] = 3.0
+    max_failures: Annotated[int, Field(ge=0)] = Field(
+        1, description="Retries of a failing trial (Tune FailureConfig)."
+    )
+    checkpoint_every: PositiveInt = Field(
+        5, description="Trial checkpoint every n iterations (and at the end), for --resume."
+    )
+    storage_path: str = Field(
+        "ray_results", description="Tune experiment folder (shared storage on clusters)."
+    )
+
+
+class AblationConfig(_Section):
+    """``bidirpen ablate``: algorithms × the four Table I configurations × seeds, one Tune run."""
+
+    algorithms: list[str] = Field(default_factory=lambda: ["ppo"])
+    variants: list[str] = Field(default_factory=lambda: list(VARIANTS))
+    seeds: list[Annotated[int, Field(ge=0)]] = Field(default_factory=lambda: [0, 1, 2])
+    max_concurrent_trials: PositiveInt = 2
+
+    @field_validator("algorithms")
+    @classmethod
+    def _known_algorithms(cls, value: list[str]) -> list[str]:
+        unknown = [a for a in value if a not in ALGORITHM_NAMES]
+        if unknown or not value:
+            raise ValueError(f"algorithms must be a non-empty list of {list(ALGORITHM_NAMES)}")
+        return value
+
+    @field_validator("variants")
+    @classmethod
+    def _known_variants(cls, value: list[str]) -> list[str]:
+        unknown = [v for v in value if v not in VARIANTS]
+        if unknown or not value:
+            raise ValueError(f"variants must be a non-empty list of {list(VARIANTS)}")
+        return value
+
+    @field_validator("seeds")
+    @classmethod
+    def _some_seeds(cls, value: list[int]) -> list[int]:
+        if not value or len(set(value)) != len(value):
+            raise ValueError("seeds must be a non-empty list of distinct integers")
+        return value
 
 
 class TrackingConfig(_Section):
@@ -386,6 +434,7 @@ class ExperimentConfig(_Section):
     stop: StopConfig = Field(default_factory=StopConfig)
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
     tune: TuneConfig = Field(default_factory=TuneConfig)
+    ablation: AblationConfig = Field(default_factory=AblationConfig)
     tracking: TrackingConfig = Field(default_factory=TrackingConfig)
 
     @model_validator(mode="after")

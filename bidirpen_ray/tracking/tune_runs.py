@@ -1,0 +1,212 @@
+"""MLflow records of a Tune job: one parent run, one nested child run per trial (DESIGN.md).
+
+Everything is written from the driver by :class:`TrialRunRecorder`, a Tune ``Callback``: a single
+writer, so the embedded sqlite store is safe with concurrent trials, and trials need no MLflow
+access of their own (a cluster's workers may not reach the tracking server). Ray's own
+``MLflowLoggerCallback`` is not used because it opens a new run whenever a trial starts, which
+duplicates runs after ``Tuner.restore`` or a retry, and it has no parent run. Here a child run is
+found again by its ``bidirpen.trial_id`` tag under the parent, so a restored or retried trial keeps
+its one run; the parent is found again by the Tune experiment path.
+
+Tags: git commit, config hash, seed, variant, algorithm, env, Ray / RLlib / Optuna / MLflow
+versions, job kind (``tune`` | ``ablation``) and name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import mlflow
+from mlflow.entities import Metric, Param, RunStatus, RunTag
+from mlflow.tracking import MlflowClient
+from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
+from ray import tune
+
+from bidirpen_ray.config.loader import config_to_yaml
+from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.tracking.mlflow_run import flatten, git_commit
+from bidirpen_ray.tune.search_space import experiment_for
+from bidirpen_ray.tune.trainable import REPLAYED_KEY
+
+logger = logging.getLogger(__name__)
+
+TAG_JOB = "bidirpen.job"
+TAG_NAME = "bidirpen.name"
+TAG_EXPERIMENT_PATH = "bidirpen.tune_experiment_path"
+TAG_TRIAL_ID = "bidirpen.trial_id"
+TAG_CONFIG_HASH = "bidirpen.config_hash"
+_MAX_PARAM_LENGTH = 6000
+_BATCH = 900  # MLflow's log_batch takes at most 1000 metrics per call
+
+
+def version_tags() -> dict[str, str]:
+    import optuna
+    import ray
+
+    return {
+        "git_commit": git_commit(),
+        "ray_version": ray.__version__,
+        "rllib_version": ray.__version__,
+        "optuna_version": optuna.__version__,
+        "mlflow_version": mlflow.__version__,
+    }
+
+
+def config_hash(exp: ExperimentConfig) -> str:
+    """A short stable hash of the resolved config (same config, same hash)."""
+    text = json.dumps(exp.model_dump(mode="json"), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _experiment_id(client: MlflowClient, name: str) -> str:
+    found = client.get_experiment_by_name(name)
+    if found is not None:
+        return str(found.experiment_id)
+    return str(client.create_experiment(name))
+
+
+def parent_run(
+    exp: ExperimentConfig, *, job: str, name: str, experiment_path: str, resume: bool
+) -> str:
+    """The parent run's id: found again by ``experiment_path`` on resume, else created."""
+    client = MlflowClient(tracking_uri=exp.tracking.tracking_uri)
+    experiment_id = _experiment_id(client, exp.tracking.experiment_name)
+    if resume:
+        runs = client.search_runs(
+            [experiment_id],
+            filter_string=f"tags.`{TAG_EXPERIMENT_PATH}` = '{experiment_path}'",
+            max_results=1,
+        )
+        if runs:
+            client.set_terminated(runs[0].info.run_id, status="RUNNING")
+            return str(runs[0].info.run_id)
+    tags = {
+        **version_tags(),
+        TAG_JOB: job,
+        TAG_NAME: name,
+        TAG_EXPERIMENT_PATH: experiment_path,
+        TAG_CONFIG_HASH: config_hash(exp),
+        "env": exp.env.name,
+        MLFLOW_RUN_NAME: f"{job}:{name}",
+    }
+    run = client.create_run(experiment_id, tags=tags, run_name=f"{job}:{name}")
+    run_id = str(run.info.run_id)
+    client.log_text(run_id, config_to_yaml(exp), "config.yaml")
+    return run_id
+
+
+def finish_parent(tracking_uri: str, run_id: str, failed: bool) -> None:
+    MlflowClient(tracking_uri=tracking_uri).set_terminated(
+        run_id, status="FAILED" if failed else "FINISHED"
+    )
+
+
+def _finite(values: Mapping[str, Any]) -> dict[str, float]:
+    out = {}
+    for key, value in values.items():
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        if math.isfinite(float(value)):
+            out[key] = float(value)
+    return out
+
+
+class TrialRunRecorder(tune.Callback):
+    """Driver-side Tune callback writing each trial to its own nested MLflow run."""
+
+    def __init__(self, tracking_uri: str, experiment_name: str, parent_run_id: str, job: str):
+        self.tracking_uri = tracking_uri
+        self.experiment_name = experiment_name
+        self.parent_run_id = parent_run_id
+        self.job = job
+        self._client: MlflowClient | None = None
+        self._runs: dict[str, str] = {}
+
+    @property
+    def client(self) -> MlflowClient:
+        if self._client is None:
+            self._client = MlflowClient(tracking_uri=self.tracking_uri)
+        return self._client
+
+    def _child_run(self, trial: Any) -> str:
+        if trial.trial_id in self._runs:
+            return self._runs[trial.trial_id]
+        experiment_id = _experiment_id(self.client, self.experiment_name)
+        existing = self.client.search_runs(
+            [experiment_id],
+            filter_string=(
+                f"tags.`{TAG_TRIAL_ID}` = '{trial.trial_id}' and "
+                f"tags.`{MLFLOW_PARENT_RUN_ID}` = '{self.parent_run_id}'"
+            ),
+            max_results=1,
+        )
+        if existing:
+            run_id = str(existing[0].info.run_id)
+            self.client.set_terminated(run_id, status="RUNNING")
+        else:
+            run_id = self._create_child(trial, experiment_id)
+        self._runs[trial.trial_id] = run_id
+        return run_id
+
+    def _create_child(self, trial: Any, experiment_id: str) -> str:
+        exp = experiment_for(trial.config["experiment"], trial.config.get("params") or {})
+        tags = {
+            **version_tags(),
+            MLFLOW_PARENT_RUN_ID: self.parent_run_id,
+            TAG_TRIAL_ID: trial.trial_id,
+            TAG_JOB: self.job,
+            TAG_CONFIG_HASH: config_hash(exp),
+            "algorithm": exp.algorithm.name,
+            "variant": exp.variant,
+            "env": exp.env.name,
+            "seed": str(exp.seed),
+            "trial_name": str(trial),
+        }
+        run = self.client.create_run(experiment_id, tags=tags, run_name=str(trial))
+        run_id = str(run.info.run_id)
+        params = [
+            Param(key, str(value)[:_MAX_PARAM_LENGTH])
+            for key, value in flatten(exp.model_dump(mode="json")).items()
+        ]
+        sampled = [
+            Param(f"sampled.{key}", str(value)[:_MAX_PARAM_LENGTH])
+            for key, value in (trial.config.get("params") or {}).items()
+        ]
+        for start in range(0, len(params) + len(sampled), 90):
+            self.client.log_batch(run_id, params=(params + sampled)[start : start + 90])
+        self.client.log_text(run_id, config_to_yaml(exp), "config.yaml")
+        return run_id
+
+    def on_trial_start(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+        self._child_run(trial)
+
+    def on_trial_restore(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+        self._child_run(trial)
+
+    def on_trial_result(
+        self, iteration: int, trials: list[Any], trial: Any, result: dict[str, Any], **info: Any
+    ) -> None:
+        run_id = self._child_run(trial)
+        if result.get(REPLAYED_KEY):
+            return  # the same final result was logged before the driver died
+        step = int(result.get("env_steps", result.get("training_iteration", 0)))
+        timestamp = int(1000 * float(result.get("timestamp", 0)))
+        values = _finite({k: v for k, v in result.items() if "/" in k or k in ("score",)})
+        batch = [Metric(k, v, timestamp, step) for k, v in values.items()]
+        for start in range(0, len(batch), _BATCH):
+            self.client.log_batch(run_id, metrics=batch[start : start + _BATCH])
+
+    def on_trial_complete(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+        run_id = self._child_run(trial)
+        self.client.set_tag(run_id, "trial_status", "completed")
+        self.client.set_terminated(run_id, status=RunStatus.to_string(RunStatus.FINISHED))
+
+    def on_trial_error(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+        run_id = self._child_run(trial)
+        self.client.log_batch(run_id, tags=[RunTag("trial_status", "error")])
+        self.client.set_terminated(run_id, status=RunStatus.to_string(RunStatus.FAILED))

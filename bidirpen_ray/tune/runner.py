@@ -1,0 +1,226 @@
+"""Build and run the Tune experiments of ``bidirpen tune`` and ``bidirpen ablate``.
+
+* tune: ``OptunaSearch`` (seeded TPE) over ``tune.search_space``, ASHA (or FIFO), concurrency limit,
+  ``FailureConfig`` retries, ``storage_path``; the best trial's experiment is written as a
+  ready-to-train YAML.
+* ablate: a grid (``tune.grid_search``) over algorithms × variants × seeds, every trial evaluated by
+  the protocol, no early stopping (Table I needs every cell to run to the end).
+
+Both resume with ``Tuner.restore`` (unfinished and errored trials continue from their
+checkpoints) and record into MLflow through
+:class:`~bidirpen_ray.tracking.tune_runs.TrialRunRecorder`.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from ray import tune
+
+from bidirpen_ray.config.loader import config_to_yaml
+from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.tracking import tune_runs
+from bidirpen_ray.tune.search_space import VARIANT_KEY, experiment_for, to_tune_space
+from bidirpen_ray.tune.trainable import DONE_KEY, FINAL_RESULTS_KEY, SCORE, run_trial
+
+logger = logging.getLogger(__name__)
+
+Job = Literal["tune", "ablation"]
+
+
+@dataclass(frozen=True)
+class TrialSummary:
+    """One trial's final state."""
+
+    trial_id: str
+    params: dict[str, Any]
+    status: str
+    score: float | None
+    evaluated: bool
+
+
+@dataclass(frozen=True)
+class JobResult:
+    """What a tune / ablation job produced."""
+
+    job: Job
+    name: str
+    experiment_path: str
+    parent_run_id: str | None
+    trials: list[TrialSummary]
+    best_params: dict[str, Any] | None
+    best_config_path: Path | None
+
+
+def experiment_path(exp: ExperimentConfig, job: Job) -> Path:
+    """``<storage_path>/<job>-<name>``: where Tune keeps this job's state."""
+    return Path(exp.tune.storage_path).resolve() / f"{job}-{exp.name}"
+
+
+def _trainable(exp: ExperimentConfig) -> Any:
+    # One trial = one CPU-bound training process; EnvRunners run inside it (num_env_runners 0)
+    # or get their own CPUs.
+    cpus = 1 + exp.algorithm.num_env_runners
+    return tune.with_resources(run_trial, {"cpu": cpus})
+
+
+def _param_space(exp: ExperimentConfig, job: Job) -> dict[str, Any]:
+    base = exp.model_dump(mode="json")
+    results = str(experiment_path(exp, job) / "final_results")
+    if job == "tune":
+        return {"experiment": base, "params": to_tune_space(exp), FINAL_RESULTS_KEY: results}
+    ab = exp.ablation
+    return {
+        "experiment": base,
+        FINAL_RESULTS_KEY: results,
+        "params": {
+            "algorithm.name": tune.grid_search(list(ab.algorithms)),
+            VARIANT_KEY: tune.grid_search(list(ab.variants)),
+            "seed": tune.grid_search(list(ab.seeds)),
+        },
+    }
+
+
+def _tune_config(exp: ExperimentConfig, job: Job) -> tune.TuneConfig:
+    if job == "ablation":
+        return tune.TuneConfig(max_concurrent_trials=exp.ablation.max_concurrent_trials)
+    import optuna
+    from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
+    from ray.tune.search.optuna import OptunaSearch
+
+    t = exp.tune
+    searcher = OptunaSearch(
+        metric=t.metric, mode=t.mode, sampler=optuna.samplers.TPESampler(seed=exp.seed)
+    )
+    scheduler: Any = (
+        ASHAScheduler(
+            time_attr="training_iteration",
+            grace_period=t.grace_period,
+            reduction_factor=t.reduction_factor,
+        )
+        if t.scheduler == "asha"
+        else FIFOScheduler()
+    )
+    return tune.TuneConfig(
+        search_alg=searcher,
+        scheduler=scheduler,
+        num_samples=t.num_samples,
+        max_concurrent_trials=t.max_concurrent_trials,
+        metric=t.metric,
+        mode=t.mode,
+    )
+
+
+def run_job(
+    exp: ExperimentConfig,
+    job: Job,
+    *,
+    resume: bool = False,
+    best_config_out: Path | None = None,
+    progress: Callable[[Any], None] | None = None,
+) -> JobResult:
+    """Run (or resume) the tune or ablation job of ``exp`` to the end.
+
+    Args:
+        exp: The validated experiment (its ``tune`` / ``ablation`` sections drive the job).
+        job: ``"tune"`` or ``"ablation"``.
+        resume: Continue the interrupted job at :func:`experiment_path` (``Tuner.restore``).
+        best_config_out: Where the tune job writes the best experiment's YAML.
+        progress: Extra Tune callback (the CLI's live table).
+
+    Raises:
+        ValueError: ``resume`` without a restorable experiment at the path.
+    """
+    # Tune's new console output prints its own header and paths even at verbose=0; the legacy
+    # reporter honours verbose=0, and the CLI draws its own progress (TrialProgress).
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    path = experiment_path(exp, job)
+    parent_id = None
+    callbacks: list[Any] = []
+    if exp.tracking.enabled:
+        parent_id = tune_runs.parent_run(
+            exp, job=job, name=exp.name, experiment_path=str(path), resume=resume
+        )
+        callbacks.append(
+            tune_runs.TrialRunRecorder(
+                exp.tracking.tracking_uri, exp.tracking.experiment_name, parent_id, job
+            )
+        )
+    if progress is not None:
+        callbacks.append(progress)
+    run_config = tune.RunConfig(
+        name=path.name,
+        storage_path=str(path.parent),
+        failure_config=tune.FailureConfig(max_failures=exp.tune.max_failures),
+        callbacks=callbacks,
+        verbose=0,
+    )
+    if resume:
+        if not tune.Tuner.can_restore(str(path)):
+            raise ValueError(f"nothing to resume at {path}: no Tune experiment state there")
+        # The saved state holds the run config with its callbacks (the MLflow recorder finds
+        # its parent and child runs again by tag; see tracking/tune_runs.py).
+        tuner = tune.Tuner.restore(
+            str(path),
+            trainable=_trainable(exp),
+            resume_unfinished=True,
+            resume_errored=True,
+            param_space=_param_space(exp, job),
+        )
+    else:
+        tuner = tune.Tuner(
+            _trainable(exp),
+            param_space=_param_space(exp, job),
+            tune_config=_tune_config(exp, job),
+            run_config=run_config,
+        )
+    failed = True
+    try:
+        grid = tuner.fit()
+        failed = grid.num_errors > 0
+    finally:
+        if parent_id is not None:
+            tune_runs.finish_parent(exp.tracking.tracking_uri, parent_id, failed)
+    trials = []
+    for result in grid:
+        last = result.metrics or {}
+        params = dict((result.config or {}).get("params") or {})
+        trials.append(
+            TrialSummary(
+                trial_id=str(last.get("trial_id", "")),
+                params=params,
+                status="error" if result.error else "done",
+                score=last.get(SCORE),
+                evaluated=bool(last.get(DONE_KEY, False)),
+            )
+        )
+    best_params = None
+    best_path = None
+    if job == "tune":
+        scored = [t for t in trials if t.score is not None and t.status == "done"]
+        if scored:
+            sign = 1.0 if exp.tune.mode == "max" else -1.0
+            best = max(scored, key=lambda t: sign * float(t.score or 0.0))
+            best_params = best.params
+            best_path = best_config_out or path / "best.yaml"
+            best_exp = experiment_for(exp.model_dump(mode="json"), best.params)
+            best_path.parent.mkdir(parents=True, exist_ok=True)
+            best_path.write_text(
+                f"# Best trial of `bidirpen tune` {exp.name} ({exp.tune.metric} = "
+                f"{best.score:.4f}); train it with: bidirpen train --config {best_path}\n"
+                + config_to_yaml(best_exp)
+            )
+            if parent_id is not None:
+                from mlflow.tracking import MlflowClient
+
+                client = MlflowClient(tracking_uri=exp.tracking.tracking_uri)
+                client.log_text(parent_id, best_path.read_text(), "best.yaml")
+    return JobResult(job, exp.name, str(path), parent_id, trials, best_params, best_path)
