@@ -402,21 +402,13 @@ def _print_report(uri: str, experiment_name: str, name: str, out: Path | None) -
     except ReportError as err:
         raise _user_error(str(err)) from None
     table = Table(title=f"Table I — {name} (success rate, mean [95% bootstrap CI], n seeds)")
-    from bidirpen_ray.tracking.report import VARIANT_TITLES
+    from bidirpen_ray.tracking.report import VARIANT_TITLES, table_rows
 
     table.add_column("Algorithm")
     for title in VARIANT_TITLES.values():
         table.add_column(title)
-    for algorithm, row in report.table.items():
-        cells = []
-        for variant in VARIANT_TITLES:
-            c = row.get(variant)
-            cells.append(
-                "–"
-                if c is None
-                else f"{100 * c.mean:.1f}% [{100 * c.low:.0f}, {100 * c.high:.0f}] n={c.n}"
-            )
-        table.add_row(algorithm.upper(), *cells)
+    for row in table_rows(report.table, decimals=0):
+        table.add_row(*row)
     stdout.print(table)
     stdout.print(
         f"report: {', '.join(str(p) for p in report.files)} (also in MLflow run "

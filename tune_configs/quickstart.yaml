@@ -11,13 +11,13 @@ algorithm:
   minibatch_size: 250
   num_epochs: 6
 stop:
-  env_steps: 12000
+  env_steps: 20000
 evaluation:
   episodes: 100
 ablation:
   algorithms: [ppo]
   variants: [baseline, penalty, bidirectional, penalty_bidirectional]
-  seeds: [0, 1]
+  seeds: [0, 1, 2]
   max_concurrent_trials: 2
 tune:
   num_samples: 4

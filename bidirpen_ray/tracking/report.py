@@ -135,21 +135,28 @@ def table_i(records: Sequence[TrialRecord]) -> dict[str, dict[str, Cell]]:
     return table
 
 
-def table_markdown(table: dict[str, dict[str, Cell]]) -> str:
-    """Table I as markdown: mean success % [95 % CI] (n seeds)."""
-    head = "| Algorithm | " + " | ".join(VARIANT_TITLES.values()) + " |"
-    rule = "|---" * (len(VARIANT_TITLES) + 1) + "|"
-    lines = [head, rule]
+def table_rows(table: dict[str, dict[str, Cell]], decimals: int = 1) -> list[list[str]]:
+    """Table I as text rows: the algorithm, then per configuration ``mean% [low, high] (n=k)``."""
+    rows = []
     for algorithm, row in table.items():
-        cells = []
+        cells = [algorithm.upper()]
         for variant in VARIANT_TITLES:
             c = row.get(variant)
             cells.append(
                 "–"
                 if c is None
-                else f"{100 * c.mean:.1f}% [{100 * c.low:.1f}, {100 * c.high:.1f}] (n={c.n})"
+                else f"{100 * c.mean:.1f}% [{100 * c.low:.{decimals}f}, "
+                f"{100 * c.high:.{decimals}f}] (n={c.n})"
             )
-        lines.append(f"| {algorithm.upper()} | " + " | ".join(cells) + " |")
+        rows.append(cells)
+    return rows
+
+
+def table_markdown(table: dict[str, dict[str, Cell]]) -> str:
+    """Table I as markdown: mean success % [95 % CI] (n seeds)."""
+    head = "| Algorithm | " + " | ".join(VARIANT_TITLES.values()) + " |"
+    rule = "|---" * (len(VARIANT_TITLES) + 1) + "|"
+    lines = [head, rule, *("| " + " | ".join(row) + " |" for row in table_rows(table))]
     return "\n".join(lines) + "\n"
 
 
@@ -168,11 +175,13 @@ def heatmap(algorithm: str, row: dict[str, Cell], path: Path) -> Path:
             i, j = int(penalty_on), int(bidirectional_on)
             grid[i, j] = cell.mean
             labels[i][j] = f"{100 * cell.mean:.1f}%\n[{100 * cell.low:.0f}, {100 * cell.high:.0f}]"
-    fig, ax = plt.subplots(figsize=(4.6, 3.8))
+    fig, ax = plt.subplots(figsize=(5.4, 3.8))
     image = ax.imshow(grid, vmin=0.0, vmax=1.0, cmap="viridis")
     for i in range(2):
         for j in range(2):
-            ax.text(j, i, labels[i][j], ha="center", va="center", color="white", fontsize=9)
+            # Dark text on the bright end of viridis, white on the dark end.
+            color = "black" if np.isfinite(grid[i, j]) and grid[i, j] > 0.6 else "white"
+            ax.text(j, i, labels[i][j], ha="center", va="center", color=color, fontsize=9)
     ax.set_xticks([0, 1], ["forward only", "bidirectional"])
     ax.set_yticks([0, 1], ["no penalty", "penalty"])
     ax.set_title(f"{algorithm.upper()}: success rate (mean, 95% CI)")

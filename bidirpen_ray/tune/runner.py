@@ -142,6 +142,12 @@ def run_job(
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    if not logger.isEnabledFor(logging.INFO):
+        # MLflow resets its logger to INFO at import (schema-migration chatter).
+        import mlflow  # noqa: F401
+
+        for name in ("mlflow", "alembic"):
+            logging.getLogger(name).setLevel(logging.WARNING)
     path = experiment_path(exp, job)
     parent_id = None
     callbacks: list[Any] = []
