@@ -366,6 +366,11 @@ def tune_command(
         )
     result = _run_job(exp, "tune", resume, best_out)
     _print_trials(result)
+    if exp.tune.objectives:
+        names = [o.metric for o in exp.tune.objectives]
+        stdout.print(f"Pareto front on {names} ({len(result.pareto)} trials):")
+        for t in result.pareto:
+            stdout.print(f"  {t.params}: " + ", ".join(f"{m} {t.last[m]:.4f}" for m in names))
     if result.best_config_path is not None:
         stdout.print(f"best weights {result.best_params} -> {result.best_config_path}")
     _mlflow_hint(exp)

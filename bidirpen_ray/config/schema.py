@@ -337,6 +337,13 @@ class Distribution(_Section):
         return self
 
 
+class Objective(_Section):
+    """One objective of a multi-objective search."""
+
+    metric: str
+    mode: Literal["max", "min"]
+
+
 class TuneConfig(_Section):
     """``bidirpen tune``: Ray Tune + Optuna (seeded TPE) over any config field (§V weights).
 
@@ -352,6 +359,12 @@ class TuneConfig(_Section):
         "end of a trial (the training success rate before, for ASHA).",
     )
     mode: Literal["max", "min"] = "max"
+    objectives: list[Objective] | None = Field(
+        None,
+        description="Multi-objective search instead of metric/mode, e.g. [{metric: score, "
+        "mode: max}, {metric: penalty_cost, mode: min}]; Optuna's TPE keeps the Pareto front, "
+        "ASHA is off (it needs one metric).",
+    )
     search_space: dict[str, Distribution] = Field(default_factory=dict)
     scheduler: Literal["asha", "fifo"] = Field("asha", description="ASHA early stopping or none.")
     grace_period: PositiveInt = Field(3, description="ASHA: iterations before a trial can stop.")
@@ -365,6 +378,12 @@ class TuneConfig(_Section):
     storage_path: str = Field(
         "ray_results", description="Tune experiment folder (shared storage on clusters)."
     )
+
+    @model_validator(mode="after")
+    def _objectives_are_several(self) -> TuneConfig:
+        if self.objectives is not None and len(self.objectives) < 2:
+            raise ValueError("objectives needs at least two entries (else use metric and mode)")
+        return self
 
 
 class AblationConfig(_Section):

@@ -196,7 +196,9 @@ class TrialRunRecorder(tune.Callback):
             return  # the same final result was logged before the driver died
         step = int(result.get("env_steps", result.get("training_iteration", 0)))
         timestamp = int(1000 * float(result.get("timestamp", 0)))
-        values = _finite({k: v for k, v in result.items() if "/" in k or k in ("score",)})
+        values = _finite(
+            {k: v for k, v in result.items() if "/" in k or k in ("score", "penalty_cost")}
+        )
         batch = [Metric(k, v, timestamp, step) for k, v in values.items()]
         for start in range(0, len(batch), _BATCH):
             self.client.log_batch(run_id, metrics=batch[start : start + _BATCH])

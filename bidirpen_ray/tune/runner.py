@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -42,6 +42,7 @@ class TrialSummary:
     status: str
     score: float | None
     evaluated: bool
+    last: dict[str, Any]
 
 
 @dataclass(frozen=True)
@@ -55,6 +56,7 @@ class JobResult:
     trials: list[TrialSummary]
     best_params: dict[str, Any] | None
     best_config_path: Path | None
+    pareto: list[TrialSummary]
 
 
 def experiment_path(exp: ExperimentConfig, job: Job) -> Path:
@@ -94,9 +96,21 @@ def _tune_config(exp: ExperimentConfig, job: Job) -> tune.TuneConfig:
     from ray.tune.search.optuna import OptunaSearch
 
     t = exp.tune
-    searcher = OptunaSearch(
-        metric=t.metric, mode=t.mode, sampler=optuna.samplers.TPESampler(seed=exp.seed)
-    )
+    sampler = optuna.samplers.TPESampler(seed=exp.seed)
+    if t.objectives:
+        # Multi-objective: Optuna keeps the Pareto front; ASHA needs a single metric, so FIFO.
+        searcher = OptunaSearch(
+            metric=[o.metric for o in t.objectives],
+            mode=[o.mode for o in t.objectives],
+            sampler=sampler,
+        )
+        return tune.TuneConfig(
+            search_alg=searcher,
+            scheduler=FIFOScheduler(),
+            num_samples=t.num_samples,
+            max_concurrent_trials=t.max_concurrent_trials,
+        )
+    searcher = OptunaSearch(metric=t.metric, mode=t.mode, sampler=sampler)
     scheduler: Any = (
         ASHAScheduler(
             time_attr="training_iteration",
@@ -206,22 +220,35 @@ def run_job(
                 status="error" if result.error else "done",
                 score=last.get(SCORE),
                 evaluated=bool(last.get(DONE_KEY, False)),
+                last=dict(last),
             )
         )
     best_params = None
     best_path = None
+    pareto: list[TrialSummary] = []
     if job == "tune":
-        scored = [t for t in trials if t.score is not None and t.status == "done"]
-        if scored:
-            sign = 1.0 if exp.tune.mode == "max" else -1.0
-            best = max(scored, key=lambda t: sign * float(t.score or 0.0))
+        objectives = [(o.metric, o.mode) for o in exp.tune.objectives or []] or [
+            (exp.tune.metric, exp.tune.mode)
+        ]
+        scored = [
+            t
+            for t in trials
+            if t.status == "done" and all(t.last.get(m) is not None for m, _ in objectives)
+        ]
+        pareto = pareto_front(scored, objectives)
+        if pareto:
+            # The front member best on the first objective.
+            metric, mode = objectives[0]
+            sign = 1.0 if mode == "max" else -1.0
+            best = max(pareto, key=lambda t: sign * float(t.last[metric]))
             best_params = best.params
             best_path = best_config_out or path / "best.yaml"
             best_exp = experiment_for(exp.model_dump(mode="json"), best.params)
             best_path.parent.mkdir(parents=True, exist_ok=True)
             best_path.write_text(
-                f"# Best trial of `bidirpen tune` {exp.name} ({exp.tune.metric} = "
-                f"{best.score:.4f}); train it with: bidirpen train --config {best_path}\n"
+                f"# Best trial of `bidirpen tune` {exp.name} ("
+                + ", ".join(f"{m} = {float(best.last[m]):.4f}" for m, _ in objectives)
+                + f"); train it with: bidirpen train --config {best_path}\n"
                 + config_to_yaml(best_exp)
             )
             if parent_id is not None:
@@ -229,4 +256,25 @@ def run_job(
 
                 client = MlflowClient(tracking_uri=exp.tracking.tracking_uri)
                 client.log_text(parent_id, best_path.read_text(), "best.yaml")
-    return JobResult(job, exp.name, str(path), parent_id, trials, best_params, best_path)
+    return JobResult(job, exp.name, str(path), parent_id, trials, best_params, best_path, pareto)
+
+
+def pareto_front(
+    trials: Sequence[TrialSummary], objectives: Sequence[tuple[str, str]]
+) -> list[TrialSummary]:
+    """Trials not dominated on ``objectives`` (``(metric, "max" | "min")``); one objective
+    gives the best trial(s)."""
+    signed = [
+        [float(t.last[m]) * (1.0 if mode == "max" else -1.0) for m, mode in objectives]
+        for t in trials
+    ]
+
+    def dominated(i: int) -> bool:
+        return any(
+            all(b >= a for a, b in zip(signed[i], signed[j], strict=True))
+            and any(b > a for a, b in zip(signed[i], signed[j], strict=True))
+            for j in range(len(trials))
+            if j != i
+        )
+
+    return [t for i, t in enumerate(trials) if not dominated(i)]

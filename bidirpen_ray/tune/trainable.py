@@ -28,6 +28,9 @@ logger = logging.getLogger(__name__)
 
 #: Reported every iteration: the metric ASHA and Optuna see (see the module docstring).
 SCORE = "score"
+#: Reported every iteration: the episode penalty P_total (learner side for PPO, env side for
+#: SAC / RLPD; 0 with the penalty off), the second objective of a multi-objective search.
+PENALTY_COST = "penalty_cost"
 #: Reported once, on the trial's last result.
 DONE_KEY = "trial_done"
 #: Set on a result that repeats a finished trial's final result (see ``run_trial``).
@@ -62,6 +65,17 @@ def _json_safe(values: dict[str, Any]) -> dict[str, Any]:
         elif isinstance(value, int | float) and math.isfinite(float(value)):
             out[key] = float(value) if isinstance(value, float) else int(value)
     return out
+
+
+def _penalty_cost(values: dict[str, float]) -> float:
+    for key in (
+        metrics.learner_key(metrics.PENALTY_TOTAL),
+        metrics.result_key(metrics.PENALTY_TOTAL),
+    ):
+        value = values.get(key)
+        if value is not None and math.isfinite(value):
+            return float(value)
+    return 0.0
 
 
 def run_trial(config: dict[str, Any]) -> None:
@@ -113,6 +127,7 @@ def run_trial(config: dict[str, Any]) -> None:
                 metrics.SUCCESS_RATE: report.success_rate,
                 # No finished episode yet reads as 0, so ASHA can still rank the trial.
                 SCORE: 0.0 if math.isnan(report.success_rate) else report.success_rate,
+                PENALTY_COST: _penalty_cost(report.metrics),
                 DONE_KEY: False,
             }
             if done:

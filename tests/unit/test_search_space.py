@@ -113,3 +113,42 @@ def test_sampled_point_and_variant_become_an_experiment() -> None:
     assert exp.variant == "penalty_bidirectional"
     with pytest.raises(ValueError, match="variant must be one of"):
         experiment_for(base, {"variant": "both"})
+
+
+def _summary(score: float, cost: float, name: str) -> object:
+    from bidirpen_ray.tune.runner import TrialSummary
+
+    return TrialSummary(name, {"id": name}, "done", score, True, {"score": score, "cost": cost})
+
+
+def test_pareto_front_keeps_the_non_dominated_trials() -> None:
+    from bidirpen_ray.tune.runner import pareto_front
+
+    trials = [
+        _summary(0.9, 5.0, "a"),  # best score
+        _summary(0.8, 1.0, "b"),  # best cost
+        _summary(0.7, 3.0, "c"),  # dominated by b
+        _summary(0.85, 2.0, "d"),  # trade-off
+    ]
+    front = pareto_front(trials, [("score", "max"), ("cost", "min")])  # type: ignore[arg-type]
+    assert sorted(t.trial_id for t in front) == ["a", "b", "d"]
+    single = pareto_front(trials, [("score", "max")])  # type: ignore[arg-type]
+    assert [t.trial_id for t in single] == ["a"]
+
+
+def test_multi_objective_search_uses_optuna_with_both_objectives(tmp_path: Path) -> None:
+    from bidirpen_ray.tune.runner import _tune_config
+
+    path = tmp_path / "mo.yaml"
+    path.write_text(
+        "tune:\n  objectives:\n    - {metric: score, mode: max}\n"
+        "    - {metric: penalty_cost, mode: min}\n"
+        "  search_space:\n    penalty.rho: {type: uniform, low: 0.0, high: 0.1}\n"
+    )
+    config = _tune_config(load_config(path), "tune")
+    assert config.metric is None  # Tune's own metric/mode stay unset for multi-objective
+    assert config.search_alg._metric == ["score", "penalty_cost"]  # type: ignore[union-attr]
+    assert config.search_alg._mode == ["max", "min"]  # type: ignore[union-attr]
+    with pytest.raises(ConfigError, match="at least two"):
+        path.write_text("tune:\n  objectives:\n    - {metric: score, mode: max}\n")
+        load_config(path)
