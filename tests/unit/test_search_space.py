@@ -149,6 +149,6 @@ def test_multi_objective_search_uses_optuna_with_both_objectives(tmp_path: Path)
     assert config.metric is None  # Tune's own metric/mode stay unset for multi-objective
     assert config.search_alg._metric == ["score", "penalty_cost"]  # type: ignore[union-attr]
     assert config.search_alg._mode == ["max", "min"]  # type: ignore[union-attr]
+    path.write_text("tune:\n  objectives:\n    - {metric: score, mode: max}\n")
     with pytest.raises(ConfigError, match="at least two"):
-        path.write_text("tune:\n  objectives:\n    - {metric: score, mode: max}\n")
         load_config(path)
