@@ -83,7 +83,7 @@ def parent_run(
             max_results=1,
         )
         if runs:
-            client.set_terminated(runs[0].info.run_id, status="RUNNING")
+            client.update_run(runs[0].info.run_id, status="RUNNING")
             return str(runs[0].info.run_id)
     tags = {
         **version_tags(),
@@ -147,7 +147,7 @@ class TrialRunRecorder(tune.Callback):
         )
         if existing:
             run_id = str(existing[0].info.run_id)
-            self.client.set_terminated(run_id, status="RUNNING")
+            self.client.update_run(run_id, status="RUNNING")
         else:
             run_id = self._create_child(trial, experiment_id)
         self._runs[trial.trial_id] = run_id
