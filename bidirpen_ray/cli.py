@@ -301,6 +301,7 @@ def _job_options(func: Any) -> Any:
 
 
 def _run_job(exp: ExperimentConfig, job: str, resume: bool, best_out: Path | None = None) -> Any:
+    from bidirpen_ray.demos.motion_planning import DemoGenerationError
     from bidirpen_ray.training import ensure_ray
     from bidirpen_ray.tune.progress import TrialProgress
     from bidirpen_ray.tune.runner import run_job
@@ -319,7 +320,7 @@ def _run_job(exp: ExperimentConfig, job: str, resume: bool, best_out: Path | Non
             best_config_out=best_out,
             progress=None if resume else TrialProgress(total, f"{job} {exp.name}"),
         )
-    except ValueError as err:
+    except (ValueError, DemoGenerationError) as err:
         raise _user_error(str(err)) from None
 
 

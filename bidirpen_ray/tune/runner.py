@@ -163,6 +163,7 @@ def run_job(
         for name in ("mlflow", "alembic"):
             logging.getLogger(name).setLevel(logging.WARNING)
     path = experiment_path(exp, job)
+    _prepare_demos(exp, job)
     parent_id = None
     callbacks: list[Any] = []
     if exp.tracking.enabled:
@@ -257,6 +258,20 @@ def run_job(
                 client = MlflowClient(tracking_uri=exp.tracking.tracking_uri)
                 client.log_text(parent_id, best_path.read_text(), "best.yaml")
     return JobResult(job, exp.name, str(path), parent_id, trials, best_params, best_path, pareto)
+
+
+def _prepare_demos(exp: ExperimentConfig, job: Job) -> None:
+    """Generate (or validate) ManiSkill demos once on the driver, not in every trial at once."""
+    from bidirpen_ray.config.bridge import env_config_for
+    from bidirpen_ray.curriculum.callback import CURRICULUM_KEY
+    from bidirpen_ray.demos.cache import ensure_demos
+
+    variants = exp.ablation.variants if job == "ablation" else [exp.variant]
+    for variant in variants:
+        candidate = experiment_for(exp.model_dump(mode="json"), {"variant": variant})
+        if env_config_for(candidate)[CURRICULUM_KEY]:
+            ensure_demos(candidate)
+            return
 
 
 def pareto_front(

@@ -57,7 +57,7 @@ def _maybe_fail_once(trial_name: str) -> None:
 
 
 def _json_safe(values: dict[str, Any]) -> dict[str, Any]:
-    """The numbers, strings and flags of a result (NaN kept as null-free floats)."""
+    """The strings, flags and finite numbers of a result (JSON has no NaN)."""
     out: dict[str, Any] = {}
     for key, value in values.items():
         if isinstance(value, bool | str):
@@ -91,8 +91,6 @@ def run_trial(config: dict[str, Any]) -> None:
     exp = experiment_for(config["experiment"], config.get("params") or {})
     context = tune.get_context()
     _maybe_fail_once(context.get_trial_name())
-    if env_config_for(exp)[CURRICULUM_KEY]:
-        ensure_demos(exp)
     # In the job's own folder (the trial's working folder is per Ray session, not persistent).
     final_file = Path(config[FINAL_RESULTS_KEY]) / f"{context.get_trial_id()}.json"
     if final_file.exists():
@@ -100,6 +98,8 @@ def run_trial(config: dict[str, Any]) -> None:
         # it (SIGKILL): hand back the final result instead of training and evaluating again.
         tune.report({**json.loads(final_file.read_text()), REPLAYED_KEY: True})
         return
+    if env_config_for(exp)[CURRICULUM_KEY]:
+        ensure_demos(exp)  # made on the driver by run_job; this validates the file
     iteration = 0
     checkpoint = tune.get_checkpoint()
     state: dict[str, Any] = {}
