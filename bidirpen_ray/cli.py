@@ -460,6 +460,131 @@ def quickstart_command(
     _mlflow_hint(exp)
 
 
+CLUSTER_STATE_HELP = "Where the local cluster's state (ports, PIDs, logs) is kept."
+
+
+@main.group()
+def cluster() -> None:
+    """A local multi-node Ray cluster on this machine (token auth, dashboard on 127.0.0.1)."""
+
+
+@cluster.command("up")
+@click.option("--workers", type=click.IntRange(min=0), default=1, show_default=True)
+@click.option("--cpus-per-node", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option(
+    "--state-dir",
+    type=click.Path(path_type=Path),
+    default=Path(".bidirpen/cluster"),
+    show_default=True,
+    help=CLUSTER_STATE_HELP,
+)
+def cluster_up(workers: int, cpus_per_node: int, state_dir: Path) -> None:
+    """Start a head node and WORKERS worker nodes (separate Ray processes and resources)."""
+    from bidirpen_ray.cluster.local import ClusterError, up
+
+    try:
+        state = up(state_dir, workers=workers, cpus_per_node=cpus_per_node)
+    except ClusterError as err:
+        raise _user_error(str(err)) from None
+    stdout.print(
+        f"cluster up: {workers + 1} nodes x {cpus_per_node} CPU, GCS {state.gcs_address}, "
+        f"Jobs API {state.dashboard_url} (token auth; token in ~/.ray/auth_token)\n"
+        f"submit with: bidirpen submit --address {state.dashboard_url} -- <command>"
+    )
+
+
+@cluster.command("down")
+@click.option(
+    "--state-dir",
+    type=click.Path(path_type=Path),
+    default=Path(".bidirpen/cluster"),
+    show_default=True,
+    help=CLUSTER_STATE_HELP,
+)
+def cluster_down(state_dir: Path) -> None:
+    """Stop the nodes started by `bidirpen cluster up` (and only those)."""
+    from bidirpen_ray.cluster.local import ClusterError, down
+
+    try:
+        stopped = down(state_dir)
+    except ClusterError as err:
+        raise _user_error(str(err)) from None
+    stdout.print(f"cluster down: {stopped} node processes stopped")
+
+
+@main.command("submit", context_settings={"ignore_unknown_options": True})
+@click.option("--address", required=True, help="Ray Jobs API, e.g. http://127.0.0.1:8265.")
+@click.option(
+    "--working-dir",
+    type=click.Path(path_type=Path, exists=True, file_okay=False),
+    default=Path("."),
+    show_default=True,
+    help="Uploaded as the job's working_dir.",
+)
+@click.option("--cpus", type=float, help="Entrypoint CPUs (the driver's own share).")
+@click.option("--wait/--no-wait", default=False, help="Follow the job until it ends.")
+@click.option("--timeout", type=float, default=3600.0, show_default=True)
+@click.argument("command", nargs=-1, required=True, type=click.UNPROCESSED)
+def submit_command(
+    address: str,
+    working_dir: Path,
+    cpus: float | None,
+    wait: bool,
+    timeout: float,
+    command: tuple[str, ...],
+) -> None:
+    """Submit COMMAND (after --) to a Ray cluster through the Jobs API."""
+    from bidirpen_ray.cluster import jobs
+
+    try:
+        job_id = jobs.submit(address, list(command), working_dir=working_dir, num_cpus=cpus)
+    except (RuntimeError, ConnectionError, ValueError) as err:
+        raise _user_error(f"submission to {address} failed: {err}") from None
+    stdout.print(f"submitted {job_id}")
+    if wait:
+        status = jobs.wait(address, job_id, timeout)
+        stdout.print(jobs.logs(address, job_id), end="", highlight=False, markup=False)
+        stdout.print(f"{job_id}: {status}")
+        if status != "SUCCEEDED":
+            raise click.exceptions.Exit(1)
+
+
+@main.group("jobs")
+def jobs_group() -> None:
+    """List, read and stop Ray jobs."""
+
+
+@jobs_group.command("list")
+@click.option("--address", required=True)
+def jobs_list(address: str) -> None:
+    from bidirpen_ray.cluster import jobs
+
+    table = Table(title=f"Ray jobs at {address}")
+    for name in ("job_id", "status", "entrypoint"):
+        table.add_column(name)
+    for job in jobs.list_jobs(address):
+        table.add_row(job["job_id"], job["status"], job["entrypoint"])
+    stdout.print(table)
+
+
+@jobs_group.command("logs")
+@click.option("--address", required=True)
+@click.argument("job_id")
+def jobs_logs(address: str, job_id: str) -> None:
+    from bidirpen_ray.cluster import jobs
+
+    stdout.print(jobs.logs(address, job_id), end="", highlight=False, markup=False)
+
+
+@jobs_group.command("stop")
+@click.option("--address", required=True)
+@click.argument("job_id")
+def jobs_stop(address: str, job_id: str) -> None:
+    from bidirpen_ray.cluster import jobs
+
+    stdout.print(f"{job_id}: {'stop requested' if jobs.stop(address, job_id) else 'not running'}")
+
+
 @main.group()
 def demos() -> None:
     """Make and inspect demonstrations (ManiSkill's trajectory format, .h5 + .json)."""
