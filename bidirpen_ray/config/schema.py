@@ -15,7 +15,14 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from bidirpen_ray.envs.registry import available_envs, is_known_env
 
@@ -394,20 +401,12 @@ class AblationConfig(_Section):
     seeds: list[Annotated[int, Field(ge=0)]] = Field(default_factory=lambda: [0, 1, 2])
     max_concurrent_trials: PositiveInt = 2
 
-    @field_validator("algorithms")
+    @field_validator("algorithms", "variants")
     @classmethod
-    def _known_algorithms(cls, value: list[str]) -> list[str]:
-        unknown = [a for a in value if a not in ALGORITHM_NAMES]
-        if unknown or not value:
-            raise ValueError(f"algorithms must be a non-empty list of {list(ALGORITHM_NAMES)}")
-        return value
-
-    @field_validator("variants")
-    @classmethod
-    def _known_variants(cls, value: list[str]) -> list[str]:
-        unknown = [v for v in value if v not in VARIANTS]
-        if unknown or not value:
-            raise ValueError(f"variants must be a non-empty list of {list(VARIANTS)}")
+    def _known_names(cls, value: list[str], info: ValidationInfo) -> list[str]:
+        allowed = ALGORITHM_NAMES if info.field_name == "algorithms" else tuple(VARIANTS)
+        if not value or any(v not in allowed for v in value):
+            raise ValueError(f"{info.field_name} must be a non-empty list of {list(allowed)}")
         return value
 
     @field_validator("seeds")

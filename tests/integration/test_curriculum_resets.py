@@ -121,8 +121,8 @@ def test_forward_resets_replay_seeds_with_their_references(pickcube_demos: Path)
                 )
             # The wrapper's a*_t comes from the demo in the same controller.
             assert info["reference_action"].shape == (8,)
-        # PLR visits unseen seeds first only after they are recorded by the driver; here,
-        # without records, sampling is uniform over the pool.
+        # Without recorded outcomes every seed is unseen, so PLR samples uniformly over the
+        # pool: ~35 distinct of 50 expected in 60 draws.
         assert len(seen) > 25
     finally:
         env.close()

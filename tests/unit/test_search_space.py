@@ -152,3 +152,16 @@ def test_multi_objective_search_uses_optuna_with_both_objectives(tmp_path: Path)
     path.write_text("tune:\n  objectives:\n    - {metric: score, mode: max}\n")
     with pytest.raises(ConfigError, match="at least two"):
         load_config(path)
+
+
+@pytest.mark.parametrize(
+    ("override", "fragment"),
+    [
+        ("ablation.algorithms=[ppo, dqn]", "algorithms must be a non-empty list"),
+        ("ablation.variants=[]", "variants must be a non-empty list"),
+        ("ablation.seeds=[1, 1]", "distinct"),
+    ],
+)
+def test_bad_ablation_grids_are_rejected(override: str, fragment: str) -> None:
+    with pytest.raises(ConfigError, match=fragment):
+        load_config(None, [override])
