@@ -291,6 +291,11 @@ def _job_options(func: Any) -> Any:
                 "--resume", is_flag=True, help="Continue the interrupted job (Tuner.restore)."
             ),
             click.option(
+                "--auto-resume",
+                is_flag=True,
+                help="Continue the job if its storage holds one, else start it (batch scripts).",
+            ),
+            click.option(
                 "--tracking-uri", help="MLflow tracking URI (default: sqlite:///mlflow.db)."
             ),
             click.option("--no-tracking", is_flag=True, help="Do not record in MLflow."),
@@ -300,20 +305,31 @@ def _job_options(func: Any) -> Any:
     return func
 
 
-def _run_job(exp: ExperimentConfig, job: str, resume: bool, best_out: Path | None = None) -> Any:
+def _run_job(
+    exp: ExperimentConfig,
+    job: str,
+    resume: bool,
+    auto_resume: bool,
+    config: Path | None,
+    best_out: Path | None = None,
+) -> Any:
     from bidirpen_ray.demos.motion_planning import DemoGenerationError
     from bidirpen_ray.training import ensure_ray
+    from bidirpen_ray.tune.preemption import PREEMPTED_EXIT
     from bidirpen_ray.tune.progress import TrialProgress
-    from bidirpen_ray.tune.runner import run_job
+    from bidirpen_ray.tune.runner import can_resume, experiment_path, run_job
 
     if job == "ablation":
         ab = exp.ablation
         total = len(ab.algorithms) * len(ab.variants) * len(ab.seeds)
     else:
         total = exp.tune.num_samples
+    if auto_resume and not resume:
+        resume = can_resume(exp, job)  # type: ignore[arg-type]
+        logger.info("--auto-resume: %s", "resuming" if resume else "nothing to resume, starting")
     ensure_ray()
     try:
-        return run_job(
+        result = run_job(
             exp,
             job,  # type: ignore[arg-type]
             resume=resume,
@@ -322,6 +338,17 @@ def _run_job(exp: ExperimentConfig, job: str, resume: bool, best_out: Path | Non
         )
     except (ValueError, DemoGenerationError) as err:
         raise _user_error(str(err)) from None
+    if result.interrupted:
+        command = "tune" if job == "tune" else "ablate"
+        where = f" --config {config}" if config else ""
+        saved = experiment_path(exp, job)  # type: ignore[arg-type]
+        click.echo(
+            f"{job} {exp.name} stopped by a signal; its state is saved in {saved}. "
+            f"Continue it with: bidirpen {command}{where} --resume (same --set options)",
+            err=True,
+        )
+        raise click.exceptions.Exit(PREEMPTED_EXIT)
+    return result
 
 
 def _print_trials(result: Any) -> None:
@@ -349,6 +376,7 @@ def tune_command(
     config: Path | None,
     overrides: tuple[str, ...],
     resume: bool,
+    auto_resume: bool,
     tracking_uri: str | None,
     no_tracking: bool,
     best_out: Path | None,
@@ -365,7 +393,7 @@ def tune_command(
             "declare at least one field, e.g. "
             "penalty.rho: {type: loguniform, low: 0.001, high: 0.1}"
         )
-    result = _run_job(exp, "tune", resume, best_out)
+    result = _run_job(exp, "tune", resume, auto_resume, config, best_out)
     _print_trials(result)
     if exp.tune.objectives:
         names = [o.metric for o in exp.tune.objectives]
@@ -383,6 +411,7 @@ def ablate_command(
     config: Path | None,
     overrides: tuple[str, ...],
     resume: bool,
+    auto_resume: bool,
     tracking_uri: str | None,
     no_tracking: bool,
 ) -> None:
@@ -392,7 +421,7 @@ def ablate_command(
     Then prints Table I (from MLflow, as `bidirpen report` does).
     """
     exp = _load_job_config(config, overrides, tracking_uri, no_tracking)
-    result = _run_job(exp, "ablation", resume)
+    result = _run_job(exp, "ablation", resume, auto_resume, config)
     _print_trials(result)
     if exp.tracking.enabled:
         _print_report(exp.tracking.tracking_uri, exp.tracking.experiment_name, exp.name, None)
@@ -438,6 +467,7 @@ def quickstart_command(
     config: Path | None,
     overrides: tuple[str, ...],
     resume: bool,
+    auto_resume: bool,
     tracking_uri: str | None,
     no_tracking: bool,
 ) -> None:
@@ -448,12 +478,13 @@ def quickstart_command(
     """
     path = config or Path("tune_configs/quickstart.yaml")
     exp = _load_job_config(path, overrides, tracking_uri, no_tracking)
-    ablation = _run_job(exp, "ablation", resume)
+    ablation = _run_job(exp, "ablation", resume, auto_resume, path)
     _print_trials(ablation)
     if exp.tracking.enabled:
         _print_report(exp.tracking.tracking_uri, exp.tracking.experiment_name, exp.name, None)
     if exp.tune.search_space:
-        tuned = _run_job(exp, "tune", resume)
+        # --resume continues the search if it had started (it runs after the ablation).
+        tuned = _run_job(exp, "tune", False, resume or auto_resume, path)
         _print_trials(tuned)
         if tuned.best_config_path is not None:
             stdout.print(f"best weights {tuned.best_params} -> {tuned.best_config_path}")

@@ -20,6 +20,15 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 
 @pytest.fixture(scope="session")
+def mlflow_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A real MLflow tracking server on 127.0.0.1 (sqlite store), shared by the session."""
+    from support import mlflow_server as start_server
+
+    with start_server(tmp_path_factory.mktemp("mlflow-server")) as uri:
+        yield uri
+
+
+@pytest.fixture(scope="session")
 def ray_local() -> Iterator[None]:
     """A local Ray instance with 2 CPUs ("local mode" on a 2-core laptop), shut down at the end."""
     import ray

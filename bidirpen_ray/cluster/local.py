@@ -49,7 +49,8 @@ class ClusterState:
     cpus_per_node: int
 
 
-def _free_port() -> int:
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 right now."""
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
@@ -89,10 +90,10 @@ def _node_ports() -> list[str]:
     dashboard agents on port 52365 leave one node without a job agent)."""
     return [
         "--node-ip-address=127.0.0.1",
-        f"--dashboard-agent-listen-port={_free_port()}",
-        f"--dashboard-agent-grpc-port={_free_port()}",
-        f"--metrics-export-port={_free_port()}",
-        f"--runtime-env-agent-port={_free_port()}",
+        f"--dashboard-agent-listen-port={free_port()}",
+        f"--dashboard-agent-grpc-port={free_port()}",
+        f"--metrics-export-port={free_port()}",
+        f"--runtime-env-agent-port={free_port()}",
     ]
 
 
@@ -142,7 +143,7 @@ def up(
             f"a cluster is already recorded in {state_dir / STATE_FILE}; run down first"
         )
     ensure_token()
-    port, dashboard_port = _free_port(), _free_port()
+    port, dashboard_port = free_port(), free_port()
     # Short: Ray's socket paths must stay under the OS limit of ~107 characters.
     temp_dir = Path(f"/tmp/bp-{os.getuid()}-{port}")
     log = state_dir / "nodes.log"

@@ -385,6 +385,11 @@ class TuneConfig(_Section):
     storage_path: str = Field(
         "ray_results", description="Tune experiment folder (shared storage on clusters)."
     )
+    preempt_grace_s: Annotated[float, Field(gt=0)] = Field(
+        120.0,
+        description="On SIGUSR1 (Slurm's warning before a time limit), how long running trials "
+        "get to checkpoint before the job stops; keep it below the sbatch --signal lead time.",
+    )
 
     @model_validator(mode="after")
     def _objectives_are_several(self) -> TuneConfig:

@@ -31,7 +31,7 @@ from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.tracking.mlflow_run import flatten, git_commit
 from bidirpen_ray.tune.search_space import experiment_for
-from bidirpen_ray.tune.trainable import REPLAYED_KEY
+from bidirpen_ray.tune.trainable import HOSTNAME_KEY, NODE_ID_KEY, REPLAYED_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -100,10 +100,9 @@ def parent_run(
     return run_id
 
 
-def finish_parent(tracking_uri: str, run_id: str, failed: bool) -> None:
-    MlflowClient(tracking_uri=tracking_uri).set_terminated(
-        run_id, status="FAILED" if failed else "FINISHED"
-    )
+def finish_parent(tracking_uri: str, run_id: str, status: str) -> None:
+    """End the parent run: ``FINISHED``, ``FAILED``, or ``KILLED`` (stopped, resumable)."""
+    MlflowClient(tracking_uri=tracking_uri).set_terminated(run_id, status=status)
 
 
 def _finite(values: Mapping[str, Any]) -> dict[str, float]:
@@ -126,6 +125,7 @@ class TrialRunRecorder(tune.Callback):
         self.job = job
         self._client: MlflowClient | None = None
         self._runs: dict[str, str] = {}
+        self._nodes: dict[str, str] = {}
 
     @property
     def client(self) -> MlflowClient:
@@ -194,6 +194,12 @@ class TrialRunRecorder(tune.Callback):
         run_id = self._child_run(trial)
         if result.get(REPLAYED_KEY):
             return  # the same final result was logged before the driver died
+        node = result.get(NODE_ID_KEY)
+        if node and self._nodes.get(trial.trial_id) != node:
+            # Where the trial runs (it moves to another node after a node failure).
+            self._nodes[trial.trial_id] = str(node)
+            self.client.set_tag(run_id, NODE_ID_KEY, str(node))
+            self.client.set_tag(run_id, HOSTNAME_KEY, str(result.get(HOSTNAME_KEY, "")))
         step = int(result.get("env_steps", result.get("training_iteration", 0)))
         timestamp = int(1000 * float(result.get("timestamp", 0)))
         values = _finite(

@@ -25,6 +25,7 @@ from ray import tune
 from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.tracking import tune_runs
+from bidirpen_ray.tune.preemption import REQUEST_FILE, REQUEST_KEY, PreemptionGuard
 from bidirpen_ray.tune.search_space import VARIANT_KEY, experiment_for, to_tune_space
 from bidirpen_ray.tune.trainable import DONE_KEY, FINAL_RESULTS_KEY, SCORE, run_trial
 
@@ -57,6 +58,8 @@ class JobResult:
     best_params: dict[str, Any] | None
     best_config_path: Path | None
     pareto: list[TrialSummary]
+    #: Stopped by SIGUSR1 / SIGTERM with its state saved; resume with ``resume=True``.
+    interrupted: bool = False
 
 
 def experiment_path(exp: ExperimentConfig, job: Job) -> Path:
@@ -74,12 +77,19 @@ def _trainable(exp: ExperimentConfig) -> Any:
 def _param_space(exp: ExperimentConfig, job: Job) -> dict[str, Any]:
     base = exp.model_dump(mode="json")
     results = str(experiment_path(exp, job) / "final_results")
+    request = str(experiment_path(exp, job) / REQUEST_FILE)
     if job == "tune":
-        return {"experiment": base, "params": to_tune_space(exp), FINAL_RESULTS_KEY: results}
+        return {
+            "experiment": base,
+            "params": to_tune_space(exp),
+            FINAL_RESULTS_KEY: results,
+            REQUEST_KEY: request,
+        }
     ab = exp.ablation
     return {
         "experiment": base,
         FINAL_RESULTS_KEY: results,
+        REQUEST_KEY: request,
         "params": {
             "algorithm.name": tune.grid_search(list(ab.algorithms)),
             VARIANT_KEY: tune.grid_search(list(ab.variants)),
@@ -177,6 +187,8 @@ def run_job(
         )
     if progress is not None:
         callbacks.append(progress)
+    guard = PreemptionGuard(path / REQUEST_FILE, exp.tune.preempt_grace_s)
+    callbacks.append(guard)
     run_config = tune.RunConfig(
         name=path.name,
         storage_path=str(path.parent),
@@ -203,13 +215,16 @@ def run_job(
             tune_config=_tune_config(exp, job),
             run_config=run_config,
         )
-    failed = True
+    status = "FAILED"
+    PreemptionGuard.active = None
     try:
         grid = tuner.fit()
-        failed = grid.num_errors > 0
+        # A restored run uses the guard pickled with its first run's callbacks.
+        guard = PreemptionGuard.active or guard
+        status = "KILLED" if guard.interrupted else "FAILED" if grid.num_errors else "FINISHED"
     finally:
         if parent_id is not None:
-            tune_runs.finish_parent(exp.tracking.tracking_uri, parent_id, failed)
+            tune_runs.finish_parent(exp.tracking.tracking_uri, parent_id, status)
     trials = []
     for result in grid:
         last = result.metrics or {}
@@ -227,6 +242,11 @@ def run_job(
     best_params = None
     best_path = None
     pareto: list[TrialSummary] = []
+    if guard.interrupted:
+        logger.warning("%s %s stopped by %s; state in %s", job, exp.name, guard.received, path)
+        return JobResult(
+            job, exp.name, str(path), parent_id, trials, None, None, [], interrupted=True
+        )
     if job == "tune":
         objectives = [(o.metric, o.mode) for o in exp.tune.objectives or []] or [
             (exp.tune.metric, exp.tune.mode)
@@ -258,6 +278,11 @@ def run_job(
                 client = MlflowClient(tracking_uri=exp.tracking.tracking_uri)
                 client.log_text(parent_id, best_path.read_text(), "best.yaml")
     return JobResult(job, exp.name, str(path), parent_id, trials, best_params, best_path, pareto)
+
+
+def can_resume(exp: ExperimentConfig, job: Job) -> bool:
+    """Whether :func:`experiment_path` holds a Tune experiment that ``resume=True`` continues."""
+    return bool(tune.Tuner.can_restore(str(experiment_path(exp, job))))
 
 
 def _prepare_demos(exp: ExperimentConfig, job: Job) -> None:

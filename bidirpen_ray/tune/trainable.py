@@ -15,13 +15,16 @@ import json
 import logging
 import math
 import os
+import socket
 import tempfile
 from pathlib import Path
 from typing import Any
 
+import ray
 from ray import tune
 
 from bidirpen_ray import metrics
+from bidirpen_ray.tune.preemption import CHECKPOINT_KEY, REQUEST_KEY, checkpoint_requested
 from bidirpen_ray.tune.search_space import experiment_for
 
 logger = logging.getLogger(__name__)
@@ -35,6 +38,11 @@ PENALTY_COST = "penalty_cost"
 DONE_KEY = "trial_done"
 #: Set on a result that repeats a finished trial's final result (see ``run_trial``).
 REPLAYED_KEY = "replayed_final_result"
+#: Reported every iteration: the trial's own iteration count, continued across restores.
+ITERATION_KEY = "trial_iteration"
+#: Reported every iteration: the Ray node the trial runs on (and its host), for cluster runs.
+NODE_ID_KEY = "ray_node_id"
+HOSTNAME_KEY = "hostname"
 #: Env var for fault-injection tests: a trial whose params match fails once, before training.
 FAIL_ONCE_ENV = "BIDIRPEN_FAIL_ONCE_DIR"
 
@@ -113,6 +121,12 @@ def run_trial(config: dict[str, Any]) -> None:
         iteration = int(state["iteration"])
         logger.info("trial %s resumed at iteration %d", context.get_trial_name(), iteration)
     every = exp.tune.checkpoint_every
+    request = Path(config[REQUEST_KEY]) if config.get(REQUEST_KEY) else None
+    answered: set[str] = set()
+    where = {
+        NODE_ID_KEY: ray.get_runtime_context().get_node_id(),
+        HOSTNAME_KEY: socket.gethostname(),
+    }
     try:
         while True:
             result = algo.train()
@@ -129,6 +143,9 @@ def run_trial(config: dict[str, Any]) -> None:
                 SCORE: 0.0 if math.isnan(report.success_rate) else report.success_rate,
                 PENALTY_COST: _penalty_cost(report.metrics),
                 DONE_KEY: False,
+                CHECKPOINT_KEY: False,
+                ITERATION_KEY: iteration,
+                **where,
             }
             if done:
                 module = algo.get_module()
@@ -138,7 +155,9 @@ def run_trial(config: dict[str, Any]) -> None:
                 values.update(evaluation.as_metrics())
                 values[SCORE] = evaluation.success_rate
                 values[DONE_KEY] = True
-            if done or iteration % every == 0:
+            if not done and checkpoint_requested(request, answered):
+                values[CHECKPOINT_KEY] = True  # the job is being stopped (preemption.py)
+            if done or iteration % every == 0 or values[CHECKPOINT_KEY]:
                 with tempfile.TemporaryDirectory() as tmp:
                     algo.save_to_path(str(Path(tmp) / _ALGO_DIR))
                     (Path(tmp) / _STATE_FILE).write_text(json.dumps({"iteration": iteration}))

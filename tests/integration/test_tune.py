@@ -7,124 +7,22 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
-import urllib.request
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-import yaml
 from mlflow.tracking import MlflowClient
+from support import bidirpen, finish, job_runs, parent_name, write_experiment
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.tracking.tune_runs import TAG_JOB, TAG_TRIAL_ID
+from bidirpen_ray.tracking.tune_runs import TAG_TRIAL_ID
 from bidirpen_ray.tune.trainable import FAIL_ONCE_ENV
-
-TINY = {
-    "env": {"name": "GridMaze-5x5-v0", "num_envs_per_env_runner": 2},
-    "algorithm": {
-        "train_batch_size": 500,
-        "minibatch_size": 250,
-        "num_epochs": 2,
-        "hidden_sizes": [32, 32],
-    },
-    "evaluation": {"episodes": 10},
-    "tracking": {"experiment_name": "bidirpen-tests"},
-}
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-@pytest.fixture(scope="module")
-def mlflow_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A real `mlflow server` bound to 127.0.0.1 with a sqlite store and served artifacts."""
-    root = tmp_path_factory.mktemp("mlflow-server")
-    port = _free_port()
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "mlflow",
-            "server",
-            "--host",
-            "127.0.0.1",
-            "--port",
-            str(port),
-            "--backend-store-uri",
-            f"sqlite:///{root / 'mlflow.db'}",
-            "--artifacts-destination",
-            str(root / "artifacts"),
-            "--workers",
-            "1",
-        ],
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        start_new_session=True,
-    )
-    uri = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 90
-    while True:
-        try:
-            with urllib.request.urlopen(f"{uri}/health", timeout=2) as response:
-                if response.status == 200:
-                    break
-        except OSError:
-            pass
-        if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
-            raise RuntimeError("mlflow server did not come up")
-        time.sleep(0.5)
-    try:
-        yield uri
-    finally:
-        os.killpg(proc.pid, signal.SIGTERM)
-        proc.wait(timeout=30)
-
-
-def _write_config(path: Path, name: str, **sections: object) -> Path:
-    data = {**TINY, "name": name, **sections}
-    path.write_text(yaml.safe_dump(data))
-    return path
-
-
-def _bidirpen(*args: str, cwd: Path, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
-    return subprocess.Popen(
-        [sys.executable, "-m", "bidirpen_ray.cli", *args],
-        cwd=cwd,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env={**os.environ, "COLUMNS": "200", **(env or {})},
-        start_new_session=True,
-    )
-
-
-def _finish(proc: subprocess.Popen[str], timeout: float = 600) -> tuple[str, str]:
-    out, err = proc.communicate(timeout=timeout)
-    assert proc.returncode == 0, err[-4000:]
-    return out, err
-
-
-def _children(client: MlflowClient, experiment: str, job: str) -> tuple[list, list]:  # type: ignore[type-arg]
-    exp = client.get_experiment_by_name(experiment)
-    if exp is None:
-        return [], []
-    runs = client.search_runs([exp.experiment_id], max_results=1000)
-    parents = [r for r in runs if TAG_JOB in r.data.tags and TAG_TRIAL_ID not in r.data.tags]
-    parents = [r for r in parents if r.data.tags[TAG_JOB] == job]
-    children = [r for r in runs if TAG_TRIAL_ID in r.data.tags and r.data.tags[TAG_JOB] == job]
-    return parents, children
 
 
 def test_two_trial_tune_is_recorded_in_the_server(mlflow_server: str, tmp_path: Path) -> None:
-    config = _write_config(
+    config = write_experiment(
         tmp_path / "tune.yaml",
         "tune-two",
         stop={"env_steps": 1500},
@@ -143,8 +41,8 @@ def test_two_trial_tune_is_recorded_in_the_server(mlflow_server: str, tmp_path: 
         curriculum={"bidirectional": True},
     )
     best = tmp_path / "best.yaml"
-    out, _ = _finish(
-        _bidirpen(
+    out, _ = finish(
+        bidirpen(
             "tune",
             "--config",
             str(config),
@@ -158,7 +56,7 @@ def test_two_trial_tune_is_recorded_in_the_server(mlflow_server: str, tmp_path: 
     assert "best weights" in out
 
     client = MlflowClient(tracking_uri=mlflow_server)
-    parents, children = _children(client, "bidirpen-tests", "tune")
+    parents, children = job_runs(client, "bidirpen-tests", "tune")
     assert len(parents) == 1
     parent = parents[0]
     assert parent.info.status == "FINISHED"
@@ -188,7 +86,7 @@ def test_two_trial_tune_is_recorded_in_the_server(mlflow_server: str, tmp_path: 
 
 
 def _ablation_config(tmp_path: Path, name: str, steps: int) -> Path:
-    return _write_config(
+    return write_experiment(
         tmp_path / f"{name}.yaml",
         name,
         stop={"env_steps": steps},
@@ -209,15 +107,15 @@ def test_killed_ablation_resumes_without_losing_or_duplicating_trials(
     name = f"resume-{sig.name.lower()}"
     config = _ablation_config(tmp_path, name, steps=3000)
     client = MlflowClient(tracking_uri=mlflow_server)
-    proc = _bidirpen(
+    proc = bidirpen(
         "ablate", "--config", str(config), "--tracking-uri", mlflow_server, cwd=tmp_path
     )
     deadline = time.monotonic() + 400
     finished_before: dict[str, str] = {}
     while time.monotonic() < deadline:
-        _, children = _children(client, "bidirpen-tests", "ablation")
+        _, children = job_runs(client, "bidirpen-tests", "ablation")
         mine = [c for c in children if c.data.tags["trial_name"].startswith("run_trial")]
-        mine = [c for c in mine if name in _parent_name(client, c)]
+        mine = [c for c in mine if name in parent_name(client, c)]
         done = [c for c in mine if c.info.status == "FINISHED"]
         if done and len(mine) >= 2:
             finished_before = {c.data.tags[TAG_TRIAL_ID]: c.info.run_id for c in done}
@@ -231,8 +129,8 @@ def test_killed_ablation_resumes_without_losing_or_duplicating_trials(
         # The killed driver's Ray processes went with its process group.
         time.sleep(2)
 
-    out, _ = _finish(
-        _bidirpen(
+    out, _ = finish(
+        bidirpen(
             "ablate",
             "--config",
             str(config),
@@ -244,8 +142,8 @@ def test_killed_ablation_resumes_without_losing_or_duplicating_trials(
     )
     assert "Table I" in out
 
-    _, children = _children(client, "bidirpen-tests", "ablation")
-    mine = [c for c in children if name in _parent_name(client, c)]
+    _, children = job_runs(client, "bidirpen-tests", "ablation")
+    mine = [c for c in children if name in parent_name(client, c)]
     trial_ids = [c.data.tags[TAG_TRIAL_ID] for c in mine]
     assert len(trial_ids) == 4, trial_ids  # 1 algorithm x 2 variants x 2 seeds
     assert len(set(trial_ids)) == 4, "a trial got a second MLflow run"
@@ -258,16 +156,11 @@ def test_killed_ablation_resumes_without_losing_or_duplicating_trials(
         assert len(evaluations) == 1, (trial_id, evaluations)
 
 
-def _parent_name(client: MlflowClient, child: object) -> str:
-    parent_id = child.data.tags["mlflow.parentRunId"]  # type: ignore[attr-defined]
-    return str(client.get_run(parent_id).data.tags.get("bidirpen.name", ""))
-
-
 def test_failing_trial_is_retried_and_report_regenerates(
     mlflow_server: str, tmp_path: Path
 ) -> None:
     name = "retry"
-    config = _write_config(
+    config = write_experiment(
         tmp_path / "retry.yaml",
         name,
         stop={"env_steps": 1000},
@@ -275,8 +168,8 @@ def test_failing_trial_is_retried_and_report_regenerates(
         ablation={"algorithms": ["ppo"], "variants": ["baseline"], "seeds": [0]},
     )
     markers = tmp_path / "failed-once"
-    _finish(
-        _bidirpen(
+    finish(
+        bidirpen(
             "ablate",
             "--config",
             str(config),
@@ -288,8 +181,8 @@ def test_failing_trial_is_retried_and_report_regenerates(
     )
     assert len(list(markers.iterdir())) == 1, "the trial failed once"
     client = MlflowClient(tracking_uri=mlflow_server)
-    _, children = _children(client, "bidirpen-tests", "ablation")
-    mine = [c for c in children if _parent_name(client, c) == name]
+    _, children = job_runs(client, "bidirpen-tests", "ablation")
+    mine = [c for c in children if parent_name(client, c) == name]
     assert len(mine) == 1
     assert mine[0].info.status == "FINISHED"
     assert "evaluation/success_rate" in mine[0].data.metrics
@@ -320,7 +213,7 @@ def test_failing_trial_is_retried_and_report_regenerates(
     assert "Table I" in proc.stdout
     assert (tmp_path / "report" / "table_i.md").read_text().count("| PPO |") == 1
     assert (tmp_path / "report" / "heatmap_ppo.png").stat().st_size > 1000
-    parents, _ = _children(client, "bidirpen-tests", "ablation")
+    parents, _ = job_runs(client, "bidirpen-tests", "ablation")
     parent = next(p for p in parents if p.data.tags["bidirpen.name"] == name)
     artifacts = {a.path for a in client.list_artifacts(parent.info.run_id, "report")}
     assert "report/table_i.md" in artifacts

@@ -1,0 +1,133 @@
+"""Helpers shared by the integration and cluster tiers: `bidirpen` subprocesses, a real MLflow
+server on 127.0.0.1 and queries of the runs a job recorded there.
+
+(`tests/` is on sys.path because pytest inserts the directory of `tests/conftest.py`.)
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import subprocess
+import sys
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import yaml
+from mlflow.tracking import MlflowClient
+
+from bidirpen_ray.cluster.local import free_port
+from bidirpen_ray.tracking.tune_runs import TAG_JOB, TAG_TRIAL_ID
+
+#: A small GridMaze experiment: a few seconds per trial on one CPU.
+TINY = {
+    "env": {"name": "GridMaze-5x5-v0", "num_envs_per_env_runner": 2},
+    "algorithm": {
+        "train_batch_size": 500,
+        "minibatch_size": 250,
+        "num_epochs": 2,
+        "hidden_sizes": [32, 32],
+    },
+    "evaluation": {"episodes": 10},
+    "tracking": {"experiment_name": "bidirpen-tests"},
+}
+
+
+def write_experiment(path: Path, name: str, **sections: object) -> Path:
+    """Write the TINY experiment called `name`, with `sections` replacing its own, to `path`."""
+    data = {**TINY, "name": name, **sections}
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def bidirpen(*args: str, cwd: Path, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
+    """`python -m bidirpen_ray.cli ARGS` in its own process group, output captured."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "bidirpen_ray.cli", *args],
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "COLUMNS": "200", **(env or {})},
+        start_new_session=True,
+    )
+
+
+def finish(proc: subprocess.Popen[str], timeout: float = 600) -> tuple[str, str]:
+    """Wait for a `bidirpen` process; it must exit 0."""
+    out, err = proc.communicate(timeout=timeout)
+    assert proc.returncode == 0, err[-4000:]
+    return out, err
+
+
+@contextlib.contextmanager
+def mlflow_server(root: Path) -> Iterator[str]:
+    """A real `mlflow server` bound to 127.0.0.1 with a sqlite store and served artifacts."""
+    port = free_port()
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mlflow",
+            "server",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(port),
+            "--backend-store-uri",
+            f"sqlite:///{root / 'mlflow.db'}",
+            "--artifacts-destination",
+            str(root / "artifacts"),
+            "--workers",
+            "1",
+        ],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    uri = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 90
+    while True:
+        try:
+            with urllib.request.urlopen(f"{uri}/health", timeout=2) as response:
+                if response.status == 200:
+                    break
+        except OSError:
+            pass
+        if proc.poll() is not None or time.monotonic() > deadline:
+            proc.kill()
+            raise RuntimeError("mlflow server did not come up")
+        time.sleep(0.5)
+    try:
+        yield uri
+    finally:
+        os.killpg(proc.pid, signal.SIGTERM)
+        proc.wait(timeout=30)
+
+
+def job_runs(client: MlflowClient, experiment: str, job: str) -> tuple[list[Any], list[Any]]:
+    """(parent runs, trial runs) of every `job` ("tune" / "ablation") in an MLflow experiment."""
+    exp = client.get_experiment_by_name(experiment)
+    if exp is None:
+        return [], []
+    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    parents = [r for r in runs if TAG_JOB in r.data.tags and TAG_TRIAL_ID not in r.data.tags]
+    parents = [r for r in parents if r.data.tags[TAG_JOB] == job]
+    children = [r for r in runs if TAG_TRIAL_ID in r.data.tags and r.data.tags[TAG_JOB] == job]
+    return parents, children
+
+
+def parent_name(client: MlflowClient, child: Any) -> str:
+    """The `bidirpen.name` (experiment name) of a trial run's parent."""
+    parent_id = child.data.tags["mlflow.parentRunId"]
+    return str(client.get_run(parent_id).data.tags.get("bidirpen.name", ""))
+
+
+def runs_of(client: MlflowClient, experiment: str, job: str, name: str) -> list[Any]:
+    """The trial runs of the job called `name`."""
+    _, children = job_runs(client, experiment, job)
+    return [c for c in children if parent_name(client, c) == name]
