@@ -1,0 +1,134 @@
+"""SIGUSR1 / SIGTERM to a running `bidirpen ablate` (tune/preemption.py), against a real MLflow
+server: the signal stops the job with its trials checkpointed (exit 75), the parent run is KILLED,
+and `--auto-resume` continues every trial from its checkpoint to the end."""
+
+from __future__ import annotations
+
+import json
+import signal
+import time
+from pathlib import Path
+
+import pytest
+from mlflow.tracking import MlflowClient
+from support import bidirpen, finish, job_runs, runs_of, write_experiment
+
+from bidirpen_ray.tune.preemption import PREEMPTED_EXIT
+
+EXPERIMENT = "bidirpen-tests"
+
+
+def _results(trial_dir: Path) -> list[dict[str, object]]:
+    lines = (trial_dir / "result.json").read_text().splitlines()
+    return [json.loads(line) for line in lines if line.strip()]
+
+
+def _config(tmp_path: Path, name: str, concurrent: int) -> Path:
+    return write_experiment(
+        tmp_path / f"{name}.yaml",
+        name,
+        stop={"env_steps": 6000},  # 12 iterations of 500 steps
+        # No periodic checkpoints: any checkpoint before the end is the preemption's.
+        tune={"checkpoint_every": 1000, "storage_path": str(tmp_path / "ray_results")},
+        ablation={
+            "algorithms": ["ppo"],
+            "variants": ["baseline", "penalty_bidirectional"],
+            "seeds": [0],
+            "max_concurrent_trials": concurrent,
+        },
+    )
+
+
+def _args(config: Path, mlflow_server: str) -> tuple[str, ...]:
+    return ("ablate", "--config", str(config), "--tracking-uri", mlflow_server, "--auto-resume")
+
+
+def test_usr1_checkpoints_running_trials_and_auto_resume_continues_them(
+    mlflow_server: str, tmp_path: Path
+) -> None:
+    name, sig = "preempt-usr1", signal.SIGUSR1
+    storage = tmp_path / "ray_results"
+    config = _config(tmp_path, name, concurrent=2)
+    client = MlflowClient(tracking_uri=mlflow_server)
+    args = _args(config, mlflow_server)
+    proc = bidirpen(*args, cwd=tmp_path)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:  # both trials past their second iteration
+        runs = runs_of(client, EXPERIMENT, "ablation", name)
+        curves = [client.get_metric_history(r.info.run_id, "score") for r in runs]
+        if len(runs) == 2 and all(len(c) >= 2 for c in curves):
+            break
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        time.sleep(0.5)
+    else:
+        pytest.fail("the trials did not start in time")
+    proc.send_signal(sig)  # the driver only, as the batch script forwards it
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == PREEMPTED_EXIT, err[-3000:]
+    assert "--resume" in err
+    parents, _ = job_runs(client, EXPERIMENT, "ablation")
+    parent = next(p for p in parents if p.data.tags["bidirpen.name"] == name)
+    assert parent.info.status == "KILLED"
+    trial_dirs = sorted(p for p in (storage / f"ablation-{name}").iterdir() if p.is_dir())
+    trial_dirs = [p for p in trial_dirs if (p / "result.json").exists()]
+    assert len(trial_dirs) == 2
+    stopped_at = {}
+    for trial_dir in trial_dirs:
+        results = _results(trial_dir)
+        assert not any(r["trial_done"] for r in results), "a trial finished before the signal"
+        # The requested checkpoint: one, on a result flagged as such, after the signal.
+        checkpoints = sorted(trial_dir.glob("checkpoint_*"))
+        assert len(checkpoints) == 1, checkpoints
+        flagged = [r for r in results if r["preemption_checkpoint"]]
+        assert len(flagged) == 1
+        stopped_at[trial_dir.name] = int(flagged[0]["trial_iteration"])  # type: ignore[call-overload]
+
+    finish(bidirpen(*args, cwd=tmp_path))
+
+    runs = runs_of(client, EXPERIMENT, "ablation", name)
+    assert len(runs) == 2, "a trial got a second MLflow run"
+    for run in runs:
+        assert run.info.status == "FINISHED"
+        assert "evaluation/success_rate" in run.data.metrics
+    parents, _ = job_runs(client, EXPERIMENT, "ablation")
+    parent = next(p for p in parents if p.data.tags["bidirpen.name"] == name)
+    assert parent.info.status == "FINISHED"
+    for trial_dir in trial_dirs:
+        iterations = [int(r["trial_iteration"]) for r in _results(trial_dir)]  # type: ignore[call-overload]
+        assert iterations[-1] == 12
+        # Resumed from the requested checkpoint, not from iteration 0.
+        assert iterations.count(1) == 1, "a trial started over"
+        after = iterations[iterations.index(stopped_at[trial_dir.name]) + 1 :]
+        assert min(after) > stopped_at[trial_dir.name] - 1, after
+
+
+def test_sigterm_stops_at_once_and_loses_no_finished_trial(
+    mlflow_server: str, tmp_path: Path
+) -> None:
+    name = "preempt-term"
+    config = _config(tmp_path, name, concurrent=1)
+    client = MlflowClient(tracking_uri=mlflow_server)
+    args = _args(config, mlflow_server)
+    proc = bidirpen(*args, cwd=tmp_path)
+    deadline = time.monotonic() + 300
+    finished: list[str] = []
+    while time.monotonic() < deadline:  # the first trial done, the second one running
+        runs = runs_of(client, EXPERIMENT, "ablation", name)
+        finished = [r.info.run_id for r in runs if r.info.status == "FINISHED"]
+        if finished and len(runs) == 2:
+            break
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        time.sleep(0.5)
+    else:
+        pytest.fail("no trial finished in time")
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == PREEMPTED_EXIT, err[-3000:]
+
+    finish(bidirpen(*args, cwd=tmp_path))
+    runs = runs_of(client, EXPERIMENT, "ablation", name)
+    assert len(runs) == 2
+    assert all(r.info.status == "FINISHED" for r in runs)
+    # The trial finished before SIGTERM kept its run and was not trained or evaluated again.
+    assert len(client.get_metric_history(finished[0], "evaluation/success_rate")) == 1
+    assert len(client.get_metric_history(finished[0], "score")) == 12
