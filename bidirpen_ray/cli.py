@@ -496,7 +496,7 @@ CLUSTER_STATE_HELP = "Where the local cluster's state (ports, PIDs, logs) is kep
 
 @main.group()
 def cluster() -> None:
-    """A local multi-node Ray cluster on this machine (token auth, dashboard on 127.0.0.1)."""
+    """Ray clusters: a local multi-node one on this machine, or a Slurm batch script."""
 
 
 @cluster.command("up")
@@ -541,6 +541,172 @@ def cluster_down(state_dir: Path) -> None:
     except ClusterError as err:
         raise _user_error(str(err)) from None
     stdout.print(f"cluster down: {stopped} node processes stopped")
+
+
+@cluster.command("sbatch", context_settings={"ignore_unknown_options": True})
+@click.option("--nodes", type=click.IntRange(min=1), default=1, show_default=True)
+@click.option("--cpus-per-node", type=click.IntRange(min=1), default=2, show_default=True)
+@click.option("--gpus-per-node", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--time", "time_limit", default="01:00:00", show_default=True, help="Slurm --time.")
+@click.option("--partition", help="Slurm partition.")
+@click.option("--account", help="Slurm account.")
+@click.option("--job-name", default="bidirpen", show_default=True)
+@click.option(
+    "--shared",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Folder on the shared file system: Tune storage, job records, logs, tokens.",
+)
+@click.option(
+    "--mlflow-uri",
+    required=True,
+    help="MLflow tracking server the driver records into, e.g. http://mlflow.internal:5000.",
+)
+@click.option(
+    "--setup",
+    multiple=True,
+    help="A shell line run first on the node (e.g. 'module load python/3.11', "
+    "'source ~/venvs/bidirpen/bin/activate'); repeatable.",
+)
+@click.option(
+    "--signal-lead",
+    "signal_lead_s",
+    type=click.IntRange(min=60),
+    default=300,
+    show_default=True,
+    help="Seconds before the time limit when Slurm sends USR1 (checkpoint, stop, requeue).",
+)
+@click.option("--max-restarts", type=click.IntRange(min=0), default=3, show_default=True)
+@click.option(
+    "--bind",
+    type=click.Choice(["internal", "loopback"]),
+    default="internal",
+    show_default=True,
+    help="Address Ray nodes use: each node's internal address, or 127.0.0.1 (one-host runs).",
+)
+@click.option(
+    "--dashboard",
+    "dashboard_bind",
+    type=click.Choice(["loopback", "internal"]),
+    default="loopback",
+    show_default=True,
+    help="Where the dashboard / Jobs API listens on the head node.",
+)
+@click.option("--node-tmp", default="/tmp", show_default=True, help="Node-local temp root.")
+@click.option("--port-min", type=int, default=20000, show_default=True)
+@click.option("--port-slots", type=click.IntRange(min=1), default=20, show_default=True)
+@click.option("--out", type=click.Path(path_type=Path), help="Write here instead of stdout.")
+@click.argument("command", nargs=-1, required=True, type=click.UNPROCESSED)
+def cluster_sbatch(
+    nodes: int,
+    cpus_per_node: int,
+    gpus_per_node: int,
+    time_limit: str,
+    partition: str | None,
+    account: str | None,
+    job_name: str,
+    shared: Path,
+    mlflow_uri: str,
+    setup: tuple[str, ...],
+    signal_lead_s: int,
+    max_restarts: int,
+    bind: str,
+    dashboard_bind: str,
+    node_tmp: str,
+    port_min: int,
+    port_slots: int,
+    out: Path | None,
+    command: tuple[str, ...],
+) -> None:
+    """Render the Slurm batch script running COMMAND (`bidirpen tune|ablate ...`) on a Ray
+    cluster across the allocation; submit it with `sbatch`. See cluster/README.md."""
+    from bidirpen_ray.cluster.sbatch import SbatchError, SbatchSpec, render
+
+    spec = SbatchSpec(
+        command=list(command),
+        shared=shared,
+        mlflow_uri=mlflow_uri,
+        nodes=nodes,
+        cpus_per_node=cpus_per_node,
+        gpus_per_node=gpus_per_node,
+        time=time_limit,
+        partition=partition,
+        account=account,
+        job_name=job_name,
+        setup=list(setup),
+        signal_lead_s=signal_lead_s,
+        max_restarts=max_restarts,
+        bind=bind,
+        dashboard_bind=dashboard_bind,
+        node_tmp=node_tmp,
+        port_min=port_min,
+        port_slots=port_slots,
+    )
+    grace = None
+    try:
+        if "--config" in command[:-1]:
+            # The experiment is checked here, not an hour later on the cluster.
+            exp = _load(Path(command[command.index("--config") + 1]), (), [])
+            grace = exp.tune.preempt_grace_s
+        script = render(spec, grace)
+    except SbatchError as err:
+        raise _user_error(f"bidirpen cluster sbatch: {err}") from None
+    if out is None:
+        click.echo(script, nl=False)
+    else:
+        out.write_text(script)
+        out.chmod(0o700)
+        stdout.print(f"wrote {out}; submit it with: sbatch {out}")
+
+
+@cluster.command("record", hidden=True)
+@click.option("--file", "path", type=click.Path(path_type=Path), required=True)
+@click.option("--job-id", required=True)
+@click.option("--event", type=click.Choice(["start", "end"]), required=True)
+@click.option("--restart", type=int, default=0)
+@click.option("--commit")
+@click.option("--nodes")
+@click.option("--command")
+@click.option("--exit-status", type=int)
+@click.option("--outcome")
+def cluster_record(
+    path: Path,
+    job_id: str,
+    event: str,
+    restart: int,
+    commit: str | None,
+    nodes: str | None,
+    command: str | None,
+    exit_status: int | None,
+    outcome: str | None,
+) -> None:
+    """Append a start / end line to the jobs record (called by the batch script)."""
+    from bidirpen_ray.cluster.job_record import append
+
+    append(
+        path,
+        event,
+        job_id,
+        restart_count=restart,
+        git_commit=commit,
+        nodes=nodes,
+        command=command,
+        exit_status=exit_status,
+        outcome=outcome,
+    )
+
+
+@cluster.command("wait", hidden=True)
+@click.option("--address", required=True, help="GCS address HOST:PORT.")
+@click.option("--nodes", "count", type=click.IntRange(min=1), required=True)
+@click.option("--timeout", type=float, default=180.0, show_default=True)
+def cluster_wait(address: str, count: int, timeout: float) -> None:
+    """Wait until COUNT nodes of the cluster at ADDRESS are alive (called by the batch script)."""
+    from bidirpen_ray.cluster.nodes import wait_for_nodes
+
+    alive = wait_for_nodes(address, count, timeout)
+    if alive < count:
+        raise _user_error(f"only {alive} of {count} Ray nodes alive at {address}")
 
 
 @main.command("submit", context_settings={"ignore_unknown_options": True})
