@@ -6,6 +6,7 @@ unknown names) print one message and exit with status 2, without a traceback.
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import sys
@@ -543,6 +544,32 @@ def cluster_down(state_dir: Path) -> None:
     stdout.print(f"cluster down: {stopped} node processes stopped")
 
 
+@cluster.command("status")
+@click.option(
+    "--state-dir",
+    type=click.Path(path_type=Path),
+    default=Path(".bidirpen/cluster"),
+    show_default=True,
+    help=CLUSTER_STATE_HELP,
+)
+@click.option("--json", "as_json", is_flag=True, help="Print the nodes as JSON.")
+def cluster_status(state_dir: Path, as_json: bool) -> None:
+    """The local cluster's addresses and its alive nodes (index -> Ray node id)."""
+    from bidirpen_ray.cluster.local import ClusterError, node_ids, read_state
+
+    try:
+        state = read_state(state_dir)
+    except ClusterError as err:
+        raise _user_error(str(err)) from None
+    nodes = node_ids(state.dashboard_url)
+    if as_json:
+        click.echo(json.dumps({"dashboard_url": state.dashboard_url, "nodes": nodes}))
+        return
+    stdout.print(f"GCS {state.gcs_address}, Jobs API {state.dashboard_url}")
+    for index in range(len(state.pids)):
+        stdout.print(f"  node {index}: {nodes.get(index, 'not alive')}")
+
+
 @cluster.command("sbatch", context_settings={"ignore_unknown_options": True})
 @click.option("--nodes", type=click.IntRange(min=1), default=1, show_default=True)
 @click.option("--cpus-per-node", type=click.IntRange(min=1), default=2, show_default=True)
@@ -762,6 +789,21 @@ def jobs_list(address: str) -> None:
     for job in jobs.list_jobs(address):
         table.add_row(job["job_id"], job["status"], job["entrypoint"])
     stdout.print(table)
+
+
+@jobs_group.command("wait")
+@click.option("--address", required=True)
+@click.option("--timeout", type=float, default=3600.0, show_default=True)
+@click.argument("job_id")
+def jobs_wait(address: str, timeout: float, job_id: str) -> None:
+    """Wait for JOB_ID to end; print its status; exit 0 only if it SUCCEEDED (1 if it is still
+    running after TIMEOUT seconds or ended otherwise)."""
+    from bidirpen_ray.cluster import jobs
+
+    status = jobs.wait(address, job_id, timeout)
+    stdout.print(f"{job_id}: {status}")
+    if status != "SUCCEEDED":
+        raise click.exceptions.Exit(1)
 
 
 @jobs_group.command("logs")

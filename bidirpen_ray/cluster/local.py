@@ -133,6 +133,21 @@ def alive_nodes(dashboard_url: str) -> int:
         return 0
 
 
+def node_ids(dashboard_url: str) -> dict[int, str]:
+    """Alive nodes' Ray node ids by their index (the ``bidirpen_node_<i>`` resource)."""
+    os.environ["RAY_AUTH_MODE"] = "token"
+    from ray.util.state import list_nodes
+
+    out = {}
+    for node in list_nodes(address=dashboard_url, detail=True):
+        if node.state != "ALIVE":
+            continue
+        for name in node.resources_total:
+            if name.startswith("bidirpen_node_"):
+                out[int(name.removeprefix("bidirpen_node_"))] = str(node.node_id)
+    return out
+
+
 def up(
     state_dir: Path, *, workers: int = 1, cpus_per_node: int = 1, timeout: float = 180
 ) -> ClusterState:
@@ -173,6 +188,9 @@ def up(
                     [
                         f"--address={gcs}",
                         f"--num-cpus={cpus_per_node}",
+                        # Its own session folder: nodes sharing one would share runtime_resources,
+                        # and one node's clean-up would delete a job's working_dir under another.
+                        f"--temp-dir={temp_dir}-{i}",
                         f'--resources={{"bidirpen_node_{i}": 1}}',
                     ],
                     log,
@@ -220,5 +238,6 @@ def down(state_dir: Path, timeout: float = 60) -> int:
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(pid, signal.SIGKILL)
     (state_dir / STATE_FILE).unlink()
-    shutil.rmtree(state.temp_dir, ignore_errors=True)
+    for i in range(len(state.pids)):
+        shutil.rmtree(state.temp_dir if i == 0 else f"{state.temp_dir}-{i}", ignore_errors=True)
     return running

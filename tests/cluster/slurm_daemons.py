@@ -1,29 +1,41 @@
 """Start a real, throw-away Slurm cluster on this host for tests (munged + slurmctld + slurmd).
 
-Everything lives under a caller-given directory (config, keys, state, spool, logs); nothing in
-``/etc`` is read or written and no accounting database is used. Daemons bind their Slurm ports to
-free ports picked on 127.0.0.1 and the nodes are addressed as 127.0.0.1.
+Everything lives under a caller-given directory (config, munge key, state, spool, logs; Unix
+sockets go to a short ``/tmp/bpslurm-*`` directory when that path is too long); nothing in
+``/etc`` is read or written and there is no accounting database (``scontrol show job`` gives the
+final state, kept for ``MinJobAge=600`` s; ``log/jobcomp.txt`` records every job end). Ports are
+free ports picked on 127.0.0.1; with ``CommunicationParameters=NoCtldInAddrAny,NoInAddrAny``
+slurmctld, slurmd and srun listen on 127.0.0.1 only (when the host name resolves to it).
 
 Two nodes on one host
 ---------------------
-Debian's ``slurm-wlm`` 22.05 is built with ``--enable-multiple-slurmd``, so several slurmd can
-run on one host: each ``NodeName`` gets its own ``Port=``, ``NodeAddr=127.0.0.1`` and
-``NodeHostname=<hostname>``, and each slurmd is started as ``slurmd -N <name>``; spool, pid and log
-paths use ``%n``. :func:`multiple_slurmd_supported` probes for it (it looks for the
-multiple-slurmd-only code in the munge auth plugin); when it says no, :func:`slurm_cluster` falls
-back to one node named after the host with all the CPUs, and ``SlurmCluster.node_names`` has
-length 1.
+Debian's ``slurm-wlm`` 22.05.8 is built with ``--enable-multiple-slurmd``, so several slurmd run
+on one host: each ``NodeName`` (``bp-n1``, ``bp-n2`` ...) has its own ``Port=``,
+``NodeAddr=127.0.0.1`` and ``NodeHostname=<hostname>``, each slurmd is started as
+``slurmd -N <name>``, and spool, pid and log paths use ``%n``. :func:`multiple_slurmd_supported`
+probes the build; without it :func:`slurm_cluster` falls back to one node named after the host
+with all CPUs, so ``len(SlurmCluster.node_names) == 1``.
 
-Each node gets ``CPUs=1`` by default (this machine has 2 cores), so a ``--nodes=2`` job takes the
-whole cluster; pass ``cpus_per_node`` to overcommit (``SlurmdParameters=config_overrides`` makes
-slurmd report the configured, not the detected, hardware).
+CPUs per node default to ``os.cpu_count() // nodes`` (1 each on a 2-core machine): a
+``--nodes=2`` job then takes the whole cluster, and Slurm never hands out more CPUs than the
+host has. ``cpus_per_node`` overcommits (``SlurmdParameters=config_overrides`` makes slurmd
+report the configured, not the detected, hardware).
 
 Requeue
 -------
-Slurm holds a requeued job with ``BeginTime`` = requeue time + a delay (it waits for the job's
-credential to expire, ``AuthInfo=cred_expire``; default 120 s, minimum 5 s here since it is set
-in slurm.conf) before it can start again. :meth:`SlurmCluster.start_now` (``scontrol update
-JobId=<id> BeginTime=now``) skips that delay.
+Slurm gives a requeued job ``BeginTime`` = requeue time + ``cred_expire`` + 1 s (the revoked launch
+credential must expire first; 120 s by default, 5 s here via ``AuthInfo=cred_expire=5``, the
+minimum), so it restarts about 6 s after ``scontrol requeue`` (``sched_interval=1`` makes the
+scheduler notice at once; with the default 60 s it took about 20 s).
+:meth:`SlurmCluster.start_now` (``scontrol update JobId=<id> StartTime=now+2``) cuts that to
+about 2 s. Starting it in the very second of the requeue fails the job ("Job credential
+revoked").
+
+Teardown
+--------
+Jobs are cancelled, then slurmd, slurmctld and munged get SIGTERM (SIGKILL after 10 s). Every
+daemon, client and job started through :attr:`SlurmCluster.env` carries ``MARKER_ENV``; any such
+process still alive at the end (e.g. a job step that outlived slurmd) is killed.
 """
 
 from __future__ import annotations
@@ -45,7 +57,11 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
-SLURM_PLUGIN_DIR = Path("/usr/lib/x86_64-linux-gnu/slurm-wlm")
+SLURM_PLUGIN_DIRS = (
+    "/usr/lib/x86_64-linux-gnu/slurm-wlm",
+    "/usr/lib/*/slurm-wlm",
+    "/usr/lib64/slurm",
+)
 MARKER_ENV = "BIDIRPEN_SLURM_TEST_ROOT"
 """Set in every daemon's and client's environment, so teardown can find stray job processes."""
 
@@ -81,11 +97,14 @@ def multiple_slurmd_supported() -> bool:
     (accepting a replayed munge credential, which happens when several slurmd share a munged)
     leaves its log message in ``auth_munge.so``.
     """
-    plugin = SLURM_PLUGIN_DIR / "auth_munge.so"
-    try:
-        return b"expected in multiple slurmd mode" in plugin.read_bytes()
-    except OSError:
-        return False
+    for pattern in SLURM_PLUGIN_DIRS:
+        for plugin_dir in sorted(Path("/").glob(pattern.lstrip("/"))):
+            with contextlib.suppress(OSError):
+                return (
+                    b"expected in multiple slurmd mode"
+                    in (plugin_dir / "auth_munge.so").read_bytes()
+                )
+    return False
 
 
 def _which(name: str) -> str:
@@ -108,6 +127,13 @@ def _free_ports(count: int) -> list[int]:
     finally:
         for s in socks:
             s.close()
+
+
+def _resolves_to_loopback(hostname: str) -> bool:
+    try:
+        return socket.gethostbyname(hostname) == "127.0.0.1"
+    except OSError:
+        return False
 
 
 def _tail(path: Path, lines: int = 30) -> str:
@@ -195,7 +221,7 @@ class SlurmCluster:
         state: str | None = None
         while time.monotonic() < deadline:
             state = self.job_state(job_id)
-            if state in states:
+            if state is not None and state in states:
                 return state
             time.sleep(poll)
         raise TimeoutError(f"job {job_id} still {state} after {timeout}s (wanted {states})")
@@ -239,7 +265,7 @@ class SlurmCluster:
 
     def daemon_logs(self, lines: int = 30) -> str:
         """The tail of every daemon log (for error messages)."""
-        paths = [*sorted(self.log_dir.glob("*.log")), self.log_dir / "munged.out"]
+        paths = sorted([*self.log_dir.glob("*.log"), *self.log_dir.glob("*.out")])
         return "\n".join(_tail(p, lines) for p in paths)
 
 
@@ -257,9 +283,9 @@ def _write_slurm_conf(
     run_dir: Path,
     log_dir: Path,
     munge_socket: Path,
-    multiple: bool,
     extra_conf: Sequence[str],
 ) -> None:
+    """Write slurm.conf (plus an empty plugstack.conf) for the given nodes and ports."""
     lines = [
         f"ClusterName={cluster_name}",
         f"SlurmctldHost={hostname}(127.0.0.1)",
@@ -303,6 +329,13 @@ def _write_slurm_conf(
         "Waittime=0",
         "MessageTimeout=10",
     ]
+    if _resolves_to_loopback(hostname):
+        # Bind slurmctld, slurmd and srun to what the host name resolves to, not INADDR_ANY.
+        lines.append("CommunicationParameters=NoCtldInAddrAny,NoInAddrAny")
+    else:
+        log.warning(
+            "%s does not resolve to 127.0.0.1: Slurm daemons listen on all addresses", hostname
+        )
     lines.extend(extra_conf)
     for name, port in node_ports.items():
         lines.append(
@@ -313,11 +346,8 @@ def _write_slurm_conf(
         f"PartitionName={partition} Nodes={','.join(node_ports)} Default=YES"
         " MaxTime=INFINITE State=UP OverSubscribe=NO"
     )
-    if not multiple:
-        log.info("one slurmd per host: single-node cluster")
     path.write_text("\n".join(lines) + "\n")
     (path.parent / "plugstack.conf").write_text("")
-    (path.parent / "cgroup.conf").write_text("CgroupAutomount=no\nCgroupPlugin=cgroup/v1\n")
 
 
 class _Daemons:
@@ -501,7 +531,6 @@ def slurm_cluster(
         run_dir=run_dir,
         log_dir=log_dir,
         munge_socket=munge_socket,
-        multiple=multiple,
         extra_conf=extra_conf,
     )
     marker = str(root)

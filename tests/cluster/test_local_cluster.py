@@ -8,14 +8,18 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from mlflow.tracking import MlflowClient
+from support import runs_of, write_experiment
 
 NODE_PROBE = """
 import ray
@@ -104,3 +108,144 @@ def test_requests_without_the_cluster_token_are_refused(
 def test_token_file_is_readable_by_the_user_only(cluster: tuple[str, Path]) -> None:
     token = Path.home() / ".ray" / "auth_token"
     assert token.stat().st_mode & 0o077 == 0
+
+
+def _job_status(address: str, job_id: str, timeout: float, root: Path) -> str:
+    """`bidirpen jobs wait` (a client process of its own, as a user runs it)."""
+    proc = _bidirpen(
+        "jobs", "wait", "--address", address, "--timeout", str(timeout), job_id, cwd=root
+    )
+    return proc.stdout.strip().rsplit(" ", 1)[-1]
+
+
+def _job_logs(address: str, job_id: str, root: Path) -> str:
+    return _bidirpen("jobs", "logs", "--address", address, job_id, cwd=root).stdout[-3000:]
+
+
+def _node_ids(state: Path) -> dict[int, str]:
+    proc = _bidirpen("cluster", "status", "--state-dir", str(state), "--json", cwd=state.parent)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return {int(i): node for i, node in json.loads(proc.stdout)["nodes"].items()}
+
+
+def _tune_config(work: Path, name: str, storage: Path, env_steps: int = 3000) -> Path:
+    return write_experiment(
+        work / "experiment.yaml",
+        name,
+        stop={"env_steps": env_steps},
+        tune={
+            "num_samples": 2,
+            "max_concurrent_trials": 2,
+            "scheduler": "fifo",
+            "checkpoint_every": 1,
+            "max_failures": 2,
+            "storage_path": str(storage),
+            "search_space": {"penalty.rho": {"type": "loguniform", "low": 0.001, "high": 0.05}},
+        },
+        penalty={"enabled": True},
+    )
+
+
+def _submit(address: str, work: Path, root: Path, mlflow_server: str, *job: str) -> str:
+    proc = _bidirpen(
+        "submit",
+        "--address",
+        address,
+        "--working-dir",
+        str(work),
+        "--",
+        "bidirpen",
+        *job,
+        "--config",
+        "experiment.yaml",
+        "--tracking-uri",
+        mlflow_server,
+        cwd=root,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return next(x.split()[1] for x in proc.stdout.splitlines() if x.startswith("submitted"))
+
+
+def test_tune_job_through_the_jobs_api_runs_trials_on_both_nodes(
+    cluster: tuple[str, Path], mlflow_server: str
+) -> None:
+    address, root = cluster
+    work = root / "tune-job"
+    work.mkdir()
+    storage = root / "shared" / "ray_results"
+    _tune_config(work, "cluster-tune", storage)
+    job_id = _submit(address, work, root, mlflow_server, "tune")
+    status = _job_status(address, job_id, 600, root)
+    assert status == "SUCCEEDED", _job_logs(address, job_id, root)
+
+    finals = [
+        json.loads(p.read_text())
+        for p in (storage / "tune-cluster-tune" / "final_results").iterdir()
+    ]
+    assert len(finals) == 2
+    nodes = set(_node_ids(root / "state").values())
+    assert len(nodes) == 2
+    used = {f["ray_node_id"] for f in finals}
+    assert used == nodes, "the two trials did not run one on each node"
+    client = MlflowClient(tracking_uri=mlflow_server)
+    runs = runs_of(client, "bidirpen-tests", "tune", "cluster-tune")
+    assert len(runs) == 2
+    assert {r.data.tags["ray_node_id"] for r in runs} == nodes
+    assert all(r.info.status == "FINISHED" for r in runs)
+
+
+def test_killing_the_worker_node_mid_run_still_completes_every_trial(
+    tmp_path: Path, mlflow_server: str
+) -> None:
+    state = tmp_path / "state"
+    proc = _bidirpen("cluster", "up", "--workers", "1", "--state-dir", str(state), cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    recorded = json.loads((state / "cluster.json").read_text())
+    address = recorded["dashboard_url"]
+    try:
+        worker_id = _node_ids(state)[1]
+        work = tmp_path / "job"
+        work.mkdir()
+        storage = tmp_path / "shared" / "ray_results"
+        _tune_config(work, "cluster-failover", storage, env_steps=6000)
+        job_id = _submit(address, work, tmp_path, mlflow_server, "tune")
+        client = MlflowClient(tracking_uri=mlflow_server)
+        deadline = time.monotonic() + 300
+        on_worker = None
+        before: set[tuple[int, float]] = set()
+        while time.monotonic() < deadline and on_worker is None:
+            for run in runs_of(client, "bidirpen-tests", "tune", "cluster-failover"):
+                steps = client.get_metric_history(run.info.run_id, "score")
+                if run.data.tags.get("ray_node_id") == worker_id and len(steps) >= 3:
+                    on_worker = run
+                    before = {(m.step, m.value) for m in steps}
+            assert _job_status(address, job_id, 0, tmp_path) in ("PENDING", "RUNNING")
+            time.sleep(1.0)
+        assert on_worker is not None, "no trial ran three iterations on the worker node"
+        os.killpg(recorded["pids"][1], signal.SIGKILL)  # the worker node and its processes
+
+        status = _job_status(address, job_id, 900, tmp_path)
+        assert status == "SUCCEEDED", _job_logs(address, job_id, tmp_path)
+        runs = runs_of(client, "bidirpen-tests", "tune", "cluster-failover")
+        assert len(runs) == 2, "a trial got a second MLflow run"
+        for run in runs:
+            assert run.info.status == "FINISHED"
+            assert "evaluation/success_rate" in run.data.metrics
+        moved = client.get_run(on_worker.info.run_id)
+        assert moved.data.tags["ray_node_id"] != worker_id, "the trial did not move to the head"
+        # Nothing recorded is lost: the curve keeps what it had and continues to the end.
+        curve = client.get_metric_history(moved.info.run_id, "score")
+        assert before <= {(m.step, m.value) for m in curve}
+        assert max(m.step for m in curve) >= 6000
+        trial_dir = next(
+            p
+            for p in (storage / "tune-cluster-failover").iterdir()
+            if on_worker.data.tags["trial_name"] in p.name
+        )
+        iterations = [
+            json.loads(x)["trial_iteration"]
+            for x in (trial_dir / "result.json").read_text().splitlines()
+        ]
+        assert iterations.count(1) == 1, "the trial started over instead of resuming"
+    finally:
+        _bidirpen("cluster", "down", "--state-dir", str(state), cwd=tmp_path)
