@@ -678,6 +678,11 @@ def cluster_sbatch(
         script = render(spec, grace)
     except SbatchError as err:
         raise _user_error(f"bidirpen cluster sbatch: {err}") from None
+    try:
+        # Slurm opens --output before the script runs: its folder must exist at submission.
+        (shared / "logs").mkdir(parents=True, exist_ok=True, mode=0o700)
+    except OSError as err:
+        raise _user_error(f"bidirpen cluster sbatch: --shared {shared}: {err.strerror}") from None
     if out is None:
         click.echo(script, nl=False)
     else:

@@ -49,7 +49,10 @@ cat >"$job_dir/ray_node.sh" <<'NODE'
 # ray_node.sh head|worker: start this node's Ray process (blocks until stopped).
 set -euo pipefail
 role=$1
-index=${SLURM_NODEID:-0}
+# This node's index in the job's node list (SLURM_NODEID counts within the step, not the job).
+mapfile -t all < <(scontrol show hostnames "$SLURM_JOB_NODELIST")
+index=0
+for i in "${!all[@]}"; do [[ ${all[$i]} == "$SLURMD_NODENAME" ]] && index=$i; done
 if [[ $BP_BIND == loopback ]]; then ip=127.0.0.1; else ip=$(hostname --ip-address | awk '{print $1}'); fi
 b=$(( BP_PORT_BASE + 10 + index * BP_NODE_BLOCK ))
 tmp="$BP_NODE_TMP/bp$SLURM_JOB_ID.$index"  # short: Ray's socket paths must stay < 107 chars
