@@ -113,11 +113,13 @@ class PreemptionGuard(tune.Callback):
             return
         if self._requested_at is not None:
             return
+        # Set before anything slow: a second USR1 (`scancel --batch` signals the batch shell's
+        # children too, and the shell forwards its own) can run this handler again mid-way.
+        self._requested_at = time.monotonic()
         logger.warning(
             "SIGUSR1: asking every running trial to checkpoint, then stopping (grace %.0f s)",
             self.grace_s,
         )
-        self._requested_at = time.monotonic()
         tmp = self.request_file.with_suffix(".tmp")
         tmp.parent.mkdir(parents=True, exist_ok=True)
         tmp.write_text(json.dumps({"id": f"{os.getpid()}-{time.time():.6f}", "signal": name}))

@@ -101,7 +101,7 @@ def _submit(slurm: SlurmCluster, script: Path) -> int:
 
 
 def _job_log(shared: Path) -> str:
-    return "\n".join(p.read_text()[-4000:] for p in sorted((shared / "logs").glob("*.out")))
+    return "\n".join(p.read_text() for p in sorted((shared / "logs").glob("*.out")))
 
 
 def _git_commit() -> str:
@@ -120,7 +120,7 @@ def test_sbatch_runs_a_two_trial_tune_across_the_allocation(
     job_id = _submit(slurm, script)
     state = slurm.wait_job(job_id, timeout=600)
     log = _job_log(shared)
-    assert state == "COMPLETED", log
+    assert state == "COMPLETED", log[-4000:]
     assert f"Ray cluster of {nodes} nodes" in log
 
     finals = [
@@ -162,10 +162,12 @@ def test_usr1_checkpoints_requeues_and_the_requeued_run_resumes(
             len(client.get_metric_history(r.info.run_id, "score")) >= 2 for r in runs
         ):
             break
-        assert slurm.job_state(job_id) in ("PENDING", "RUNNING", "CONFIGURING"), _job_log(shared)
+        assert slurm.job_state(job_id) in ("PENDING", "RUNNING", "CONFIGURING"), _job_log(shared)[
+            -4000:
+        ]
         time.sleep(1.0)
     else:
-        pytest.fail("the trials did not start in time\n" + _job_log(shared))
+        pytest.fail("the trials did not start in time\n" + _job_log(shared)[-4000:])
     # Slurm's own delivery path of `#SBATCH --signal=B:USR1@lead`, now rather than near the limit.
     slurm.run(["scancel", "--batch", "--signal=USR1", str(job_id)], check=True)
 
@@ -176,13 +178,13 @@ def test_usr1_checkpoints_requeues_and_the_requeued_run_resumes(
             break
         time.sleep(0.5)
     else:
-        pytest.fail("the job did not requeue itself\n" + _job_log(shared))
+        pytest.fail("the job did not requeue itself\n" + _job_log(shared)[-4000:])
     slurm.wait_state(job_id, {"PENDING", "RUNNING", "COMPLETED"}, timeout=60)
     if slurm.job_state(job_id) == "PENDING":
         slurm.start_now(job_id)  # skip Slurm's requeue hold (cred_expire)
     state = slurm.wait_job(job_id, timeout=600)
     log = _job_log(shared)
-    assert state == "COMPLETED", log
+    assert state == "COMPLETED", log[-4000:]
     assert "USR1 received, forwarding to the driver" in log
 
     records = [r for r in job_record.read(shared / "jobs.jsonl") if r["job_id"] == str(job_id)]

@@ -4,6 +4,7 @@ records with the two fields the guard reads."""
 
 from __future__ import annotations
 
+import logging
 import os
 import pickle
 import signal
@@ -132,3 +133,28 @@ def test_guard_pickles_without_tunes_handler(tmp_path: Path, tune_stops: list[in
     copy = pickle.loads(pickle.dumps(guard))
     assert copy.request_file == guard.request_file
     assert copy._tune_handler is None
+
+
+def test_a_second_usr1_during_the_first_makes_no_second_request(
+    tmp_path: Path, tune_stops: list[int]
+) -> None:
+    guard = _guard(tmp_path)
+    seen: list[str | None] = []
+
+    class Reentrant(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            if not seen:
+                seen.append(None)
+                os.kill(os.getpid(), signal.SIGUSR1)  # arrives while the first is handled
+            seen.append(request_id(guard.request_file))
+
+    handler = Reentrant()
+    logging.getLogger("bidirpen_ray.tune.preemption").addHandler(handler)
+    try:
+        os.kill(os.getpid(), signal.SIGUSR1)
+    finally:
+        logging.getLogger("bidirpen_ray.tune.preemption").removeHandler(handler)
+    final = request_id(guard.request_file)
+    assert final is not None
+    # A trial polling meanwhile would have seen one request id only.
+    assert all(x in (None, final) for x in seen), seen
