@@ -6,8 +6,8 @@ state and returns, and ``Tuner.restore`` continues it. What it does not do is as
 trainable to checkpoint first, so every trial would lose the iterations since its last periodic
 checkpoint. :class:`PreemptionGuard` adds that step and nothing else (the stop itself stays Tune's):
 
-* **SIGUSR1** writes a request file in the experiment folder (shared storage, so trials on every
-  node see it). Each trial polls it after every iteration (:func:`checkpoint_requested`) and
+* **SIGUSR1** writes a request file beside the experiment folder (shared storage, so trials on
+  every node see it). Each trial polls it after every iteration (:func:`checkpoint_requested`) and
   reports a checkpoint once per request. When every trial that was running has checkpointed, or
   ``grace_s`` has passed, the guard calls Tune's own handler, which stops the run.
 * **SIGTERM** does not wait (Slurm sends SIGKILL ``KillWait`` seconds later): it calls Tune's
@@ -35,12 +35,21 @@ logger = logging.getLogger(__name__)
 
 #: Exit status of a job stopped by SIGUSR1 / SIGTERM with its state saved (BSD ``EX_TEMPFAIL``).
 PREEMPTED_EXIT = 75
-#: Name of the request file inside the experiment folder.
-REQUEST_FILE = "checkpoint_request.json"
+#: Suffix of the request file, a sibling of the experiment folder (see :func:`request_path`).
+REQUEST_SUFFIX = ".checkpoint_request.json"
 #: Trial config key of the request file's path.
 REQUEST_KEY = "checkpoint_request_file"
 #: Set on the result a trial reports with its requested checkpoint.
 CHECKPOINT_KEY = "preemption_checkpoint"
+
+
+def request_path(experiment_dir: Path) -> Path:
+    """Where the checkpoint request of the experiment at ``experiment_dir`` is written.
+
+    Beside the experiment folder, not in it: Tune keeps a driver-side staging copy of that folder
+    and syncs it over the storage copy, which would bring a deleted request back on resume.
+    """
+    return experiment_dir.parent / f"{experiment_dir.name}{REQUEST_SUFFIX}"
 
 
 def request_id(path: Path) -> str | None:

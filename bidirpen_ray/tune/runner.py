@@ -25,7 +25,7 @@ from ray import tune
 from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.tracking import tune_runs
-from bidirpen_ray.tune.preemption import REQUEST_FILE, REQUEST_KEY, PreemptionGuard
+from bidirpen_ray.tune.preemption import REQUEST_KEY, PreemptionGuard, request_path
 from bidirpen_ray.tune.search_space import VARIANT_KEY, experiment_for, to_tune_space
 from bidirpen_ray.tune.trainable import DONE_KEY, FINAL_RESULTS_KEY, SCORE, run_trial
 
@@ -77,7 +77,7 @@ def _trainable(exp: ExperimentConfig) -> Any:
 def _param_space(exp: ExperimentConfig, job: Job) -> dict[str, Any]:
     base = exp.model_dump(mode="json")
     results = str(experiment_path(exp, job) / "final_results")
-    request = str(experiment_path(exp, job) / REQUEST_FILE)
+    request = str(request_path(experiment_path(exp, job)))
     if job == "tune":
         return {
             "experiment": base,
@@ -98,9 +98,18 @@ def _param_space(exp: ExperimentConfig, job: Job) -> dict[str, Any]:
     }
 
 
+def trial_dirname(trial: Any) -> str:
+    """A trial's folder: its name (``run_trial_<id>``), without Tune's default suffix of every
+    config value (here the job's long file paths) and a timestamp."""
+    return str(trial)
+
+
 def _tune_config(exp: ExperimentConfig, job: Job) -> tune.TuneConfig:
     if job == "ablation":
-        return tune.TuneConfig(max_concurrent_trials=exp.ablation.max_concurrent_trials)
+        return tune.TuneConfig(
+            max_concurrent_trials=exp.ablation.max_concurrent_trials,
+            trial_dirname_creator=trial_dirname,
+        )
     import optuna
     from ray.tune.schedulers import ASHAScheduler, FIFOScheduler
     from ray.tune.search.optuna import OptunaSearch
@@ -119,6 +128,7 @@ def _tune_config(exp: ExperimentConfig, job: Job) -> tune.TuneConfig:
             scheduler=FIFOScheduler(),
             num_samples=t.num_samples,
             max_concurrent_trials=t.max_concurrent_trials,
+            trial_dirname_creator=trial_dirname,
         )
     searcher = OptunaSearch(metric=t.metric, mode=t.mode, sampler=sampler)
     scheduler: Any = (
@@ -137,6 +147,7 @@ def _tune_config(exp: ExperimentConfig, job: Job) -> tune.TuneConfig:
         max_concurrent_trials=t.max_concurrent_trials,
         metric=t.metric,
         mode=t.mode,
+        trial_dirname_creator=trial_dirname,
     )
 
 
@@ -187,7 +198,7 @@ def run_job(
         )
     if progress is not None:
         callbacks.append(progress)
-    guard = PreemptionGuard(path / REQUEST_FILE, exp.tune.preempt_grace_s)
+    guard = PreemptionGuard(request_path(path), exp.tune.preempt_grace_s)
     callbacks.append(guard)
     run_config = tune.RunConfig(
         name=path.name,

@@ -98,6 +98,8 @@ def test_usr1_checkpoints_running_trials_and_auto_resume_continues_them(
         assert iterations[-1] == 12
         # Resumed from the requested checkpoint, not from iteration 0.
         assert iterations.count(1) == 1, "a trial started over"
+        flags = [r["preemption_checkpoint"] for r in _results(trial_dir)]
+        assert sum(flags) == 1, "the resumed run checkpointed for the old request again"
         after = iterations[iterations.index(stopped_at[trial_dir.name]) + 1 :]
         assert min(after) > stopped_at[trial_dir.name] - 1, after
 
