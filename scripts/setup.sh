@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Fresh-machine set-up for bidirpen_ray; safe to re-run (every step checks before it acts).
 #   1. system packages (as root): software Vulkan (lavapipe, Mesa >= 23 from <codename>-backports)
-#      so ManiSkill/SAPIEN can build scenes on a machine without a GPU (shared/MACHINE.md);
+#      so ManiSkill/SAPIEN can build scenes on a machine without a GPU (shared/MACHINE.md), and
+#      Debian's slurm-wlm + munge for the Slurm tests (tests/cluster);
 #   2. a virtual environment (default .venv, override with BIDIRPEN_VENV);
 #   3. torch's CPU wheel first, then `pip install -e .[dev]`.
 # Set BIDIRPEN_SKIP_APT=1 to skip step 1 (e.g. when not root and the packages are present).
@@ -21,17 +22,24 @@ have_lavapipe() {
     [[ -n "$ver" ]] && dpkg --compare-versions "$ver" ge 23 && dpkg -s libvulkan1 >/dev/null 2>&1
 }
 
+have_slurm() {
+    command -v slurmctld >/dev/null 2>&1 && command -v slurmd >/dev/null 2>&1 \
+        && command -v munged >/dev/null 2>&1 && command -v sbatch >/dev/null 2>&1
+}
+
 install_system_packages() {
     if [[ "${BIDIRPEN_SKIP_APT:-0}" == 1 ]]; then
         log "BIDIRPEN_SKIP_APT=1: skipping system packages"
         return
     fi
-    if have_lavapipe; then
-        log "software Vulkan already installed"
+    if [[ $(id -u) -ne 0 ]] || ! command -v apt-get >/dev/null 2>&1; then
+        have_lavapipe || log "not root or no apt-get: install Mesa >= 23 'mesa-vulkan-drivers' and 'libvulkan1' yourself"
+        have_slurm || log "not root or no apt-get: tests/cluster's Slurm tests need 'slurm-wlm' and 'munge'"
         return
     fi
-    if [[ $(id -u) -ne 0 ]] || ! command -v apt-get >/dev/null 2>&1; then
-        log "not root or no apt-get: install Mesa >= 23 'mesa-vulkan-drivers' and 'libvulkan1' yourself"
+    install_slurm
+    if have_lavapipe; then
+        log "software Vulkan already installed"
         return
     fi
     local codename
@@ -51,6 +59,19 @@ install_system_packages() {
     DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${target_args[@]}" \
         mesa-vulkan-drivers libvulkan1 >/dev/null
     have_lavapipe || log "warning: Mesa is older than 23; ManiSkill tasks will not build on the CPU"
+}
+
+install_slurm() {
+    # Debian's Slurm and munge: the cluster tests start real daemons from them (tests/cluster).
+    # Their packaged services are not used (the tests write their own configs and keys).
+    if have_slurm; then
+        log "slurm-wlm and munge already installed"
+        return
+    fi
+    log "installing slurm-wlm and munge"
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+        slurm-wlm munge >/dev/null
 }
 
 add_backports_source() {

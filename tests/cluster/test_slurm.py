@@ -210,3 +210,39 @@ def test_usr1_checkpoints_requeues_and_the_requeued_run_resumes(
     parents, _ = job_runs(client, EXPERIMENT, "tune")
     parent = next(p for p in parents if p.data.tags["bidirpen.name"] == "slurm-usr1")
     assert parent.info.status == "FINISHED"
+
+
+def test_at_the_restart_cap_the_job_stops_and_a_resubmission_resumes(
+    slurm: SlurmCluster, mlflow_server: str, tmp_path: Path
+) -> None:
+    nodes = len(slurm.node_names)
+    script, shared = _render(
+        tmp_path, "slurm-cap", mlflow_server, nodes, env_steps=6000, max_restarts="0"
+    )
+    first = _submit(slurm, script)
+    client = MlflowClient(tracking_uri=mlflow_server)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:  # a trial past its second iteration
+        runs = runs_of(client, EXPERIMENT, "tune", "slurm-cap")
+        if any(len(client.get_metric_history(r.info.run_id, "score")) >= 2 for r in runs):
+            break
+        time.sleep(1.0)
+    else:
+        pytest.fail("the trials did not start in time\n" + _job_log(shared)[-4000:])
+    slurm.run(["scancel", "--batch", "--signal=USR1", str(first)], check=True)
+    assert slurm.wait_job(first, timeout=300) == "FAILED", "exit 75 is not a success"
+    records = [r for r in job_record.read(shared / "jobs.jsonl") if r["job_id"] == str(first)]
+    assert [(r["event"], r.get("outcome")) for r in records] == [
+        ("start", None),
+        ("end", "stopped"),
+    ]
+    assert records[1]["exit_status"] == 75
+
+    second = _submit(slurm, script)  # the user resubmits the same script
+    assert slurm.wait_job(second, timeout=600) == "COMPLETED", _job_log(shared)[-4000:]
+    runs = runs_of(client, EXPERIMENT, "tune", "slurm-cap")
+    assert len(runs) == 2, "a trial got a second MLflow run"
+    assert all(r.info.status == "FINISHED" for r in runs)
+    for trial_dir in (shared / "ray_results" / "tune-slurm-cap").glob("run_trial_*"):
+        results = [json.loads(x) for x in (trial_dir / "result.json").read_text().splitlines()]
+        assert [r["trial_iteration"] for r in results].count(1) == 1, "a trial started over"
