@@ -158,6 +158,7 @@ def render(spec: SbatchSpec, grace_s: float | None = None) -> str:
         "port_slots": str(spec.port_slots),
         "port_stride": str(spec.port_stride),
         "node_block": str(NODE_BLOCK),
+        "nodes_per_host": str(NODES_PER_HOST),
         "bind": spec.bind,
         "dashboard_bind": spec.dashboard_bind,
         "node_tmp": shlex.quote(spec.node_tmp),

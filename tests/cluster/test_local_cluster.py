@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -249,3 +250,17 @@ def test_killing_the_worker_node_mid_run_still_completes_every_trial(
         assert iterations.count(1) == 1, "the trial started over instead of resuming"
     finally:
         _bidirpen("cluster", "down", "--state-dir", str(state), cwd=tmp_path)
+
+
+def test_dashboard_listens_on_loopback_only(cluster: tuple[str, Path]) -> None:
+    address, _ = cluster
+    port = address.rsplit(":", 1)[1]
+    ss = shutil.which("ss")
+    if ss is None:
+        pytest.skip("iproute2's ss is not installed")
+    listening = subprocess.run(
+        [ss, "-ltnH", f"sport = :{port}"], capture_output=True, text=True, check=True
+    ).stdout.split()
+    local = [field for field in listening if field.endswith(f":{port}")]
+    assert local, f"nothing listens on port {port}"
+    assert all(addr.startswith("127.0.0.1:") for addr in local), local

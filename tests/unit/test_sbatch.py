@@ -63,7 +63,9 @@ def test_port_ranges_of_jobs_and_nodes_do_not_overlap() -> None:
     assert port_min + slots * stride <= 65535
     # Node i of a job uses [base + 10 + i * block, base + 10 + (i + 1) * block): inside the stride.
     block = int(re.search(r"BP_NODE_BLOCK=(\d+)", script).group(1))  # type: ignore[union-attr]
-    assert 10 + 8 * block <= stride
+    per_host = int(re.search(r"BP_NODES_PER_HOST=(\d+)", script).group(1))  # type: ignore[union-attr]
+    assert 10 + per_host * block <= stride
+    assert "(index % BP_NODES_PER_HOST) * BP_NODE_BLOCK" in script
 
 
 @pytest.mark.parametrize(

@@ -31,7 +31,7 @@ record --event start --restart "$restart" --commit "$commit" --nodes "$SLURM_JOB
 
 # --- ports: this job's own range, so jobs sharing a node do not collide ---
 export BP_PORT_BASE=$(( {{port_min}} + (SLURM_JOB_ID % {{port_slots}}) * {{port_stride}} ))
-export BP_NODE_BLOCK={{node_block}} BP_GCS_PORT=$BP_PORT_BASE
+export BP_NODE_BLOCK={{node_block}} BP_NODES_PER_HOST={{nodes_per_host}} BP_GCS_PORT=$BP_PORT_BASE
 export BP_DASHBOARD_PORT=$(( BP_PORT_BASE + 1 )) BP_CLIENT_PORT=$(( BP_PORT_BASE + 2 ))
 export BP_BIND={{bind}} BP_DASHBOARD_BIND={{dashboard_bind}} BP_NODE_TMP={{node_tmp}}
 export BP_GPUS={{gpus_per_node}}
@@ -54,7 +54,8 @@ mapfile -t all < <(scontrol show hostnames "$SLURM_JOB_NODELIST")
 index=0
 for i in "${!all[@]}"; do [[ ${all[$i]} == "$SLURMD_NODENAME" ]] && index=$i; done
 if [[ $BP_BIND == loopback ]]; then ip=127.0.0.1; else ip=$(hostname --ip-address | awk '{print $1}'); fi
-b=$(( BP_PORT_BASE + 10 + index * BP_NODE_BLOCK ))
+# Port block: nodes of one job share a host only up to BP_NODES_PER_HOST at a time.
+b=$(( BP_PORT_BASE + 10 + (index % BP_NODES_PER_HOST) * BP_NODE_BLOCK ))
 tmp="$BP_NODE_TMP/bp$SLURM_JOB_ID.$index"  # short: Ray's socket paths must stay < 107 chars
 trap 'rm -rf "$tmp"' EXIT
 args=(--block --node-ip-address="$ip" --num-cpus="${SLURM_CPUS_PER_TASK:-1}" --num-gpus="$BP_GPUS"
