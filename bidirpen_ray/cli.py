@@ -493,6 +493,13 @@ def quickstart_command(
 
 
 CLUSTER_STATE_HELP = "Where the local cluster's state (ports, PIDs, logs) is kept."
+_state_dir_option = click.option(
+    "--state-dir",
+    type=click.Path(path_type=Path),
+    default=Path(".bidirpen/cluster"),
+    show_default=True,
+    help=CLUSTER_STATE_HELP,
+)
 
 
 @main.group()
@@ -503,13 +510,7 @@ def cluster() -> None:
 @cluster.command("up")
 @click.option("--workers", type=click.IntRange(min=0), default=1, show_default=True)
 @click.option("--cpus-per-node", type=click.IntRange(min=1), default=1, show_default=True)
-@click.option(
-    "--state-dir",
-    type=click.Path(path_type=Path),
-    default=Path(".bidirpen/cluster"),
-    show_default=True,
-    help=CLUSTER_STATE_HELP,
-)
+@_state_dir_option
 def cluster_up(workers: int, cpus_per_node: int, state_dir: Path) -> None:
     """Start a head node and WORKERS worker nodes (separate Ray processes and resources)."""
     from bidirpen_ray.cluster.local import ClusterError, up
@@ -526,13 +527,7 @@ def cluster_up(workers: int, cpus_per_node: int, state_dir: Path) -> None:
 
 
 @cluster.command("down")
-@click.option(
-    "--state-dir",
-    type=click.Path(path_type=Path),
-    default=Path(".bidirpen/cluster"),
-    show_default=True,
-    help=CLUSTER_STATE_HELP,
-)
+@_state_dir_option
 def cluster_down(state_dir: Path) -> None:
     """Stop the nodes started by `bidirpen cluster up` (and only those)."""
     from bidirpen_ray.cluster.local import ClusterError, down
@@ -545,13 +540,7 @@ def cluster_down(state_dir: Path) -> None:
 
 
 @cluster.command("status")
-@click.option(
-    "--state-dir",
-    type=click.Path(path_type=Path),
-    default=Path(".bidirpen/cluster"),
-    show_default=True,
-    help=CLUSTER_STATE_HELP,
-)
+@_state_dir_option
 @click.option("--json", "as_json", is_flag=True, help="Print the nodes as JSON.")
 def cluster_status(state_dir: Path, as_json: bool) -> None:
     """The local cluster's addresses and its alive nodes (index -> Ray node id)."""

@@ -44,6 +44,23 @@ def write_experiment(path: Path, name: str, **sections: object) -> Path:
     return path
 
 
+def tune_experiment(path: Path, name: str, env_steps: int, **tune: object) -> Path:
+    """A 2-trial penalty-weight search (FIFO, both trials at once) of the TINY experiment."""
+    return write_experiment(
+        path,
+        name,
+        stop={"env_steps": env_steps},
+        tune={
+            "num_samples": 2,
+            "max_concurrent_trials": 2,
+            "scheduler": "fifo",
+            "search_space": {"penalty.rho": {"type": "loguniform", "low": 0.001, "high": 0.05}},
+            **tune,
+        },
+        penalty={"enabled": True},
+    )
+
+
 def bidirpen(*args: str, cwd: Path, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
     """`python -m bidirpen_ray.cli ARGS` in its own process group, output captured."""
     return subprocess.Popen(

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
-from support import runs_of, write_experiment
+from support import runs_of, tune_experiment
 
 NODE_PROBE = """
 import ray
@@ -130,20 +130,13 @@ def _node_ids(state: Path) -> dict[int, str]:
 
 
 def _tune_config(work: Path, name: str, storage: Path, env_steps: int = 3000) -> Path:
-    return write_experiment(
+    return tune_experiment(
         work / "experiment.yaml",
         name,
-        stop={"env_steps": env_steps},
-        tune={
-            "num_samples": 2,
-            "max_concurrent_trials": 2,
-            "scheduler": "fifo",
-            "checkpoint_every": 1,
-            "max_failures": 2,
-            "storage_path": str(storage),
-            "search_space": {"penalty.rho": {"type": "loguniform", "low": 0.001, "high": 0.05}},
-        },
-        penalty={"enabled": True},
+        env_steps,
+        checkpoint_every=1,
+        max_failures=2,
+        storage_path=str(storage),
     )
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from mlflow.tracking import MlflowClient
 from slurm_daemons import SlurmCluster, slurm_available, slurm_cluster
-from support import job_runs, runs_of, write_experiment
+from support import job_runs, runs_of, tune_experiment
 
 from bidirpen_ray.cluster import job_record
 
@@ -44,19 +44,12 @@ def _render(
     tmp_path: Path, name: str, mlflow_server: str, nodes: int, env_steps: int, **extra: str
 ) -> tuple[Path, Path]:
     shared = tmp_path / "shared"
-    config = write_experiment(
+    config = tune_experiment(
         tmp_path / f"{name}.yaml",
         name,
-        stop={"env_steps": env_steps},
-        tune={
-            "num_samples": 2,
-            "max_concurrent_trials": 2,
-            "scheduler": "fifo",
-            "checkpoint_every": 1000,  # the only checkpoints are the preemption's
-            "preempt_grace_s": 60,
-            "search_space": {"penalty.rho": {"type": "loguniform", "low": 0.001, "high": 0.05}},
-        },
-        penalty={"enabled": True},
+        env_steps,
+        checkpoint_every=1000,  # the only checkpoints are the preemption's
+        preempt_grace_s=60,
     )
     script = tmp_path / f"{name}.sbatch"
     options = [f"--{k.replace('_', '-')}={v}" for k, v in extra.items()]
@@ -102,6 +95,22 @@ def _submit(slurm: SlurmCluster, script: Path) -> int:
 
 def _job_log(shared: Path) -> str:
     return "\n".join(p.read_text() for p in sorted((shared / "logs").glob("*.out")))
+
+
+def _wait_until_both_trials_run(
+    slurm: SlurmCluster, job_id: int, client: MlflowClient, name: str, shared: Path
+) -> None:
+    """Until both trials of the job have reported two iterations to MLflow."""
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:
+        runs = runs_of(client, EXPERIMENT, "tune", name)
+        scores = [client.get_metric_history(r.info.run_id, "score") for r in runs]
+        if len(runs) == 2 and all(len(s) >= 2 for s in scores):
+            return
+        state = slurm.job_state(job_id)
+        assert state in ("PENDING", "RUNNING", "CONFIGURING"), _job_log(shared)[-4000:]
+        time.sleep(1.0)
+    pytest.fail("the trials did not start in time\n" + _job_log(shared)[-4000:])
 
 
 def _git_commit() -> str:
@@ -155,19 +164,7 @@ def test_usr1_checkpoints_requeues_and_the_requeued_run_resumes(
     )
     job_id = _submit(slurm, script)
     client = MlflowClient(tracking_uri=mlflow_server)
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:  # both trials past their second iteration
-        runs = runs_of(client, EXPERIMENT, "tune", "slurm-usr1")
-        if len(runs) == 2 and all(
-            len(client.get_metric_history(r.info.run_id, "score")) >= 2 for r in runs
-        ):
-            break
-        assert slurm.job_state(job_id) in ("PENDING", "RUNNING", "CONFIGURING"), _job_log(shared)[
-            -4000:
-        ]
-        time.sleep(1.0)
-    else:
-        pytest.fail("the trials did not start in time\n" + _job_log(shared)[-4000:])
+    _wait_until_both_trials_run(slurm, job_id, client, "slurm-usr1", shared)
     # Slurm's own delivery path of `#SBATCH --signal=B:USR1@lead`, now rather than near the limit.
     slurm.run(["scancel", "--batch", "--signal=USR1", str(job_id)], check=True)
 
@@ -221,14 +218,7 @@ def test_at_the_restart_cap_the_job_stops_and_a_resubmission_resumes(
     )
     first = _submit(slurm, script)
     client = MlflowClient(tracking_uri=mlflow_server)
-    deadline = time.monotonic() + 300
-    while time.monotonic() < deadline:  # a trial past its second iteration
-        runs = runs_of(client, EXPERIMENT, "tune", "slurm-cap")
-        if any(len(client.get_metric_history(r.info.run_id, "score")) >= 2 for r in runs):
-            break
-        time.sleep(1.0)
-    else:
-        pytest.fail("the trials did not start in time\n" + _job_log(shared)[-4000:])
+    _wait_until_both_trials_run(slurm, first, client, "slurm-cap", shared)
     slurm.run(["scancel", "--batch", "--signal=USR1", str(first)], check=True)
     assert slurm.wait_job(first, timeout=300) == "FAILED", "exit 75 is not a success"
     records = [r for r in job_record.read(shared / "jobs.jsonl") if r["job_id"] == str(first)]
