@@ -19,9 +19,9 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
                 item.add_marker(getattr(pytest.mark, tier))
 
 
-@pytest.fixture(scope="session")
+@pytest.fixture(scope="module")
 def mlflow_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    """A real MLflow tracking server on 127.0.0.1 (sqlite store), shared by the session."""
+    """A real MLflow tracking server on 127.0.0.1 (sqlite store), one per test module."""
     from support import mlflow_server as start_server
 
     with start_server(tmp_path_factory.mktemp("mlflow-server")) as uri:

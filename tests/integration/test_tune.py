@@ -57,6 +57,8 @@ def test_two_trial_tune_is_recorded_in_the_server(mlflow_server: str, tmp_path: 
 
     client = MlflowClient(tracking_uri=mlflow_server)
     parents, children = job_runs(client, "bidirpen-tests", "tune")
+    parents = [p for p in parents if p.data.tags["bidirpen.name"] == "tune-two"]
+    children = [c for c in children if parent_name(client, c) == "tune-two"]
     assert len(parents) == 1
     parent = parents[0]
     assert parent.info.status == "FINISHED"
