@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 import subprocess
 import sys
@@ -23,9 +24,13 @@ from support import job_runs, runs_of, tune_experiment
 
 from bidirpen_ray.cluster import job_record
 
-pytestmark = pytest.mark.skipif(
-    not slurm_available(), reason="slurm-wlm / munge not installed (scripts/setup.sh installs them)"
-)
+pytestmark = [
+    pytest.mark.skipif(
+        not slurm_available(),
+        reason="slurm-wlm / munge not installed (scripts/setup.sh does, as root)",
+    ),
+    pytest.mark.skipif(os.geteuid() != 0, reason="slurmd runs as root (CI does)"),
+]
 logger = logging.getLogger(__name__)
 REPO = Path(__file__).resolve().parents[2]
 EXPERIMENT = "bidirpen-tests"
