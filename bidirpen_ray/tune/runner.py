@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -228,12 +229,16 @@ def run_job(
         )
     status = "FAILED"
     PreemptionGuard.active = None
+    # Tune (SIGUSR1) and the guard (SIGUSR1, SIGTERM) install handlers for the run only.
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGUSR1, signal.SIGTERM)}
     try:
         grid = tuner.fit()
         # A restored run uses the guard pickled with its first run's callbacks.
         guard = PreemptionGuard.active or guard
         status = "KILLED" if guard.interrupted else "FAILED" if grid.num_errors else "FINISHED"
     finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
         if parent_id is not None:
             tune_runs.finish_parent(exp.tracking.tracking_uri, parent_id, status)
     trials = []

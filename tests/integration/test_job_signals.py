@@ -134,3 +134,25 @@ def test_sigterm_stops_at_once_and_loses_no_finished_trial(
     # The trial finished before SIGTERM kept its run and was not trained or evaluated again.
     assert len(client.get_metric_history(finished[0], "evaluation/success_rate")) == 1
     assert len(client.get_metric_history(finished[0], "score")) == 12
+
+
+def test_signal_handlers_are_the_callers_again_after_the_job(
+    ray_local: None, tmp_path: Path
+) -> None:
+    from bidirpen_ray.config import load_config
+    from bidirpen_ray.tune.runner import run_job
+
+    config = write_experiment(
+        tmp_path / "handlers.yaml",
+        "handlers",
+        stop={"env_steps": 500},
+        tune={"storage_path": str(tmp_path / "ray_results")},
+        ablation={"algorithms": ["ppo"], "variants": ["baseline"], "seeds": [0]},
+        tracking={"enabled": False},
+    )
+    before = {s: signal.getsignal(s) for s in (signal.SIGUSR1, signal.SIGTERM)}
+    result = run_job(load_config(config), "ablation")
+    assert not result.interrupted
+    assert [t.status for t in result.trials] == ["done"]
+    # SIGTERM after the job must not be swallowed by the finished run's guard.
+    assert {s: signal.getsignal(s) for s in before} == before
