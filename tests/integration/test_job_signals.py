@@ -95,13 +95,13 @@ def test_usr1_checkpoints_running_trials_and_auto_resume_continues_them(
     assert parent.info.status == "FINISHED"
     for trial_dir in trial_dirs:
         iterations = [int(r["trial_iteration"]) for r in _results(trial_dir)]  # type: ignore[call-overload]
-        assert iterations[-1] == 12
-        # Resumed from the requested checkpoint, not from iteration 0.
-        assert iterations.count(1) == 1, "a trial started over"
-        flags = [r["preemption_checkpoint"] for r in _results(trial_dir)]
-        assert sum(flags) == 1, "the resumed run checkpointed for the old request again"
-        after = iterations[iterations.index(stopped_at[trial_dir.name]) + 1 :]
-        assert min(after) > stopped_at[trial_dir.name] - 1, after
+        # One run of 1..12: resumed from the requested checkpoint, neither started over nor
+        # repeating iterations (Tune's record of the trial continues from that checkpoint).
+        assert iterations == list(range(1, 13)), iterations
+        flagged = [
+            int(r["trial_iteration"]) for r in _results(trial_dir) if r["preemption_checkpoint"]
+        ]  # type: ignore[call-overload]
+        assert flagged == [stopped_at[trial_dir.name]], "the resumed run checkpointed again"
 
 
 def test_sigterm_stops_at_once_and_loses_no_finished_trial(
