@@ -11,6 +11,7 @@ from collections.abc import Callable
 from typing import Any
 
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
+from ray.tune import PlacementGroupFactory
 from ray.tune.registry import register_env
 
 from bidirpen_ray.algorithms.callbacks import EpisodeOutcomeCallback
@@ -111,6 +112,21 @@ ALGORITHM_BUILDERS: dict[str, str] = {
 }
 
 
+def trial_resources(exp: ExperimentConfig) -> PlacementGroupFactory:
+    """What one run of ``exp`` holds on a Ray cluster, as RLlib itself computes it.
+
+    One bundle for the trial's own process (1 CPU: the driver, with the local EnvRunner and the
+    local learner when ``num_env_runners`` / ``num_learners`` are 0), then one bundle per remote
+    EnvRunner and per remote learner (1 CPU each). Tune reserves the bundles as one placement
+    group, so a trial's EnvRunners and learners may sit on other nodes than its driver.
+    """
+    config = build_algorithm_config(exp)
+    resources = config.algo_class.default_resource_request(config)
+    if not isinstance(resources, PlacementGroupFactory):  # old API stack only
+        raise TypeError(f"unexpected resource request {resources!r}")
+    return resources
+
+
 def algorithm_builder(name: str) -> Callable[[ExperimentConfig], AlgorithmConfig]:
     """The builder registered for ``name``; ``ValueError`` listing the known names otherwise."""
     try:
@@ -141,7 +157,7 @@ def build_algorithm_config(exp: ExperimentConfig) -> AlgorithmConfig:
             num_env_runners=exp.algorithm.num_env_runners,
             num_envs_per_env_runner=exp.env.num_envs_per_env_runner,
         )
-        .learners(num_learners=0)
+        .learners(num_learners=exp.algorithm.num_learners)
         .callbacks(callbacks)
         .debugging(seed=exp.seed, log_level="WARN")
         .reporting(metrics_num_episodes_for_smoothing=100)

@@ -209,7 +209,14 @@ class AlgorithmConfig(_Section):
         f"RLlib's state-dependent σ (starts near 1) and its default init; 'auto': "
         f"{CONTINUOUS_INITIAL_LOG_STD} on ManiSkill tasks (continuous), None on the grid.",
     )
-    num_env_runners: Annotated[int, Field(ge=0)] = 0
+    num_env_runners: Annotated[int, Field(ge=0)] = Field(
+        0,
+        description="Remote EnvRunner actors (1 CPU each); 0 samples in the trial's own process.",
+    )
+    num_learners: Annotated[int, Field(ge=0)] = Field(
+        0,
+        description="Remote Learner actors (1 CPU each); 0 updates in the trial's own process.",
+    )
     sac: SACConfig = Field(default_factory=SACConfig)
     rlpd: RLPDConfig = Field(default_factory=RLPDConfig)
     lagrangian: LagrangianConfig = Field(default_factory=LagrangianConfig)

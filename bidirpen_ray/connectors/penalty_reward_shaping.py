@@ -89,6 +89,7 @@ class PenaltyRewardShaping(ConnectorV2):
             episode.custom_data[_SHAPED] = True
             shaped = penalties.adjusted_rewards(raw, p_t, rho=self.penalty["rho"])
             if self.shape_rewards:
+                give_writable_rewards(episode)
                 with warnings.catch_warnings():
                     # RLlib checks a numpy scalar against the reward Box on every set_rewards,
                     # which gymnasium answers with a "Casting input x" warning per episode.
@@ -107,6 +108,23 @@ class PenaltyRewardShaping(ConnectorV2):
             for key, value in components.items():
                 metrics.log_value(key, value, window=1)
         return batch
+
+
+def give_writable_rewards(episode: Any) -> bool:
+    """Make ``episode``'s reward buffer writable, copying only that buffer; True if it copied.
+
+    Episodes that reach a learner through Ray's object store (remote EnvRunners, a remote
+    learner) are unpickled zero-copy: their numpy arrays are read-only views of the object
+    store, and ``set_rewards`` would fail with "assignment destination is read-only". Only the
+    rewards are written here, so only their ``[lookback + T]`` floats are copied; observations,
+    actions and infos stay shared with the object store.
+    """
+    buffer = episode.rewards
+    data = buffer.data
+    if isinstance(data, np.ndarray) and not data.flags.writeable:
+        buffer.data = data.copy()
+        return True
+    return False
 
 
 def episode_penalties(

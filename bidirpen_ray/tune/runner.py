@@ -22,7 +22,9 @@ from pathlib import Path
 from typing import Any, Literal
 
 from ray import tune
+from ray.tune import PlacementGroupFactory
 
+from bidirpen_ray.config.bridge import trial_resources
 from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.tracking import tune_runs
@@ -69,10 +71,16 @@ def experiment_path(exp: ExperimentConfig, job: Job) -> Path:
 
 
 def _trainable(exp: ExperimentConfig) -> Any:
-    # One trial = one CPU-bound training process; EnvRunners run inside it (num_env_runners 0)
-    # or get their own CPUs.
-    cpus = 1 + exp.algorithm.num_env_runners
-    return tune.with_resources(run_trial, {"cpu": cpus})
+    # Each trial reserves RLlib's own placement group for its config: 1 CPU for the trial's
+    # process, 1 per remote EnvRunner and per remote learner (bridge.trial_resources). A single
+    # bundle of 1 + n CPUs would leave the trial's EnvRunner actors no room inside its placement
+    # group (they wait forever). Per trial, since a search may vary the counts.
+    def resources(trial_config: dict[str, Any]) -> PlacementGroupFactory:
+        return trial_resources(
+            experiment_for(trial_config["experiment"], trial_config.get("params") or {})
+        )
+
+    return tune.with_resources(run_trial, resources)
 
 
 def _param_space(exp: ExperimentConfig, job: Job) -> dict[str, Any]:
