@@ -31,7 +31,7 @@ from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.tracking.mlflow_run import flatten, git_commit
 from bidirpen_ray.tune.search_space import experiment_for
-from bidirpen_ray.tune.trainable import HOSTNAME_KEY, NODE_ID_KEY, REPLAYED_KEY
+from bidirpen_ray.tune.trainable import NODE_ID_KEY, PLACEMENT_KEYS, REPLAYED_KEY
 
 logger = logging.getLogger(__name__)
 
@@ -125,7 +125,7 @@ class TrialRunRecorder(tune.Callback):
         self.job = job
         self._client: MlflowClient | None = None
         self._runs: dict[str, str] = {}
-        self._nodes: dict[str, str] = {}
+        self._nodes: dict[str, dict[str, str]] = {}
 
     @property
     def client(self) -> MlflowClient:
@@ -194,12 +194,12 @@ class TrialRunRecorder(tune.Callback):
         run_id = self._child_run(trial)
         if result.get(REPLAYED_KEY):
             return  # the same final result was logged before the driver died
-        node = result.get(NODE_ID_KEY)
-        if node and self._nodes.get(trial.trial_id) != node:
-            # Where the trial runs (it moves to another node after a node failure).
-            self._nodes[trial.trial_id] = str(node)
-            self.client.set_tag(run_id, NODE_ID_KEY, str(node))
-            self.client.set_tag(run_id, HOSTNAME_KEY, str(result.get(HOSTNAME_KEY, "")))
+        # Where the trial and its remote actors run (they move after a node failure).
+        placement = {key: str(result[key]) for key in PLACEMENT_KEYS if key in result}
+        if result.get(NODE_ID_KEY) and self._nodes.get(trial.trial_id) != placement:
+            self._nodes[trial.trial_id] = placement
+            for key, value in placement.items():
+                self.client.set_tag(run_id, key, value)
         step = int(result.get("env_steps", result.get("training_iteration", 0)))
         timestamp = int(1000 * float(result.get("timestamp", 0)))
         values = _finite(

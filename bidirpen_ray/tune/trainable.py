@@ -43,6 +43,12 @@ ITERATION_KEY = "trial_iteration"
 #: Reported every iteration: the Ray node the trial runs on (and its host), for cluster runs.
 NODE_ID_KEY = "ray_node_id"
 HOSTNAME_KEY = "hostname"
+#: Reported every iteration: the Ray nodes of the trial's remote EnvRunners and remote learners
+#: (comma-separated node ids, one per actor; empty when they run inside the trial's process).
+ENV_RUNNER_NODES_KEY = "env_runner_node_ids"
+LEARNER_NODES_KEY = "learner_node_ids"
+#: The placement keys, tagged on the trial's MLflow run (``tracking.tune_runs``).
+PLACEMENT_KEYS = (NODE_ID_KEY, HOSTNAME_KEY, ENV_RUNNER_NODES_KEY, LEARNER_NODES_KEY)
 #: Env var for fault-injection tests: a trial whose params match fails once, before training.
 FAIL_ONCE_ENV = "BIDIRPEN_FAIL_ONCE_DIR"
 
@@ -86,6 +92,19 @@ def _penalty_cost(values: dict[str, float]) -> float:
     return 0.0
 
 
+def _node_id(_actor: Any = None) -> str:
+    return str(ray.get_runtime_context().get_node_id())
+
+
+def remote_placement(algo: Any) -> dict[str, str]:
+    """Where ``algo``'s remote EnvRunners and learners run, as comma-separated node ids."""
+    runners = algo.env_runner_group.foreach_env_runner(_node_id, local_env_runner=False)
+    learners: list[str] = []
+    if not algo.learner_group.is_local:
+        learners = [r.get() for r in algo.learner_group.foreach_learner(_node_id)]
+    return {ENV_RUNNER_NODES_KEY: ",".join(runners), LEARNER_NODES_KEY: ",".join(learners)}
+
+
 def run_trial(config: dict[str, Any]) -> None:
     """Tune entry point.
 
@@ -124,7 +143,7 @@ def run_trial(config: dict[str, Any]) -> None:
     request = Path(config[REQUEST_KEY]) if config.get(REQUEST_KEY) else None
     answered: set[str] = set()
     where = {
-        NODE_ID_KEY: ray.get_runtime_context().get_node_id(),
+        NODE_ID_KEY: _node_id(),
         HOSTNAME_KEY: socket.gethostname(),
     }
     try:
@@ -146,6 +165,8 @@ def run_trial(config: dict[str, Any]) -> None:
                 CHECKPOINT_KEY: False,
                 ITERATION_KEY: iteration,
                 **where,
+                # Asked every iteration: restarted EnvRunners may come back on other nodes.
+                **remote_placement(algo),
             }
             if done:
                 module = algo.get_module()

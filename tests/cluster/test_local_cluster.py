@@ -19,8 +19,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+import yaml
 from mlflow.tracking import MlflowClient
 from support import runs_of, tune_experiment
+
+from bidirpen_ray.tune.trainable import ENV_RUNNER_NODES_KEY, LEARNER_NODES_KEY
 
 NODE_PROBE = """
 import ray
@@ -257,3 +260,62 @@ def test_dashboard_listens_on_loopback_only(cluster: tuple[str, Path]) -> None:
     local = [field for field in listening if field.endswith(f":{port}")]
     assert local, f"nothing listens on port {port}"
     assert all(addr.startswith("127.0.0.1:") for addr in local), local
+
+
+def test_tune_trials_sample_on_remote_env_runners_side_by_side(
+    tmp_path: Path, mlflow_server: str
+) -> None:
+    """Two trials with ``num_env_runners=1`` each: RLlib's placement group per trial (1 CPU for
+    the trial, 1 for its EnvRunner) lets both run at once on 2 nodes x 2 CPUs, each sampling on
+    its own remote EnvRunner actor (the path where episodes cross Ray's object store)."""
+    state = tmp_path / "state"
+    proc = _bidirpen(
+        "cluster", "up", "--workers", "1", "--cpus-per-node", "2", "--state-dir", str(state),
+        cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    address = json.loads((state / "cluster.json").read_text())["dashboard_url"]
+    try:
+        work = tmp_path / "job"
+        work.mkdir()
+        storage = tmp_path / "shared" / "ray_results"
+        config = _tune_config(work, "cluster-remote-runners", storage, env_steps=3000)
+        data = yaml.safe_load(config.read_text())
+        data["algorithm"]["num_env_runners"] = 1
+        config.write_text(yaml.safe_dump(data))
+        job_id = _submit(address, work, tmp_path, mlflow_server, "tune")
+        status = _job_status(address, job_id, 600, tmp_path)
+        assert status == "SUCCEEDED", _job_logs(address, job_id, tmp_path)
+
+        nodes = set(_node_ids(state).values())
+        experiment = storage / "tune-cluster-remote-runners"
+        finals = [json.loads(p.read_text()) for p in (experiment / "final_results").iterdir()]
+        assert len(finals) == 2
+        for final in finals:
+            runners = final[ENV_RUNNER_NODES_KEY].split(",")
+            assert len(runners) == 1, final[ENV_RUNNER_NODES_KEY]
+            assert runners[0] in nodes, final[ENV_RUNNER_NODES_KEY]
+            assert final[LEARNER_NODES_KEY] == ""
+            assert final["env_steps"] >= 3000
+            assert 0 <= final["evaluation/success_rate"] <= 1
+
+        # Both trials were training at the same time (their reporting periods overlap).
+        periods = []
+        for trial_dir in (p for p in experiment.iterdir() if p.name.startswith("run_trial_")):
+            stamps = [
+                json.loads(x)["timestamp"]
+                for x in (trial_dir / "result.json").read_text().splitlines()
+            ]
+            periods.append((min(stamps), max(stamps)))
+        assert len(periods) == 2
+        (a_start, a_end), (b_start, b_end) = periods
+        assert a_start < b_end, f"trials ran one after the other: {periods}"
+        assert b_start < a_end, f"trials ran one after the other: {periods}"
+
+        client = MlflowClient(tracking_uri=mlflow_server)
+        runs = runs_of(client, "bidirpen-tests", "tune", "cluster-remote-runners")
+        assert len(runs) == 2
+        assert all(r.data.tags[ENV_RUNNER_NODES_KEY] in nodes for r in runs)
+        assert all(r.info.status == "FINISHED" for r in runs)
+    finally:
+        _bidirpen("cluster", "down", "--state-dir", str(state), cwd=tmp_path)

@@ -105,16 +105,16 @@ def recomputed_step_penalty(
 
 
 def recomputed_rewards(
-    episode: dict[str, Any], exp: ExperimentConfig, shaped: bool
+    episode: dict[str, Any], exp: ExperimentConfig
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(rewards the learner should train on, p_t) of one arrived episode."""
+    """(raw rewards r_t, p_t) of one arrived episode, from its infos."""
     infos, actions = episode["infos"], episode["actions"]
     n = len(actions)
     raw = np.array([1.0 if infos[t + 1]["success"] else 0.0 for t in range(n)])
     p_t = np.array(
         [recomputed_step_penalty(infos[t], infos[t + 1], actions[t], exp) for t in range(n)]
     )
-    return (raw - RHO * p_t if shaped else raw), p_t
+    return raw, p_t
 
 
 def run_with_probe(exp: ExperimentConfig) -> tuple[list[dict[str, Any]], Any, dict[str, float]]:
@@ -166,13 +166,13 @@ def test_learner_trains_on_exactly_the_shaped_rewards(
         episodes, batch = record["episodes"], record["batch"]
         expected, costs = [], []
         for episode in episodes:
-            rewards, p_t = recomputed_rewards(episode, exp, shaped)
+            raw, p_t = recomputed_rewards(episode, exp)
+            rewards = raw - RHO * p_t if shaped else raw
             penalties_seen.append(p_t)
             reverse_seen |= bool(episode["infos"][0]["is_reverse"])
             if on_policy:
                 # The episode as the EnvRunner recorded it: unshaped rewards.
-                np.testing.assert_allclose(episode["rewards"], rewards if not shaped else
-                                           rewards + RHO * p_t, rtol=0, atol=1e-6)
+                np.testing.assert_allclose(episode["rewards"], raw, rtol=0, atol=1e-6)
                 # PPO pads each episode with one bootstrap row (reward 0, masked out).
                 rewards, p_t = np.append(rewards, 0.0), np.append(p_t, 0.0)
             expected.append(rewards)
@@ -204,7 +204,9 @@ def test_learner_trains_on_exactly_the_shaped_rewards(
                 gamma=gamma,
                 lambda_=lam,
             )
-            np.testing.assert_allclose(batch[COST_VALUE_TARGETS], cost_targets, rtol=1e-5, atol=1e-5)
+            np.testing.assert_allclose(
+                batch[COST_VALUE_TARGETS], cost_targets, rtol=1e-5, atol=1e-5
+            )
         else:
             assert COST_VALUE_TARGETS not in batch
 
