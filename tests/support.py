@@ -148,3 +148,45 @@ def runs_of(client: MlflowClient, experiment: str, job: str, name: str) -> list[
     """The trial runs of the job called `name`."""
     _, children = job_runs(client, experiment, job)
     return [c for c in children if parent_name(client, c) == name]
+
+
+def success_over_seeds(
+    config: Path | None,
+    overrides: list[str],
+    *,
+    algorithm: str,
+    variants: list[str],
+    seeds: list[int],
+    storage: Path,
+) -> dict[str, dict[int, float]]:
+    """Final evaluation success (the protocol's episodes) per variant and seed of one algorithm.
+
+    Runs variants x seeds as one ablation job (`bidirpen ablate`'s path: Tune, two trials at a
+    time on the two CPUs), without MLflow. A learning test asserts on these rates over several
+    seeds, never on one: RL on CPU diverges between processor kinds.
+    """
+    from bidirpen_ray.config import load_config
+    from bidirpen_ray.tune.runner import run_job
+
+    exp = load_config(
+        config,
+        [
+            *overrides,
+            "tracking.enabled=false",
+            f"tune.storage_path={storage}",
+            f"ablation.algorithms=[{algorithm}]",
+            f"ablation.variants={list(variants)}",
+            f"ablation.seeds={list(seeds)}",
+            "ablation.max_concurrent_trials=2",
+        ],
+    )
+    result = run_job(exp, "ablation")
+    rates: dict[str, dict[int, float]] = {variant: {} for variant in variants}
+    for trial in result.trials:
+        assert trial.status == "done", trial
+        assert trial.evaluated, trial
+        assert trial.last["evaluation/episodes"] == exp.evaluation.episodes, trial.last
+        rates[str(trial.params["variant"])][int(trial.params["seed"])] = float(trial.score or 0)
+    for variant, by_seed in rates.items():
+        assert sorted(by_seed) == sorted(seeds), (variant, by_seed)
+    return rates
