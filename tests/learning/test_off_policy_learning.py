@@ -39,4 +39,3 @@ def test_penalty_bidirectional_sac_solves_the_5x5_maze_over_seeds(
         storage=tmp_path,
     )["penalty_bidirectional"]
     assert statistics.mean(rates.values()) >= THRESHOLD, rates
-
