@@ -30,3 +30,4 @@ typecheck:
 bench:            ## benchmarks; results go into docs/benchmarks.md by hand, with the command
 	$(PY) scripts/bench_penalties.py
 	$(PY) scripts/bench_penalty_overhead.py
+	$(PY) scripts/bench_learner_connector.py
