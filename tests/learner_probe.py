@@ -54,10 +54,7 @@ class RecordEpisodesIn(ConnectorV2):
                     "actions": np.array(ep.get_actions(), copy=True),
                     "rewards": np.array(ep.get_rewards(), dtype=np.float64, copy=True),
                     "terminated": bool(ep.is_terminated),
-                    "rewards_writeable": bool(
-                        getattr(ep.rewards.data, "flags", None) is None
-                        or ep.rewards.data.flags.writeable
-                    ),
+                    "rewards_writeable": bool(np.asarray(ep.rewards.data).flags.writeable),
                 }
             )
         self.sink.append({"episodes": received})

@@ -165,6 +165,7 @@ def success_over_seeds(
     time on the two CPUs), without MLflow. A learning test asserts on these rates over several
     seeds, never on one: RL on CPU diverges between processor kinds.
     """
+    from bidirpen_ray import metrics
     from bidirpen_ray.config import load_config
     from bidirpen_ray.tune.runner import run_job
 
@@ -185,8 +186,9 @@ def success_over_seeds(
     for trial in result.trials:
         assert trial.status == "done", trial
         assert trial.evaluated, trial
-        assert trial.last["evaluation/episodes"] == exp.evaluation.episodes, trial.last
-        rates[str(trial.params["variant"])][int(trial.params["seed"])] = float(trial.score or 0)
+        assert trial.last[metrics.EVAL_EPISODES] == exp.evaluation.episodes, trial.last
+        assert trial.score is not None, trial
+        rates[str(trial.params["variant"])][int(trial.params["seed"])] = float(trial.score)
     for variant, by_seed in rates.items():
         assert sorted(by_seed) == sorted(seeds), (variant, by_seed)
     return rates

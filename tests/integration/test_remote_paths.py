@@ -117,7 +117,7 @@ def recomputed_rewards(
     return raw, p_t
 
 
-def run_with_probe(exp: ExperimentConfig) -> tuple[list[dict[str, Any]], Any, dict[str, float]]:
+def run_with_probe(exp: ExperimentConfig) -> tuple[list[dict[str, Any]], Any]:
     """Train until the learner recorded an update (≤ MAX_STEPS env steps); evaluate the policy."""
     algo = build_algorithm_config(exp).build_algo()
     try:
@@ -126,7 +126,6 @@ def run_with_probe(exp: ExperimentConfig) -> tuple[list[dict[str, Any]], Any, di
         assert [r.get() for r in group.foreach_learner(learner_probe.install)] == [True]
         steps = 0
         records: list[dict[str, Any]] = []
-        result: dict[str, Any] = {}
         while steps < MAX_STEPS:
             result = algo.train()
             steps = result["env_runners"][metrics.RLLIB_ENV_STEPS_LIFETIME]
@@ -143,7 +142,7 @@ def run_with_probe(exp: ExperimentConfig) -> tuple[list[dict[str, Any]], Any, di
     finally:
         algo.stop()
     assert records, f"the learner never trained within {MAX_STEPS} env steps"
-    return records, evaluation, result
+    return records, evaluation
 
 
 @pytest.mark.parametrize("placement", list(PLACEMENTS))
@@ -153,7 +152,7 @@ def test_learner_trains_on_exactly_the_shaped_rewards(
     ray_local: None, algorithm: str, variant: str, placement: str
 ) -> None:
     exp = experiment(algorithm, variant, placement)
-    records, evaluation, last = run_with_probe(exp)
+    records, evaluation = run_with_probe(exp)
     assert evaluation.episodes == 3
     assert math.isfinite(evaluation.episode_length_mean)
     shaped = exp.penalty.enabled and algorithm != "ppo_lagrangian"
@@ -213,9 +212,8 @@ def test_learner_trains_on_exactly_the_shaped_rewards(
     # The checks above could fail: detours were penalised, and (bidirectional) reverse
     # episodes reached the learner.
     assert np.concatenate(penalties_seen).max() > 0.0
-    assert reverse_seen is exp.curriculum.bidirectional or algorithm == "rlpd"
+    assert reverse_seen is exp.curriculum.bidirectional
     if placement == "remote_env_runner" and on_policy:
         # What made the old code crash: the episodes arrived with read-only rewards.
         arrived = [e["rewards_writeable"] for r in records for e in r["episodes"]]
         assert not any(arrived), "episodes from a remote EnvRunner arrived writable"
-    assert last["env_runners"][metrics.RLLIB_ENV_STEPS_LIFETIME] > 0

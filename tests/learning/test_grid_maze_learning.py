@@ -9,7 +9,7 @@ recorded in MLflow, see the issue 11 closing note):
 
 * baseline: 1.00 on each of seeds 0-4;
 * penalty + bidirectional: seeds 0-9 gave 0.41, 0.90, 0.90, 0.96, 0.52, 0.25, 0.85, 0.88, 0.72,
-  0.43 (mean 0.68, sd 0.24); seeds 0-2 here: mean 0.74. On an AMD EPYC VM seed 0 gave 0.99.
+  0.43 (mean 0.68, sample sd 0.26); seeds 0-2 here: mean 0.74. On an AMD EPYC VM seed 0 gave 0.99.
   The stochastic training policy's forward success at the end was 1.0 in 7 of those 10 runs
   (0.97, 0.75, 0.45 in the others); the deterministic (argmax) evaluation policy runs into the
   time limit from some start cells (mean evaluation episode length 40.8 at 0.41 success, 15.2 at
