@@ -4,8 +4,8 @@ PY := $(VENV)/bin/python
 
 .PHONY: setup test test-unit test-fast lint format typecheck bench
 
-setup:            ## fresh-machine set-up (system packages, venv, editable install)
-	bash scripts/setup.sh
+setup:            ## everything the tests need (as root: Vulkan, Slurm; venv, editable install + dev)
+	bash scripts/setup.sh --all
 
 test:             ## the README's test command: lint, types, every tier
 	bash scripts/test.sh

@@ -6,20 +6,34 @@ unknown names) print one message and exit with status 2, without a traceback.
 
 from __future__ import annotations
 
+import contextlib
+import importlib
 import json
 import logging
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 from rich.console import Console
 from rich.logging import RichHandler
-from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+from rich.markup import escape
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from bidirpen_ray.config import VARIANTS, ConfigError, ExperimentConfig, config_to_yaml, load_config
+from bidirpen_ray import metrics
+from bidirpen_ray.config import (
+    ALGORITHM_NAMES,
+    VARIANTS,
+    ConfigError,
+    ExperimentConfig,
+    config_to_yaml,
+    load_config,
+)
+
+if TYPE_CHECKING:
+    from bidirpen_ray.training import TrainingRun
 
 console = Console(stderr=True)
 stdout = Console()
@@ -27,6 +41,18 @@ logger = logging.getLogger("bidirpen_ray")
 
 CONFIG_HELP = "Experiment YAML (see tune_configs/); defaults are used without one."
 SET_HELP = "Override one field, e.g. --set penalty.omega_f=0.7 (repeatable; value parsed as YAML)."
+
+
+#: Levels of the libraries' own loggers without ``--verbose`` (start-up banners, schema
+#: migrations, per-trial lines are noise then). Log levels are the CLI's choice alone.
+QUIET_LEVELS: dict[str, int] = {
+    "ray": logging.ERROR,
+    "ray.rllib": logging.ERROR,
+    "ray.tune": logging.ERROR,
+    "mlflow": logging.WARNING,
+    "alembic": logging.WARNING,
+    "optuna": logging.WARNING,
+}
 
 
 def _setup_logging(verbose: bool) -> None:
@@ -38,12 +64,22 @@ def _setup_logging(verbose: bool) -> None:
     # Ray prints its own start-up banners to the terminal; keep them for --verbose.
     if not verbose:
         os.environ.setdefault("RAY_DEDUP_LOGS", "1")
-        for name in ("ray", "ray.rllib", "ray.tune", "mlflow", "alembic"):
-            logging.getLogger(name).setLevel(logging.ERROR)
+        _quiet_libraries()
+
+
+def _quiet_libraries(*modules: str) -> None:
+    """Without ``--verbose``, set :data:`QUIET_LEVELS`, after importing ``modules`` (the libraries
+    the command is about to use): Ray, MLflow and Optuna each reset their logger at import."""
+    if logging.getLogger().isEnabledFor(logging.INFO):
+        return  # --verbose
+    for module in modules:
+        importlib.import_module(module)
+    for name, level in QUIET_LEVELS.items():
+        logging.getLogger(name).setLevel(level)
 
 
 def _user_error(message: str) -> click.exceptions.Exit:
-    console.print(f"[bold red]error:[/] {message}", highlight=False, soft_wrap=True)
+    console.print(f"[bold red]error:[/] {escape(message)}", highlight=False, soft_wrap=True)
     return click.exceptions.Exit(2)
 
 
@@ -51,6 +87,18 @@ def _load(config: Path | None, overrides: tuple[str, ...], extra: list[str]) -> 
     try:
         return load_config(config, [*extra, *overrides])
     except ConfigError as err:
+        raise _user_error(str(err)) from None
+
+
+def _require_installed(exp: ExperimentConfig) -> None:
+    """A ManiSkill task without the ``[maniskill]`` extra is a user error before anything runs
+    (the default set-up installs only what the grid maze needs; README "ManiSkill3 tasks")."""
+    from bidirpen_ray.envs.maniskill_extra import ManiSkillNotInstalledError
+    from bidirpen_ray.envs.registry import require_installed
+
+    try:
+        require_installed(exp.env.name)
+    except ManiSkillNotInstalledError as err:
         raise _user_error(str(err)) from None
 
 
@@ -68,13 +116,18 @@ def main(verbose: bool) -> None:
 @main.command()
 @click.option("--config", "config", type=click.Path(path_type=Path), help=CONFIG_HELP)
 @click.option("--set", "overrides", multiple=True, metavar="KEY=VALUE", help=SET_HELP)
-@click.option("--algo", help="Algorithm (algorithm.name).")
+@click.option("--algo", type=click.Choice(ALGORITHM_NAMES), help="Algorithm (algorithm.name).")
 @click.option(
     "--variant",
     type=click.Choice(list(VARIANTS)),
     help="Table I configuration: sets penalty.enabled and curriculum.bidirectional.",
 )
-@click.option("--env", "env_name", help="Task name (env.name); `bidirpen envs` lists them.")
+@click.option(
+    "--env",
+    "env_name",
+    metavar="NAME",
+    help="Task (env.name): a name `bidirpen envs` lists, or any ManiSkill3 task id.",
+)
 @click.option("--seed", type=int, help="Experiment seed.")
 @click.option("--env-steps", type=int, help="Stop after this many sampled env steps.")
 @click.option("--tracking-uri", help="MLflow tracking URI (default: sqlite:///mlflow.db here).")
@@ -97,47 +150,26 @@ def train(
     """
     extra = _flag_overrides(algo, variant, env_name, seed, env_steps, tracking_uri, no_tracking)
     exp = _load(config, overrides, extra)
-    _preflight(exp)
+    _require_installed(exp)
 
-    from bidirpen_ray.training import IterationReport
-    from bidirpen_ray.training import train as run_training
+    from bidirpen_ray.cli_progress import TrainProgress
+    from bidirpen_ray.training import IterationReport, TrainingRun
 
+    _quiet_libraries(*(["mlflow"] if exp.tracking.enabled else []))
+    run = TrainingRun(exp)
+    _preflight(run)
     console.print(
         f"[bold]train[/] {exp.algorithm.name} · {exp.variant} · {exp.env.name} · seed {exp.seed}"
         f" · {exp.stop.env_steps:,} env steps"
     )
-    columns = (
-        TextColumn("[progress.description]{task.description}"),
-        BarColumn(),
-        TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
-        TextColumn("return {task.fields[ret]}"),
-        TextColumn("success {task.fields[success]}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-    )
-    with _tracking(exp) as recorder, Progress(*columns, console=console) as progress:
-        task = progress.add_task("training", total=exp.stop.env_steps, ret="-", success="-")
+    with _tracking(exp) as recorder, TrainProgress(console, exp.stop.env_steps) as progress:
 
         def on_iteration(report: IterationReport) -> None:
-            progress.update(
-                task,
-                completed=min(report.env_steps, exp.stop.env_steps),
-                ret=f"{report.episode_return_mean:.3f}",
-                success=f"{report.success_rate:.2f}",
-            )
+            progress.update(report)
             if recorder is not None:
                 recorder.log_metrics(report.metrics, step=report.env_steps)
-            logger.info(
-                "iteration %d: %d env steps, return %.3f, success %.2f (%.1fs)",
-                report.iteration,
-                report.env_steps,
-                report.episode_return_mean,
-                report.success_rate,
-                report.seconds,
-            )
 
-        result = run_training(exp, on_iteration=on_iteration)
-        progress.update(task, description="evaluating")
+        result = run.train(on_iteration)
         if recorder is not None:
             last_step = result.history[-1].env_steps if result.history else 0
             recorder.log_metrics(result.evaluation.as_metrics(), step=last_step)
@@ -192,27 +224,27 @@ def _flag_overrides(
     return extra
 
 
-def _preflight(exp: ExperimentConfig) -> None:
-    """Build the trial env once before Ray starts, so env/penalty mismatches are user errors."""
-    from bidirpen_ray.config.bridge import env_config_for
-    from bidirpen_ray.curriculum.callback import CURRICULUM_KEY
-    from bidirpen_ray.demos.cache import ensure_demos
+def _preflight(run: TrainingRun) -> None:
+    """The run's preparation step (its demos, once) and one build of its training env, before Ray
+    starts, so a missing demo file or an env / penalty mismatch is a user error."""
+    from bidirpen_ray.config.demos import needs_demos
     from bidirpen_ray.demos.motion_planning import DemoGenerationError
-    from bidirpen_ray.envs.factory import make_training_env
 
+    exp = run.exp
+    spinner = (
+        console.status(f"preparing {exp.env.name} demos")
+        if needs_demos(exp)
+        else contextlib.nullcontext()
+    )
     try:
-        env_config = env_config_for(exp)
-        if env_config[CURRICULUM_KEY]:
-            with console.status(f"preparing {exp.env.name} demos"):
-                ensure_demos(exp)
-        env = make_training_env(env_config)
+        with spinner:
+            run.prepare(check_env=True)
     except (ValueError, DemoGenerationError) as err:
         raise _user_error(f"config error: {err}") from None
     except RuntimeError as err:
         if "Vulkan" in str(err):
             raise _user_error(str(err)) from None
         raise
-    env.close()
 
 
 class _NoTracking:
@@ -235,7 +267,7 @@ def _print_learning_progress(history: list[Any]) -> None:
     if not history:
         return
     table = Table(title="Learning progress (training episodes, last 100)")
-    pointer_key = "env_runners/curriculum/reverse/mean_relative_pointer"
+    pointer_key = metrics.curriculum_key(metrics.REVERSE_MEAN_RELATIVE_POINTER)
     curriculum = pointer_key in history[-1].metrics
     names = ["iteration", "env steps", "return", "success rate", "seconds"]
     if curriculum:
@@ -266,7 +298,7 @@ def _print_learning_progress(history: list[Any]) -> None:
     stdout.print(table)
 
 
-_SOLVED_KEY = "env_runners/curriculum/reverse/solved_fraction"
+_SOLVED_KEY = metrics.curriculum_key(metrics.REVERSE_SOLVED_FRACTION)
 
 
 def _load_job_config(
@@ -274,6 +306,7 @@ def _load_job_config(
 ) -> ExperimentConfig:
     extra = _flag_overrides(None, None, None, None, None, tracking_uri, no_tracking)
     exp = _load(config, overrides, extra)
+    _require_installed(exp)
     from bidirpen_ray.tune.search_space import check_search_space
 
     try:
@@ -314,10 +347,10 @@ def _run_job(
     config: Path | None,
     best_out: Path | None = None,
 ) -> Any:
+    from bidirpen_ray.cli_progress import TrialProgress
     from bidirpen_ray.demos.motion_planning import DemoGenerationError
     from bidirpen_ray.training import ensure_ray
     from bidirpen_ray.tune.preemption import PREEMPTED_EXIT
-    from bidirpen_ray.tune.progress import TrialProgress
     from bidirpen_ray.tune.runner import can_resume, experiment_path, run_job
 
     if job == "ablation":
@@ -328,6 +361,9 @@ def _run_job(
     if auto_resume and not resume:
         resume = can_resume(exp, job)  # type: ignore[arg-type]
         logger.info("--auto-resume: %s", "resuming" if resume else "nothing to resume, starting")
+    _quiet_libraries(
+        "ray.rllib", "ray.tune", "optuna", *(["mlflow"] if exp.tracking.enabled else [])
+    )
     ensure_ray()
     try:
         result = run_job(
@@ -855,7 +891,13 @@ def demos_generate(
     One demo per reset seed; a seed whose plan fails is reported and the next one is tried.
     """
     from bidirpen_ray.demos.motion_planning import DemoGenerationError, generate_demos
+    from bidirpen_ray.envs.maniskill_extra import ManiSkillNotInstalledError, require_maniskill
+    from bidirpen_ray.envs.vulkan import VulkanUnavailableError
 
+    try:
+        require_maniskill(f"generating demos of {env_id}")
+    except ManiSkillNotInstalledError as err:
+        raise _user_error(str(err)) from None
     with Progress(
         TextColumn("{task.description}"),
         BarColumn(),
@@ -880,7 +922,7 @@ def demos_generate(
                 overwrite=overwrite,
                 on_attempt=on_attempt,
             )
-        except (ValueError, DemoGenerationError) as err:
+        except (ValueError, DemoGenerationError, VulkanUnavailableError) as err:
             raise _user_error(str(err)) from None
     stdout.print(
         f"{len(report.saved_seeds)} demos of {env_id} -> {report.h5_path} "
@@ -936,12 +978,13 @@ def config_validate(files: tuple[Path, ...]) -> None:
     failed = 0
     for path in files:
         try:
-            load_config(path)
+            exp = load_config(path)
         except ConfigError as err:
             failed += 1
-            console.print(f"[red]✗[/] {err}", highlight=False, soft_wrap=True)
+            console.print(f"[red]✗[/] {escape(str(err))}", highlight=False, soft_wrap=True)
         else:
-            console.print(f"[green]✓[/] {path}", highlight=False)
+            note = escape(f"{path}{_extra_note(exp.env.name)}")
+            console.print(f"[green]✓[/] {note}", highlight=False, soft_wrap=True)
     if failed:
         raise click.exceptions.Exit(2)
 
@@ -953,7 +996,9 @@ def envs() -> None:
     Any other ManiSkill3 task id also works as env.name (generic features tcp_pos, qpos).
     """
     from bidirpen_ray.envs.maniskill import DEFAULT_DEVIATION_FEATURES, feature_table
+    from bidirpen_ray.envs.maniskill_extra import maniskill_installed
     from bidirpen_ray.envs.registry import ENV_REGISTRY
+    from bidirpen_ray.envs.vulkan import INSTALL_COMMAND
 
     table = Table(title="Registered tasks")
     table.add_column("name")
@@ -968,6 +1013,27 @@ def envs() -> None:
             features = f"{', '.join(default)} | {', '.join(rest)}"
         table.add_row(entry.name, entry.family, entry.description, features)
     stdout.print(table)
+    if not maniskill_installed():
+        stdout.print(
+            "The maniskill tasks need the [maniskill] extra (mani-skill, sapien), which is not "
+            f"installed here: `{INSTALL_COMMAND}` installs it.",
+            markup=False,
+            highlight=False,
+        )
+
+
+def _extra_note(env_name: str) -> str:
+    """For ``config validate``: a note when a valid config's ManiSkill task cannot run here."""
+    from bidirpen_ray.envs.maniskill_extra import maniskill_installed
+    from bidirpen_ray.envs.registry import get_entry
+    from bidirpen_ray.envs.vulkan import INSTALL_COMMAND
+
+    if get_entry(env_name).family != "maniskill" or maniskill_installed():
+        return ""
+    return (
+        f" (valid; running {env_name} needs the [maniskill] extra, not installed here: "
+        f"`{INSTALL_COMMAND}`)"
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,13 +1,16 @@
-"""Metric-key constants shared by callbacks, learners, Tune, MLflow export and reports.
+"""Metric-key constants shared by callbacks, learners, Tune, MLflow export, reports and the CLI.
 
-One module, so a renamed metric cannot silently split a learning curve in two.
+One module, so a renamed metric cannot silently split a learning curve in two: every result key
+this package writes or reads (RLlib's, Tune's, the trial's own) is named here and nowhere else.
 Keys logged by RLlib callbacks end up under ``env_runners/`` in a training result;
 ``result_key`` gives that full path.
 """
 
 from __future__ import annotations
 
+#: Top-level sections of an RLlib training result (EnvRunner side, learner side).
 ENV_RUNNERS = "env_runners"
+LEARNERS = "learners"
 
 #: Fraction of training episodes that ended in success (last-step ``success`` flag).
 SUCCESS_RATE = "success_rate"
@@ -42,7 +45,7 @@ RLPD_BATCH_DEMO_FRACTION = "rlpd/batch_demo_fraction"
 RLPD_CRITIC_UPDATES = "rlpd/critic_updates"
 RLPD_ACTOR_UPDATES = "rlpd/actor_updates"
 
-#: Evaluation protocol results (DESIGN.md "Experiment protocol").
+#: Evaluation protocol results (§V; README "Method").
 EVAL_SUCCESS_RATE = "evaluation/success_rate"
 EVAL_RETURN_MEAN = "evaluation/return_mean"
 EVAL_EPISODE_LENGTH_MEAN = "evaluation/episode_length_mean"
@@ -52,8 +55,63 @@ EVAL_EPISODES = "evaluation/episodes"
 RLLIB_ENV_STEPS_LIFETIME = "num_env_steps_sampled_lifetime"
 RLLIB_EPISODE_RETURN_MEAN = "episode_return_mean"
 
+#: Progress of the curricula (§III.C), logged by ``curriculum/callback.py`` under
+#: ``env_runners/curriculum/``; :func:`curriculum_key` gives the full path.
+CURRICULUM_PREFIX = "curriculum/"
+#: Finished episodes the driver's curricula have recorded so far.
+CURRICULUM_EPISODES_RECORDED = "episodes_recorded"
+#: RFCL's reverse curriculum (``ReverseCurriculum.progress``): mean t_i / T_i over the demos, the
+#: share of demos solved, whether the stage is done, and the start pointers t_i themselves.
+REVERSE_MEAN_RELATIVE_POINTER = "reverse/mean_relative_pointer"
+REVERSE_SOLVED_FRACTION = "reverse/solved_fraction"
+REVERSE_STAGE_DONE = "reverse/stage_done"
+REVERSE_START_POINTERS = "reverse/start_pointers"
+#: The pointers t_i as min / mean / max (the callback logs these instead of the list), and how
+#: many moved back in the last iteration.
+REVERSE_MIN_START_POINTER = "reverse/min_start_pointer"
+REVERSE_MEAN_START_POINTER = "reverse/mean_start_pointer"
+REVERSE_MAX_START_POINTER = "reverse/max_start_pointer"
+REVERSE_POINTER_MOVES = "reverse/pointer_moves"
+#: Prioritized level replay over forward seeds (``ForwardCurriculum.progress``).
+FORWARD_SEEN_FRACTION = "forward/seen_fraction"
+FORWARD_MEAN_SCORE = "forward/mean_score"
+FORWARD_RECENT_SUCCESS_RATE = "forward/recent_success_rate"
+FORWARD_RECENT_RETURN_MEAN = "forward/recent_return_mean"
+FORWARD_MAX_PROBABILITY = "forward/max_probability"
 
-LEARNERS = "learners"
+#: The result a Tune trial reports every iteration (``tune/trainable.py``), on top of the
+#: flattened ``env_runners/`` and ``learners/`` metrics.
+#: What ASHA and Optuna compare: the training success rate while training (0 before the first
+#: finished episode), the evaluation success rate on the trial's last result.
+SCORE = "score"
+#: The episode penalty P_total (learner side for PPO, env side for SAC / RLPD; 0 with the penalty
+#: off), the second objective of a multi-objective search.
+PENALTY_COST = "penalty_cost"
+#: Env steps sampled so far (the learning curve's x axis).
+ENV_STEPS = "env_steps"
+#: True on the trial's last result only (after the protocol's evaluation).
+TRIAL_DONE = "trial_done"
+#: True on a result that repeats a finished trial's final result (the driver died after it).
+REPLAYED_FINAL_RESULT = "replayed_final_result"
+#: The trial's own iteration count, continued across restores.
+TRIAL_ITERATION = "trial_iteration"
+#: True on the result that carries a checkpoint asked for by a SIGUSR1 (``tune/preemption.py``).
+PREEMPTION_CHECKPOINT = "preemption_checkpoint"
+#: Where the trial runs: its Ray node and host, and the Ray nodes of its remote EnvRunners and
+#: remote learners (comma-separated node ids, one per actor; empty when they run in the trial's
+#: own process).
+NODE_ID = "ray_node_id"
+HOSTNAME = "hostname"
+ENV_RUNNER_NODES = "env_runner_node_ids"
+LEARNER_NODES = "learner_node_ids"
+#: The placement keys, tagged on the trial's MLflow run (``tracking/tune_runs.py``).
+PLACEMENT_KEYS = (NODE_ID, HOSTNAME, ENV_RUNNER_NODES, LEARNER_NODES)
+
+#: Tune's own result keys we read.
+TUNE_TRAINING_ITERATION = "training_iteration"
+TUNE_TRIAL_ID = "trial_id"
+TUNE_TIMESTAMP = "timestamp"
+
 #: RLlib's module id of a single-agent run.
 DEFAULT_MODULE = "default_policy"
 
@@ -66,6 +124,11 @@ def result_key(name: str) -> str:
 def learner_key(name: str, module: str | None = None) -> str:
     """Full key of a learner-side metric: logged by a connector (no module) or per module."""
     return f"{LEARNERS}/{name}" if module is None else f"{LEARNERS}/{module}/{name}"
+
+
+def curriculum_key(name: str) -> str:
+    """Full key of a curriculum progress metric (e.g. :data:`REVERSE_SOLVED_FRACTION`)."""
+    return result_key(f"{CURRICULUM_PREFIX}{name}")
 
 
 #: Learner-side metrics of the PPO family (logged per module under ``learners/<module>/``).

@@ -10,7 +10,7 @@ Shapes follow one convention: ``B`` episodes (batch), ``T`` time steps, trailing
 ``[B, T]`` marks the valid steps of padded batches (``True`` = valid); invalid steps contribute
 nothing.
 
-How the pieces fit (DESIGN.md, "The penalty, concretely")::
+How the pieces fit (§III.B–D, §VI.D; README "Method")::
 
     d_t   = deviation_per_step(s, s*)                       # ||φ(s_t) − φ(s*_t)||²    §III.B
     u_t   = unused_action_off_reference_*(a, A* | a*)       # C_unused · 1(a_t ∉ A*_t)  §VI.D
@@ -29,7 +29,7 @@ from __future__ import annotations
 
 import logging
 import math
-from typing import Literal, TypeVar, get_args
+from typing import Literal, Protocol, TypeVar, get_args
 
 import numpy as np
 import torch
@@ -38,6 +38,7 @@ __all__ = [
     "Norm",
     "Reduce",
     "StepPenaltyWeights",
+    "StepWeights",
     "adjusted_rewards",
     "bidirectional_total",
     "deviation_per_step",
@@ -47,9 +48,11 @@ __all__ = [
     "kl_categorical",
     "kl_diag_gaussian",
     "per_step_shares",
+    "step_adjusted_reward",
     "step_deviation",
     "step_penalty",
     "step_unused_off_reference",
+    "step_unused_off_reference_continuous",
     "total_penalty",
     "unused_action_coverage",
     "unused_action_off_reference_continuous",
@@ -770,7 +773,7 @@ def per_step_shares(
     omega_r: float,
     dev_reduce: Reduce = "sum",
 ) -> ArrayT:
-    r"""Per-step penalty shares p_t with Σ_t p_t = the episode's P_total (§III.B–C, DESIGN.md).
+    r"""Per-step penalty shares p_t with Σ_t p_t = the episode's P_total (§III.B–C; README Method).
 
     The §III.B objective subtracts ρ · P(τ_c) inside Σ_t; to shape rewards step by step the
     episode penalty is split into per-step shares. For an episode of direction D ∈ {F, R}::
@@ -890,10 +893,26 @@ def adjusted_rewards(rewards: ArrayT, per_step_penalty: AnyArray, *, rho: float)
 # One step at a time: the same equations for code that sees a single transition (an env wrapper
 # or an EnvRunner piece). The batched functions validate shapes and dispatch backends on every
 # call, which costs ~0.4 ms per step on [1, 1] arrays -- more than a grid-maze step itself
-# (scripts/bench_penalties.py). These take plain floats and a 1-D state; their weights are
-# checked once by `StepPenaltyWeights`. tests/unit/test_penalties.py holds them equal to the
-# batched functions.
+# (scripts/bench_penalties.py). These take plain floats and 1-D vectors, and their weights come
+# from any `StepWeights` object, checked once: `StepPenaltyWeights` here, or the experiment's
+# `bidirpen_ray.specs.PenaltySpec` (checked by the schema). tests/unit/test_penalties.py holds
+# them equal to the batched functions.
 # --------------------------------------------------------------------------------------------
+
+
+class StepWeights(Protocol):
+    """The weights :func:`step_penalty` reads (ω_dev, ω_unused, ω_F, ω_R, C_unused), all >= 0."""
+
+    @property
+    def omega_dev(self) -> float: ...
+    @property
+    def omega_unused(self) -> float: ...
+    @property
+    def omega_f(self) -> float: ...
+    @property
+    def omega_r(self) -> float: ...
+    @property
+    def c_unused(self) -> float: ...
 
 
 class StepPenaltyWeights:
@@ -935,11 +954,9 @@ def step_deviation(
         >>> step_deviation(np.array([2.0, 1.0]), np.array([2.0, 2.0]))
         1.0
     """
-    diff = (
-        np.asarray(state, dtype=np.float64).ravel()
-        - np.asarray(reference, dtype=np.float64).ravel()
-    )
-    squared = float(diff @ diff)
+    # One subtraction into float64 and np.dot: the cheapest numpy form on a 2-6 feature vector.
+    diff = np.subtract(state, reference, dtype=np.float64).ravel()
+    squared = float(np.dot(diff, diff))
     distance = math.sqrt(squared)
     if threshold is not None and not distance > threshold:
         return 0.0
@@ -951,9 +968,39 @@ def step_unused_off_reference(action: int, optimal_mask: np.ndarray, *, c_unused
     return 0.0 if bool(optimal_mask[int(action)]) else float(c_unused)
 
 
-def step_penalty(
-    dev: float, unused: float, *, is_reverse: bool, weights: StepPenaltyWeights
+def step_unused_off_reference_continuous(
+    action: np.ndarray, reference_action: np.ndarray, *, c_unused: float, tol: float
 ) -> float:
+    r"""u_t = C_unused · 1(||a_t − a*_t||_∞ > tol) of one step (§VI.D, continuous reading).
+
+    :func:`unused_action_off_reference_continuous` for ``B = T = 1``.
+
+    Example:
+        >>> import numpy as np
+        >>> step_unused_off_reference_continuous(
+        ...     np.array([0.0, 0.5]), np.zeros(2), c_unused=1.0, tol=0.1)
+        1.0
+    """
+    diff = (
+        np.asarray(action, dtype=np.float64).ravel()
+        - np.asarray(reference_action, dtype=np.float64).ravel()
+    )
+    if diff.size == 0:
+        return 0.0
+    return float(c_unused) if float(np.max(np.abs(diff))) > tol else 0.0
+
+
+def step_adjusted_reward(reward: float, step_penalty: float, *, rho: float) -> float:
+    r"""r'_t = r_t − ρ · p_t of one step (§III.B): :func:`adjusted_rewards` for one entry.
+
+    Example:
+        >>> step_adjusted_reward(1.0, 2.0, rho=0.1)
+        0.8
+    """
+    return float(reward) - rho * step_penalty
+
+
+def step_penalty(dev: float, unused: float, *, is_reverse: bool, weights: StepWeights) -> float:
     r"""p_t = ω_D · (ω_dev · d_t + ω_unused · u_t) of one step, D the episode's direction (§III.C).
 
     Example:

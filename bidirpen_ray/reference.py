@@ -1,6 +1,6 @@
 """Reference trajectories τ*: forward per seed, reverse as demo suffixes, and their look-ups.
 
-DESIGN.md "The penalty, concretely" (§III.B–C):
+The references of the penalty (§III.B–C; README "Method"):
 
 * a **forward** episode's reference τ*_F is the demo recorded from the same reset seed, else the
   demo whose initial state is nearest (by the deviation features φ(s_0));
@@ -9,9 +9,11 @@ DESIGN.md "The penalty, concretely" (§III.B–C):
   state closest to s_t within ±w steps of t.
 
 A :class:`ReferenceTrajectory` holds τ* as deviation features ``[T* + 1, F]`` plus, where known,
-the reference actions a*_t ``[T*, A]`` (continuous unused-action term, §VI.D). The grid maze's BFS
-references (:func:`grid_reference`) and ManiSkill demos (:meth:`ReferenceSet.from_features`)
-sit behind the same type. Look-ups are batched numpy and Ray-free.
+the reference actions a*_t ``[T*, A]`` (continuous unused-action term, §VI.D). The demo dataset
+of either task family (:meth:`ReferenceSet.from_features`, φ of every demo state) gives reverse
+episodes their suffixes and ManiSkill's forward episodes theirs; the grid maze plans the exact BFS
+path from a forward episode's actual start itself (:func:`grid_reference`), behind the same type.
+Look-ups are batched numpy and Ray-free.
 """
 
 from __future__ import annotations
@@ -100,7 +102,7 @@ class ReferenceTrajectory:
 
 
 def time_aligned(reference: ArrayLike, t: ArrayLike) -> FloatArray:
-    """``reference[min(t, T*)]`` for every index in ``t`` (DESIGN.md: time-aligned s*_t).
+    """``reference[min(t, T*)]`` for every index in ``t`` (README "Method": time-aligned s*_t).
 
     >>> time_aligned([[0.0], [1.0], [2.0]], [0, 1, 5]).ravel().tolist()
     [0.0, 1.0, 2.0]

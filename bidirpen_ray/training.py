@@ -1,33 +1,53 @@
-"""Train one agent and evaluate it by the experiment protocol (DESIGN.md "Experiment protocol").
+"""The one run loop: prepare demos → build → train until stop → evaluate (§V; README "Method").
 
-:func:`train` drives ``Algorithm.train()`` until the configured number of env steps, reporting
-each iteration to an optional callback (the CLI draws its progress bar from it), then evaluates
-the final policy on fresh episodes from the task's ordinary initial distribution with the
-deterministic policy.
+:class:`TrainingRun` is the loop ``bidirpen train`` runs (:meth:`TrainingRun.train`, or
+:func:`train`) and every Tune trial runs (``tune/trainable.py``, which adds its per-iteration
+report, checkpoints and restores through :meth:`TrainingRun.save` / :meth:`TrainingRun.restore`).
+Its steps, in order:
+
+1. :meth:`~TrainingRun.prepare`: the experiment's demos are made (first use) and validated once,
+   in the run's own process, before anything is built (``config.demos.prepare_demos``; a Tune
+   job makes them on its driver before its trials start, so concurrent trials only validate);
+2. :meth:`~TrainingRun.build`: the RLlib algorithm of the experiment;
+3. :meth:`~TrainingRun.iterations`: ``Algorithm.train()`` until ``exp.stop``, one
+   :class:`IterationReport` per call (the caller's loop body is the per-iteration hook);
+4. :meth:`~TrainingRun.evaluate`: the protocol's evaluation of the final policy on fresh episodes
+   from the task's ordinary initial distribution with the deterministic policy.
+
+Library code: it logs, and never draws on the terminal nor sets log levels (the CLI does both).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 import numpy as np
 import ray
 import torch
+from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.rl_module.rl_module import RLModule
 
-from bidirpen_ray import metrics
-from bidirpen_ray.config.bridge import build_algorithm_config, env_config_for
+from bidirpen_ray import info_keys, metrics
+from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.config.schema import ExperimentConfig
-from bidirpen_ray.curriculum.callback import CURRICULUM_KEY
-from bidirpen_ray.demos.cache import ensure_demos
-from bidirpen_ray.envs.factory import make_training_env
+from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
+from bidirpen_ray.runtime.env_factory import make_training_env
 
 logger = logging.getLogger(__name__)
+
+#: A checkpoint of a run (:meth:`TrainingRun.save`): the RLlib algorithm's folder and the run's
+#: own progress (a JSON file with the iteration count).
+ALGORITHM_DIR = "algorithm"
+STATE_FILE = "bidirpen_trial.json"
 
 
 @dataclass(frozen=True)
@@ -40,6 +60,8 @@ class IterationReport:
     success_rate: float
     seconds: float
     metrics: dict[str, float] = field(default_factory=dict)
+    #: True on the iteration that reached ``exp.stop`` (the run's last one).
+    last: bool = False
 
 
 @dataclass(frozen=True)
@@ -72,57 +94,171 @@ class TrainResult:
 def ensure_ray(num_cpus: int | None = None) -> None:
     """Start a local Ray instance unless one is already up (local mode = a 2-core laptop).
 
-    Ray's own log level follows this package's logger, so a quiet CLI run stays quiet.
+    ``ray.init`` sets the ``ray`` logger's level; it is given the level that logger already has,
+    so whatever the application chose (the CLI quiets Ray unless ``--verbose``) stays in force.
     """
     if not ray.is_initialized():
-        quiet = not logger.isEnabledFor(logging.INFO)
         ray.init(
             num_cpus=num_cpus,
             include_dashboard=False,
             log_to_driver=False,
-            logging_level=logging.ERROR if quiet else logging.INFO,
+            logging_level=logging.getLogger("ray").getEffectiveLevel(),
         )
-        if quiet:
-            # RLlib's loggers are configured at import, apart from ray.init's level.
-            logging.getLogger("ray.rllib").setLevel(logging.ERROR)
+
+
+def stop_reached(exp: ExperimentConfig, iteration: int, env_steps: int) -> bool:
+    """``exp.stop``: enough sampled env steps, or (when set) enough iterations."""
+    if env_steps >= exp.stop.env_steps:
+        return True
+    return exp.stop.iterations is not None and iteration >= exp.stop.iterations
+
+
+class TrainingRun:
+    """One experiment's run: prepare → build → train until ``exp.stop`` → evaluate.
+
+    Used as::
+
+        run = TrainingRun(exp)
+        run.prepare(check_env=True)    # optional here (build() prepares): demos + an env check
+        with run:                      # builds the algorithm; stops it on exit
+            run.restore(folder)        # optional: continue from a save()
+            for report in run.iterations():
+                ...                    # per-iteration hook (progress, tune.report, save())
+            evaluation = run.evaluate()
+
+    :meth:`train` is exactly that, with a callback as the hook.
+    """
+
+    def __init__(self, exp: ExperimentConfig) -> None:
+        self.exp = exp
+        #: Iterations done, continued across :meth:`restore`.
+        self.iteration = 0
+        #: The demo file the run trains with (``None`` when it needs none), once prepared.
+        self.demos: Path | None = None
+        self._demos_prepared = False
+        self._algo: Algorithm | None = None
+
+    def prepare(self, *, check_env: bool = False) -> None:
+        """Prepare the demos (the first call only); with ``check_env``, also build the training
+        env once (before Ray starts, so an env / penalty mismatch is a plain error, not a
+        worker's).
+
+        Raises:
+            DemoFileError: The configured demo file is missing or invalid.
+            DemoGenerationError: Making the default demos failed.
+            ValueError: The env cannot be built as configured (``check_env``).
+        """
+        if not self._demos_prepared:
+            self.demos = prepare_demos(self.exp)
+            self._demos_prepared = True
+        if check_env:
+            make_training_env(env_config_for(self.exp)).close()
+
+    def build(self) -> Algorithm:
+        """Build the experiment's RLlib algorithm, after :meth:`prepare` (run here if not yet)."""
+        if self._algo is not None:
+            raise RuntimeError("this TrainingRun is built already; make a new one to start over")
+        self.prepare()
+        self._algo = build_algorithm_config(self.exp).build_algo()
+        return self._algo
+
+    @property
+    def algorithm(self) -> Algorithm:
+        """The built algorithm (:meth:`build` first)."""
+        if self._algo is None:
+            raise RuntimeError("the TrainingRun is not built yet: call build() or use `with run:`")
+        return self._algo
+
+    def stop(self) -> None:
+        """Stop the algorithm (its EnvRunners and learners); a run not built does nothing."""
+        if self._algo is not None:
+            self._algo.stop()
+            self._algo = None
+
+    def __enter__(self) -> TrainingRun:
+        self.build()
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        traceback: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+    def save(self, folder: Path) -> None:
+        """Write a checkpoint of the algorithm and the iteration count into ``folder``."""
+        self.algorithm.save_to_path(str(folder / ALGORITHM_DIR))
+        (folder / STATE_FILE).write_text(json.dumps({"iteration": self.iteration}))
+
+    def restore(self, folder: Path) -> None:
+        """Continue from a checkpoint :meth:`save` wrote into ``folder``."""
+        state = json.loads((folder / STATE_FILE).read_text())
+        self.algorithm.restore_from_path(str(folder / ALGORITHM_DIR))
+        self.iteration = int(state["iteration"])
+        logger.info("%s resumed at iteration %d", self.exp.name, self.iteration)
+
+    def iterations(self) -> Iterator[IterationReport]:
+        """``Algorithm.train()`` until ``exp.stop``: one report per call, the last one ``last``."""
+        algo = self.algorithm
+        while True:
+            tick = time.perf_counter()
+            result = algo.train()
+            self.iteration += 1
+            report = iteration_report(self.iteration, result, time.perf_counter() - tick)
+            if stop_reached(self.exp, report.iteration, report.env_steps):
+                report = dataclasses.replace(report, last=True)
+            logger.info(
+                "iteration %d: %d env steps, return %.3f, success %.2f (%.1fs)",
+                report.iteration,
+                report.env_steps,
+                report.episode_return_mean,
+                report.success_rate,
+                report.seconds,
+            )
+            yield report
+            if report.last:
+                return
+
+    def evaluate(self) -> EvaluationResult:
+        """The protocol's evaluation of the algorithm's current policy (:func:`evaluate_module`)."""
+        module = self.algorithm.get_module()
+        if module is None:
+            raise RuntimeError("the algorithm has no default RLModule to evaluate")
+        return evaluate_module(module, self.exp)
+
+    def train(self, on_iteration: Callable[[IterationReport], None] | None = None) -> TrainResult:
+        """The whole loop in this process: prepare, start Ray if needed, build, train, evaluate.
+
+        Args:
+            on_iteration: Called after every training iteration (the CLI draws its progress bar
+                and records MLflow metrics from it).
+        """
+        start = time.perf_counter()
+        self.prepare()
+        ensure_ray()
+        history: list[IterationReport] = []
+        with self:
+            for report in self.iterations():
+                history.append(report)
+                if on_iteration is not None:
+                    on_iteration(report)
+            evaluation = self.evaluate()
+        return TrainResult(history, evaluation, time.perf_counter() - start)
 
 
 def train(
     exp: ExperimentConfig,
     on_iteration: Callable[[IterationReport], None] | None = None,
 ) -> TrainResult:
-    """Train ``exp`` until ``exp.stop`` and evaluate the final policy.
+    """Train ``exp`` until ``exp.stop`` and evaluate the final policy (:meth:`TrainingRun.train`).
 
     Args:
         exp: A validated experiment.
         on_iteration: Called after every training iteration (progress reporting).
     """
-    start = time.perf_counter()
-    if env_config_for(exp)[CURRICULUM_KEY]:
-        # Demos are made (or validated) on the driver before any EnvRunner needs them.
-        ensure_demos(exp)
-    ensure_ray()
-    algo = build_algorithm_config(exp).build_algo()
-    history: list[IterationReport] = []
-    try:
-        while True:
-            tick = time.perf_counter()
-            result = algo.train()
-            report = iteration_report(len(history) + 1, result, time.perf_counter() - tick)
-            history.append(report)
-            if on_iteration is not None:
-                on_iteration(report)
-            if report.env_steps >= exp.stop.env_steps:
-                break
-            if exp.stop.iterations is not None and report.iteration >= exp.stop.iterations:
-                break
-        module = algo.get_module()
-        if module is None:
-            raise RuntimeError("the algorithm has no default RLModule to evaluate")
-        evaluation = evaluate_module(module, exp)
-    finally:
-        algo.stop()
-    return TrainResult(history, evaluation, time.perf_counter() - start)
+    return TrainingRun(exp).train(on_iteration)
 
 
 def _flatten_numbers(data: dict[str, Any], prefix: str) -> dict[str, float]:
@@ -141,6 +277,7 @@ def _flatten_numbers(data: dict[str, Any], prefix: str) -> dict[str, float]:
 
 
 def iteration_report(iteration: int, result: dict[str, Any], seconds: float) -> IterationReport:
+    """The report of one ``Algorithm.train()`` result (``last`` is the caller's to set)."""
     runners = result.get(metrics.ENV_RUNNERS, {})
     flat = {
         **_flatten_numbers(runners, f"{metrics.ENV_RUNNERS}/"),
@@ -159,12 +296,12 @@ def iteration_report(iteration: int, result: dict[str, Any], seconds: float) -> 
 def evaluate_module(
     module: RLModule, exp: ExperimentConfig, episodes: int | None = None
 ) -> EvaluationResult:
-    """Run the protocol's evaluation episodes with ``module`` in this process.
+    """Run the protocol's evaluation episodes with ``module`` in this process (§V).
 
     Forward starts from the ordinary initial distribution (no reverse starts, no penalty shaping),
     reset seeds ``exp.evaluation.seed + i``, actions from the module's inference distribution
     (its deterministic mode unless ``exp.evaluation.deterministic`` is off). Success is read from
-    the last step's ``success`` info (success-at-end).
+    the last step's ``info_keys.SUCCESS`` info (success-at-end).
     """
     n_episodes = episodes or exp.evaluation.episodes
     env_config = env_config_for(exp, evaluation=True)
@@ -187,7 +324,7 @@ def evaluate_module(
                 total += float(reward)
                 steps += 1
                 done = terminated or truncated
-            successes.append(float(bool(info.get("success", False))))
+            successes.append(float(bool(info.get(info_keys.SUCCESS, False))))
             returns.append(total)
             lengths.append(steps)
     finally:

@@ -77,17 +77,15 @@ def make_adapter() -> Any:
     return ManiSkillEnv(TASK, control_mode=CONTROL_MODE)
 
 
-def curriculum_settings(demos: Path) -> dict[str, Any]:
-    from bidirpen_ray.config.schema import ForwardCurriculumConfig, ReverseCurriculumConfig
+def curriculum_settings(demos: Path) -> Any:
+    """The schema's default curriculum (λ = 0.5, bidirectional) over ``demos``."""
+    from bidirpen_ray.config import load_config
+    from bidirpen_ray.runtime.bridge import curriculum_settings as spec_of
 
-    return {
-        "demos": str(demos),
-        "bidirectional": True,
-        "forward_fraction": 0.5,
-        "reverse": ReverseCurriculumConfig().model_dump(),
-        "forward": ForwardCurriculumConfig().model_dump(),
-        "seed": 0,
-    }
+    exp = load_config(
+        None, [f"env.name={TASK}", f"env.demos={demos}", "curriculum.bidirectional=true"]
+    )
+    return spec_of(exp)
 
 
 def make_curriculum(demos: Path) -> Any:
@@ -99,7 +97,7 @@ def make_curriculum(demos: Path) -> Any:
 def rllib_rate(demos: Path, runners: int, envs: int, steps: int, rounds: int) -> list[float]:
     """Env steps per second of ``EnvRunner.sample`` summed over ``runners`` remote runners."""
     from bidirpen_ray.config import load_config
-    from bidirpen_ray.config.bridge import build_algorithm_config
+    from bidirpen_ray.runtime.bridge import build_algorithm_config
 
     exp = load_config(
         None,

@@ -33,8 +33,9 @@ from typing import Any
 import ray
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.bridge import build_algorithm_config
+from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors import PenaltyRewardShaping
+from bidirpen_ray.runtime.bridge import build_algorithm_config
 
 logger = logging.getLogger("bench_learner_connector")
 
@@ -97,6 +98,7 @@ def main() -> None:
             "tracking.enabled=false",
         ],
     )
+    prepare_demos(exp)  # the BFS demos of the reverse starts, made on first use
     algo = build_algorithm_config(exp).build_algo()
     try:
         learner = algo.learner_group._learner

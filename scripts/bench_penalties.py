@@ -27,21 +27,21 @@ import torch
 from bidirpen_ray import penalties
 from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
 from bidirpen_ray.envs.registry import make_env
+from bidirpen_ray.specs import PenaltySpec
 
 logger = logging.getLogger("bench_penalties")
 
 WEIGHTS = {"omega_dev": 0.7, "omega_unused": 0.3, "omega_f": 0.5, "omega_r": 0.5}
-PENALTY_CONFIG = {
-    "enabled": True,
-    "rho": 0.01,
-    "c_unused": 1.0,
-    "norm": "l2",
-    "threshold": None,
-    "reduce": "sum",
-    "unused_mode": "off_reference",
-    "beta": 0.0,
+PENALTY = PenaltySpec(
+    rho=0.01,
+    c_unused=1.0,
+    norm="l2",
+    threshold=None,
+    reduce="sum",
+    unused_mode="off_reference",
+    action_tolerance=0.1,
     **WEIGHTS,
-}
+)
 
 
 def batched_shares(states: Any, reference: Any, actions: Any, optimal: Any, is_rev: Any) -> Any:
@@ -124,7 +124,7 @@ def main() -> None:
     torch_rate = steps_per_second(lambda: batched_shares(*tensors), steps)
 
     raw_env = make_env("GridMaze-8x8-v0")
-    shaped_env = PenaltyRewardWrapper(make_env("GridMaze-8x8-v0"), PENALTY_CONFIG)
+    shaped_env = PenaltyRewardWrapper(make_env("GridMaze-8x8-v0"), PENALTY)
     # Interleave the two env measurements so load changes hit both alike.
     raw_rates, shaped_rates = [], []
     for repeat in range(3):

@@ -30,8 +30,9 @@ from ray.rllib.algorithms.sac import SACConfig
 from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.bridge import RLLIB_ENV_NAME, build_algorithm_config, env_config_for
+from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.runtime.bridge import RLLIB_ENV_NAME, build_algorithm_config, env_config_for
 
 logger = logging.getLogger("bench_penalty_overhead")
 
@@ -104,6 +105,7 @@ def rates(result: dict[str, Any]) -> tuple[float, float]:
 def measure(name: str, iterations: int, warmup: int) -> dict[str, Any]:
     extra = ["algorithm.sac.learning_starts=256"] if name == "sac" else []
     exp = load_config(None, [*COMMON, f"algorithm.name={name}", *extra])
+    prepare_demos(exp)  # the BFS demos of the reverse starts, made on first use
     ours = build_algorithm_config(exp).build_algo()
     stock = stock_config(exp).build_algo()
     samples: dict[str, list[tuple[float, float]]] = {"stock": [], "ours": []}

@@ -116,7 +116,10 @@ def mlflow_server(root: Path) -> Iterator[str]:
         except OSError:
             pass
         if proc.poll() is not None or time.monotonic() > deadline:
-            proc.kill()
+            # The whole session: `mlflow server` starts uvicorn and job runners that outlive it.
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=30)
             raise RuntimeError("mlflow server did not come up")
         time.sleep(0.5)
     try:

@@ -11,7 +11,7 @@ from typing import Any
 
 from ray.rllib.callbacks.callbacks import RLlibCallback
 
-from bidirpen_ray import metrics
+from bidirpen_ray import info_keys, metrics
 
 #: Episodes averaged for the smoothed training metrics.
 METRICS_WINDOW = 100
@@ -37,8 +37,8 @@ class EpisodeOutcomeCallback(RLlibCallback):
         last_infos = episode.get_infos()
         if not first_infos or not last_infos:
             return
-        success = float(bool(last_infos[-1].get("success", False)))
-        is_reverse = bool(first_infos[0].get("is_reverse", False))
+        success = float(bool(last_infos[-1].get(info_keys.SUCCESS, False)))
+        is_reverse = bool(first_infos[0].get(info_keys.IS_REVERSE, False))
         log = metrics_logger.log_value
         log(metrics.SUCCESS_RATE, success, reduce="mean", window=METRICS_WINDOW)
         log(
@@ -53,11 +53,11 @@ class EpisodeOutcomeCallback(RLlibCallback):
         # Each chunk's infos[0] belongs to the state it started from (the previous chunk's end).
         step_infos = [info for chunk in chunks for info in chunk.get_infos()[1:]]
         adjusted_return = float(sum(chunk.get_return() for chunk in chunks))
-        if step_infos and "raw_reward" in step_infos[0]:
-            raw_return = sum(float(info["raw_reward"]) for info in step_infos)
-            dev = sum(float(info.get("penalty_dev", 0.0)) for info in step_infos)
-            unused = sum(float(info.get("penalty_unused", 0.0)) for info in step_infos)
-            total = sum(float(info.get("penalty", 0.0)) for info in step_infos)
+        if step_infos and info_keys.RAW_REWARD in step_infos[0]:
+            raw_return = sum(float(info[info_keys.RAW_REWARD]) for info in step_infos)
+            dev = sum(float(info.get(info_keys.PENALTY_DEV, 0.0)) for info in step_infos)
+            unused = sum(float(info.get(info_keys.PENALTY_UNUSED, 0.0)) for info in step_infos)
+            total = sum(float(info.get(info_keys.STEP_PENALTY, 0.0)) for info in step_infos)
             dev_key = metrics.PENALTY_DEV_REVERSE if is_reverse else metrics.PENALTY_DEV_FORWARD
             log(dev_key, dev, reduce="mean", window=METRICS_WINDOW)
             log(metrics.PENALTY_UNUSED, unused, reduce="mean", window=METRICS_WINDOW)

@@ -15,8 +15,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
-OUTCOMES = ("completed", "requeued", "stopped", "failed")
-
 
 def append(path: Path, event: str, job_id: str, **fields: Any) -> dict[str, Any]:
     """Append one record; returns it."""

@@ -1,7 +1,12 @@
 """RLlib ConnectorV2 pieces that add the paper's penalties (one class per file)."""
 
-from bidirpen_ray.connectors.add_demo_flag_to_batch import IS_DEMO, AddDemoFlagToBatch
-from bidirpen_ray.connectors.add_direction_to_batch import IS_REVERSE, AddDirectionToBatch
+from bidirpen_ray.connectors.add_info_column_to_batch import (
+    IS_DEMO,
+    IS_REVERSE,
+    AddInfoColumnToBatch,
+    add_demo_flag_column,
+    add_direction_column,
+)
 from bidirpen_ray.connectors.add_transition_penalty_to_batch import (
     STEP_PENALTY,
     AddTransitionPenaltyToBatch,
@@ -26,10 +31,11 @@ __all__ = [
     "RAW_REWARDS",
     "STEP_PENALTIES",
     "STEP_PENALTY",
-    "AddDemoFlagToBatch",
-    "AddDirectionToBatch",
+    "AddInfoColumnToBatch",
     "AddTransitionPenaltyToBatch",
     "CostAdvantageEstimation",
     "PenaltyRewardShaping",
+    "add_demo_flag_column",
+    "add_direction_column",
     "episode_penalties",
 ]

@@ -1,6 +1,6 @@
 """Learner connector: the stored penalty data of replayed transitions as batch columns (§VI.E).
 
-Off-policy placement (DESIGN.md "RLlib"): the env wrapper
+Off-policy placement (README "Method", where the penalty is computed): the env wrapper
 (:class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper`) shapes every reward on the
 EnvRunner side and writes the step's penalty into its info. The replay buffer hands the learner
 one-transition n-step episodes ``(o_t, a_t, Σ r', o_{t+n})`` whose two infos are those of o_t and
@@ -27,14 +27,14 @@ import numpy as np
 from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.utils.annotations import override
 
-from bidirpen_ray.envs import info_keys
+from bidirpen_ray import info_keys
 
-#: Batch column: A*_{s_t} of each transition's start state, ``bool [B, A]``.
-OPTIMAL_ACTIONS = "optimal_actions"
-#: Batch column: the stored per-step penalty p of each transition (before ρ), ``float32 [B]``.
+#: Batch column: A*_{s_t} of each transition's start state, ``bool [B, A]`` (named as its info).
+OPTIMAL_ACTIONS = info_keys.OPTIMAL_ACTIONS
+#: Batch column: the stored per-step penalty p of each transition (before ρ), ``float32 [B]``,
+#: from the info :data:`~bidirpen_ray.info_keys.STEP_PENALTY` that
+#: :class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper` writes.
 STEP_PENALTY = "step_penalty"
-#: Info key written by :class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper`.
-PENALTY_INFO_KEY = "penalty"
 
 
 class AddTransitionPenaltyToBatch(ConnectorV2):
@@ -49,7 +49,7 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
     Raises:
         ValueError: at call time, when ``num_actions`` is set and a start info lacks
             ``optimal_actions`` or holds a mask of another length (the env does not implement
-            the penalty info contract of :mod:`bidirpen_ray.envs.info_keys`).
+            the penalty info contract of :mod:`bidirpen_ray.info_keys`).
     """
 
     def __init__(
@@ -79,7 +79,8 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
             start_infos = episode.get_infos(slice(0, n))
             end_infos = episode.get_infos(slice(1, n + 1))
             penalties = np.asarray(
-                [float(info.get(PENALTY_INFO_KEY, 0.0)) for info in end_infos], dtype=np.float32
+                [float(info.get(info_keys.STEP_PENALTY, 0.0)) for info in end_infos],
+                dtype=np.float32,
             )
             self.add_n_batch_items(
                 batch,

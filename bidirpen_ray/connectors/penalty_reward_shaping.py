@@ -1,6 +1,6 @@
 """Learner connector: compute the bidirectional penalty of whole episodes, shape their rewards.
 
-On-policy placement (DESIGN.md "RLlib"): the algorithm's Learner prepends this piece to its learner
+On-policy placement (README "Method"): the algorithm's Learner prepends this piece to its learner
 pipeline in ``build()``, so it runs on the sampled episodes *before* PPO's
 ``AddOneTsToEpisodesAndTruncate`` pads each episode with a bootstrap step and before
 ``GeneralAdvantageEstimation`` reads the rewards: GAE therefore sees ``r'_t = r_t − ρ · p_t``.
@@ -8,11 +8,12 @@ The rewards are written back into the episodes (``set_rewards``) because the bat
 column is built from the episodes later in the pipeline; the raw rewards are kept in
 ``episode.custom_data[RAW_REWARDS]``.
 
-All arithmetic is :mod:`bidirpen_ray.penalties` on one padded ``[B, T]`` batch of episodes.
-Inputs come from the infos (:mod:`bidirpen_ray.envs.info_keys`): an episode chunk of ``T`` steps
-has ``T + 1`` infos; step t compares the state it led to (info t + 1) with the time-aligned
-reference ``τ*[min(k, T*)]``, k that info's elapsed-step count, and is judged off-reference
-against the optimal actions of the state it started from (info t).
+Inputs and arithmetic are :mod:`bidirpen_ray.penalty_inputs`, the code the env-side
+:class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper` runs step by step, here on one
+padded ``[B, T]`` batch of episode chunks: an episode chunk of ``T`` steps has ``T + 1`` infos;
+step t compares the state it led to (info t + 1) with the time-aligned reference
+``τ*[min(k, T*)]``, k that info's elapsed-step count, and is judged off-reference against A*_t /
+a*_t of the state it started from (info t).
 """
 
 from __future__ import annotations
@@ -25,8 +26,8 @@ from ray.rllib.connectors.connector_v2 import ConnectorV2
 from ray.rllib.utils.annotations import override
 
 from bidirpen_ray import metrics as metrics_keys
-from bidirpen_ray import penalties
-from bidirpen_ray.envs import info_keys
+from bidirpen_ray import penalties, penalty_inputs
+from bidirpen_ray.specs import PenaltySpec
 
 #: ``episode.custom_data`` key of the unshaped rewards.
 RAW_REWARDS = "bidirpen_raw_rewards"
@@ -40,7 +41,7 @@ class PenaltyRewardShaping(ConnectorV2):
     """Shape episode rewards with the per-step share of P_total (§III.B–C, §IV).
 
     Args:
-        penalty: The experiment's ``penalty`` section as a dict (``bridge.penalty_settings``).
+        penalty: The experiment's :class:`~bidirpen_ray.specs.PenaltySpec`.
         shape_rewards: ``True``: write ``r − ρ·p`` into the episodes (penalty PPO). ``False``:
             only record p_t in ``custom_data[STEP_PENALTIES]`` as a cost (PPO-Lagrangian).
     """
@@ -50,12 +51,17 @@ class PenaltyRewardShaping(ConnectorV2):
         input_observation_space: Any = None,
         input_action_space: Any = None,
         *,
-        penalty: dict[str, Any],
+        penalty: PenaltySpec,
         shape_rewards: bool = True,
         **kwargs: Any,
     ) -> None:
         super().__init__(input_observation_space, input_action_space, **kwargs)
-        self.penalty = dict(penalty)
+        if not isinstance(penalty, PenaltySpec):
+            raise TypeError(
+                f"penalty must be a PenaltySpec (ExperimentConfig.penalty_spec()), got "
+                f"{type(penalty).__name__}"
+            )
+        self.penalty = penalty
         self.shape_rewards = shape_rewards
 
     @override(ConnectorV2)
@@ -87,7 +93,7 @@ class PenaltyRewardShaping(ConnectorV2):
             episode.custom_data[RAW_REWARDS] = raw
             episode.custom_data[STEP_PENALTIES] = p_t
             episode.custom_data[_SHAPED] = True
-            shaped = penalties.adjusted_rewards(raw, p_t, rho=self.penalty["rho"])
+            shaped = penalties.adjusted_rewards(raw, p_t, rho=self.penalty.rho)
             if self.shape_rewards:
                 give_writable_rewards(episode)
                 with warnings.catch_warnings():
@@ -128,7 +134,7 @@ def give_writable_rewards(episode: Any) -> bool:
 
 
 def episode_penalties(
-    episodes: list[Any], penalty: dict[str, Any]
+    episodes: list[Any], penalty: PenaltySpec
 ) -> tuple[np.ndarray, dict[str, float]]:
     """Per-step penalty shares ``[B, T_max]`` of ``episodes`` and the batch's mean components.
 
@@ -136,98 +142,35 @@ def episode_penalties(
         ``(p, components)``: ``p[b, t]`` is p_t of episode b (0 beyond its length);
         ``components`` maps metric keys (:mod:`bidirpen_ray.metrics`) to per-episode means of
         P_F^dev, P_R^dev, P^unused and P_total.
+
+    Raises:
+        ValueError: an episode's infos lack what ``penalty`` needs
+            (:func:`~bidirpen_ray.penalty_inputs.check_infos`).
     """
-    lengths = np.array([len(ep) for ep in episodes])
-    B, T = len(episodes), int(lengths.max())
-    mask = np.arange(T)[None, :] < lengths[:, None]
-    first_infos = [ep.get_infos(0) for ep in episodes]
-    is_reverse = np.array([bool(info[info_keys.IS_REVERSE]) for info in first_infos])
-
-    feature_dim = np.asarray(first_infos[0][info_keys.POSITION]).shape[-1]
-    states = np.zeros((B, T, feature_dim))
-    aligned = np.zeros((B, T, feature_dim))
-    unused_mode = penalty["unused_mode"]
-    off_reference = unused_mode == "off_reference"
-    discrete = info_keys.OPTIMAL_ACTIONS in first_infos[0]
-    if off_reference and not discrete and info_keys.REFERENCE_ACTION not in first_infos[0]:
-        raise ValueError(
-            "penalty.unused_mode 'off_reference' needs the env to report optimal_actions "
-            "(discrete actions) or reference_action (demos recorded in the env's control mode); "
-            "use penalty.unused_mode: none, or demos in the training control mode"
-        )
-    if unused_mode == "coverage" and not discrete:
-        raise ValueError("penalty.unused_mode 'coverage' needs a discrete action set (§III.D)")
-    actions: np.ndarray | None = None
-    reference_actions: np.ndarray | None = None
-    optimal: np.ndarray | None = None
-    coverage = np.zeros(B)
-    for b, ep in enumerate(episodes):
-        n = int(lengths[b])
+    actions = [np.asarray(ep.get_actions()) for ep in episodes]
+    discrete = bool(np.issubdtype(actions[0].dtype, np.integer))
+    chunks = []
+    for ep, taken in zip(episodes, actions, strict=True):
         infos = ep.get_infos()  # n + 1 infos for n steps
-        after = infos[1:]
-        reference = np.asarray(after[0][info_keys.REFERENCE], dtype=np.float64)
-        k = np.minimum([info[info_keys.ELAPSED_STEPS] for info in after], len(reference) - 1)
-        states[b, :n] = [info[info_keys.POSITION] for info in after]
-        aligned[b, :n] = reference[k]
-        taken = np.asarray(ep.get_actions())
-        if actions is None:
-            actions = np.zeros((B, T, *taken.shape[1:]), dtype=taken.dtype)
-        actions[b, :n] = taken.reshape(n, *taken.shape[1:])
-        if off_reference and discrete:
-            masks = np.asarray([info[info_keys.OPTIMAL_ACTIONS] for info in infos[:-1]])
-            if optimal is None:
-                optimal = np.zeros((B, T, masks.shape[-1]), dtype=bool)
-            optimal[b, :n] = masks
-        elif off_reference:
-            # a*_t of the state step t started from (info t), §VI.D continuous reading.
-            ref_a = np.asarray([info[info_keys.REFERENCE_ACTION] for info in infos[:-1]])
-            if reference_actions is None:
-                reference_actions = np.zeros((B, T, *ref_a.shape[1:]))
-            reference_actions[b, :n] = ref_a
-        elif unused_mode == "coverage" and (ep.is_terminated or ep.is_truncated):
-            # §III.D: counted once, at the episode's end, over the whole episode's actions.
-            used = np.flatnonzero(after[-1][info_keys.ACTIONS_TAKEN])
-            n_actions = len(after[-1][info_keys.ACTIONS_TAKEN])
-            coverage[b] = penalties.unused_action_coverage(
-                used[None], n_actions, c_unused=penalty["c_unused"]
-            )[0]
-
-    dev = penalties.deviation_per_step(
-        states, aligned, norm=penalty["norm"], threshold=penalty["threshold"], mask=mask
-    )
-    unused = None
-    if optimal is not None and actions is not None:
-        unused = penalties.unused_action_off_reference_discrete(
-            actions.astype(np.int64), optimal, c_unused=penalty["c_unused"], mask=mask
+        penalty_inputs.check_infos(penalty, infos[0], discrete=discrete)
+        chunks.append(
+            penalty_inputs.episode_inputs(
+                penalty,
+                infos,
+                taken,
+                discrete=discrete,
+                ends_episode=ep.is_terminated or ep.is_truncated,
+            )
         )
-    elif reference_actions is not None and actions is not None:
-        unused = penalties.unused_action_off_reference_continuous(
-            actions.astype(np.float64),
-            reference_actions,
-            c_unused=penalty["c_unused"],
-            tol=penalty.get("action_tolerance", 0.1),
-            mask=mask,
-        )
-    per_step = penalties.per_step_shares(
-        dev,
-        unused,
-        coverage if unused_mode == "coverage" else None,
-        is_reverse,
-        mask,
-        omega_dev=penalty["omega_dev"],
-        omega_unused=penalty["omega_unused"],
-        omega_f=penalty["omega_f"],
-        omega_r=penalty["omega_r"],
-        dev_reduce=penalty["reduce"],
-    )
-    dev_episode = penalties.episode_deviation(dev, reduce=penalty["reduce"], mask=mask)
-    unused_episode = coverage + (unused.sum(axis=1) if unused is not None else 0.0)
+    shares = penalty_inputs.batch_shares(penalty, chunks)
+    is_reverse = shares.is_reverse
+    dev_episode = shares.episode_deviation(penalty)
     components = {
-        metrics_keys.PENALTY_TOTAL: float(per_step.sum(axis=1).mean()),
-        metrics_keys.PENALTY_UNUSED: float(np.mean(unused_episode)),
+        metrics_keys.PENALTY_TOTAL: float(shares.per_step.sum(axis=1).mean()),
+        metrics_keys.PENALTY_UNUSED: float(np.mean(shares.episode_unused())),
     }
     if (~is_reverse).any():
         components[metrics_keys.PENALTY_DEV_FORWARD] = float(dev_episode[~is_reverse].mean())
     if is_reverse.any():
         components[metrics_keys.PENALTY_DEV_REVERSE] = float(dev_episode[is_reverse].mean())
-    return per_step, components
+    return shares.per_step, components

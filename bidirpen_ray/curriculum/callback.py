@@ -1,5 +1,4 @@
-"""The RLlib callback that drives the curricula from the driver (DESIGN.md "Bidirectional
-learning").
+"""The RLlib callback that drives the curricula from the driver (bidirectional learning, §III.C).
 
 The driver holds the master :class:`~bidirpen_ray.curriculum.reverse.ReverseCurriculum` and
 :class:`~bidirpen_ray.curriculum.forward.ForwardCurriculum`. After every training iteration
@@ -22,17 +21,18 @@ from typing import Any
 
 from ray.rllib.callbacks.callbacks import RLlibCallback
 
+from bidirpen_ray import metrics
 from bidirpen_ray.curriculum.forward import ForwardCurriculum
 from bidirpen_ray.curriculum.reset_wrapper import FORWARD, REVERSE, build_curricula
 from bidirpen_ray.curriculum.reverse import ReverseCurriculum
 from bidirpen_ray.demos.maniskill_format import load_demos
+from bidirpen_ray.specs import CurriculumSpec
 
 logger = logging.getLogger(__name__)
 
-#: ``env_config`` key of the curriculum settings (set by ``config.bridge.env_config_for``).
+#: ``env_config`` key of the :class:`~bidirpen_ray.specs.CurriculumSpec` (set by
+#: ``config.bridge.env_config_for``; None without a curriculum wrapper).
 CURRICULUM_KEY = "curriculum"
-#: Prefix of the progress metrics inside ``result["env_runners"]``.
-METRICS_PREFIX = "curriculum/"
 
 
 def _vector_env(env_runner: Any) -> Any:
@@ -68,14 +68,14 @@ class CurriculumCallback(RLlibCallback):
     def on_algorithm_init(
         self, *, algorithm: Any, metrics_logger: Any = None, **kwargs: Any
     ) -> None:
-        settings = (algorithm.config.env_config or {}).get(CURRICULUM_KEY)
-        if not settings:
+        spec: CurriculumSpec | None = (algorithm.config.env_config or {}).get(CURRICULUM_KEY)
+        if spec is None:
             return
-        demos = load_demos(settings["demos"])
+        demos = load_demos(spec.demos)
         lengths = tuple(t.length for t in demos.trajectories)
-        self.reverse, self.forward = build_curricula(settings, lengths)
+        self.reverse, self.forward = build_curricula(spec, lengths)
         self._forward_seeds = frozenset(self.forward.seeds)
-        self._bidirectional = bool(settings["bidirectional"])
+        self._bidirectional = spec.bidirectional
         self._broadcast(algorithm.env_runner_group)
 
     def on_env_runners_recreated(
@@ -113,25 +113,25 @@ class CurriculumCallback(RLlibCallback):
             ):
                 self.forward.record(outcome["seed"], outcome["episode_return"], outcome["success"])
         self._broadcast(group)
-        runners = result.setdefault("env_runners", {})
+        runners = result.setdefault(metrics.ENV_RUNNERS, {})
         for key, value in self.progress().items():
-            runners[f"{METRICS_PREFIX}{key}"] = value
-        runners[f"{METRICS_PREFIX}reverse/pointer_moves"] = moved
+            runners[f"{metrics.CURRICULUM_PREFIX}{key}"] = value
+        runners[f"{metrics.CURRICULUM_PREFIX}{metrics.REVERSE_POINTER_MOVES}"] = moved
 
     def progress(self) -> dict[str, Any]:
         """Reverse and forward progress (numbers only; t_i as min / mean / max)."""
         if self.reverse is None or self.forward is None:
             return {}
         rev = self.reverse.progress()
-        pointers = rev.pop("reverse/start_pointers")
-        rev["reverse/stage_done"] = float(rev["reverse/stage_done"])
+        pointers = rev.pop(metrics.REVERSE_START_POINTERS)
+        rev[metrics.REVERSE_STAGE_DONE] = float(rev[metrics.REVERSE_STAGE_DONE])
         return {
             **rev,
-            "reverse/min_start_pointer": float(min(pointers)),
-            "reverse/mean_start_pointer": float(sum(pointers) / len(pointers)),
-            "reverse/max_start_pointer": float(max(pointers)),
+            metrics.REVERSE_MIN_START_POINTER: float(min(pointers)),
+            metrics.REVERSE_MEAN_START_POINTER: float(sum(pointers) / len(pointers)),
+            metrics.REVERSE_MAX_START_POINTER: float(max(pointers)),
             **self.forward.progress(),
-            "episodes_recorded": float(self.episodes_recorded),
+            metrics.CURRICULUM_EPISODES_RECORDED: float(self.episodes_recorded),
         }
 
     def _state(self) -> dict[str, Any]:

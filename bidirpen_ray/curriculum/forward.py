@@ -14,10 +14,14 @@ into a replay distribution:
   :meth:`ForwardCurriculum.progress` only.
 * **Rank transform** h(S_i) = 1 / rank(S_i), ranks in descending score order with ties sharing
   the best rank ("competition" ranking 1, 2, 2, 4), so equal scores get equal probability;
-  P_S(i) ∝ h(S_i)^(1/β) with β = ``temperature``.
+  P_S(i) ∝ h(S_i)^(1/temperature).
 * **Staleness** P_C(i) ∝ c − C_i, with c the number of recorded episodes and C_i the value of c
   when seed i was last recorded (uniform if all staleness is 0).
-* **Mixture** P = (1 − ρ) P_S + ρ P_C with ρ = ``staleness_coef``.
+* **Mixture** P = (1 − staleness_coef) P_S + staleness_coef · P_C.
+
+Jiang et al. write the temperature β and the staleness coefficient ρ; here those two letters are
+kept for the paper's KL weight β and penalty weight ρ (README "Method"), so this module names the
+PLR coefficients by their words.
 
 Seeds with no recorded episode yet ("unseen") come first: while any exist, P is uniform over
 them, so in a sample → play → record loop every seed is visited once before any is replayed.
@@ -36,14 +40,17 @@ from typing import Any
 
 import numpy as np
 
+# Keys of :meth:`ForwardCurriculum.progress` (logged under ``env_runners/`` by the callback).
+from bidirpen_ray.metrics import (
+    FORWARD_MAX_PROBABILITY,
+    FORWARD_MEAN_SCORE,
+    FORWARD_RECENT_RETURN_MEAN,
+    FORWARD_RECENT_SUCCESS_RATE,
+    FORWARD_SEEN_FRACTION,
+)
+
 logger = logging.getLogger(__name__)
 
-#: Keys of :meth:`ForwardCurriculum.progress` (logged under ``env_runners/`` by the callback).
-FORWARD_SEEN_FRACTION = "forward/seen_fraction"
-FORWARD_MEAN_SCORE = "forward/mean_score"
-FORWARD_RECENT_SUCCESS_RATE = "forward/recent_success_rate"
-FORWARD_RECENT_RETURN_MEAN = "forward/recent_return_mean"
-FORWARD_MAX_PROBABILITY = "forward/max_probability"
 
 _STATE_VERSION = 1
 
@@ -63,7 +70,7 @@ def success_score(successes: Sequence[bool]) -> float:
 
 
 def rank_weights(scores: np.ndarray, temperature: float) -> np.ndarray:
-    """PLR rank prioritisation P_S(i) ∝ (1 / rank(S_i))^(1/β), ties share the best rank.
+    """PLR rank prioritisation P_S(i) ∝ (1 / rank(S_i))^(1/temperature), ties share the best rank.
 
     >>> rank_weights(np.array([0.25, 0.0, 0.0]), temperature=0.5).round(4).tolist()
     [0.6667, 0.1667, 0.1667]
@@ -79,8 +86,9 @@ class ForwardCurriculum:
 
     Args:
         seeds: The reset seeds to replay (non-empty, distinct).
-        temperature: β of the rank transform (> 0); small β concentrates on the top ranks.
-        staleness_coef: ρ, the weight of the staleness distribution, in [0, 1].
+        temperature: The rank transform's temperature (> 0); a small temperature concentrates
+            on the top ranks.
+        staleness_coef: The weight of the staleness distribution, in [0, 1].
         score_window: How many recent episodes per seed enter its score (≥ 1).
         rng_seed: Seed of the internal generator used when ``sample_seed`` gets no ``rng``.
 
@@ -139,7 +147,8 @@ class ForwardCurriculum:
     def probabilities(self) -> np.ndarray:
         """Replay distribution P over :attr:`seeds`.
 
-        Uniform over unseen seeds while there are any; else (1 − ρ) P_S + ρ P_C.
+        Uniform over unseen seeds while there are any; else
+        (1 − staleness_coef) P_S + staleness_coef · P_C.
         """
         seen = self.seen
         if not seen.all():
@@ -196,7 +205,7 @@ class ForwardCurriculum:
         }
 
     def state_dict(self) -> dict[str, Any]:
-        """Plain JSON-able state: windows, c, C_i and the internal rng (β, ρ are config)."""
+        """Plain JSON-able state: windows, c, C_i and the internal rng (coefficients are config)."""
         return {
             "version": _STATE_VERSION,
             "seeds": list(self._seeds),

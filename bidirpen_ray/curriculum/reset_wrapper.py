@@ -1,19 +1,24 @@
 """The gymnasium wrapper that performs the bidirectional curriculum's resets (§III.C, Fig. 6).
 
-:class:`CurriculumResetWrapper` wraps a :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv` and its
-demonstrations. Every reset picks a direction: with probability 1 − λ a **reverse** start (the
+:class:`CurriculumResetWrapper` wraps any env implementing
+:class:`~bidirpen_ray.envs.demo_state_env.DemoStateEnv` (the grid maze and ManiSkill tasks) and
+the experiment's demonstrations (one :class:`~bidirpen_ray.demos.maniskill_format.DemoDataset`).
+Every reset picks a direction, and this is the one place where λ
+(``curriculum.forward_fraction``) is applied: with probability 1 − λ a **reverse** start (the
 :class:`~bidirpen_ray.curriculum.reverse.ReverseCurriculum` picks demo i and state index k; the
-scene is reset with the demo's seed and restored to ``env_states[k]`` with ``set_state_dict``;
-the episode gets RFCL's shorter time limit), else a **forward** start from the task's ordinary
-initial distribution (with ``bidirectional`` on, the seed comes from the
+env is reset with the demo's seed and started in its state k; the episode gets RFCL's shorter
+time limit), else a **forward** start from the task's ordinary initial distribution (with
+``bidirectional`` on, the seed comes from the
 :class:`~bidirpen_ray.curriculum.forward.ForwardCurriculum`; off, from a plain seeded generator).
 
-Every info of the episode carries its tags (:mod:`bidirpen_ray.envs.info_keys`): ``is_reverse``,
-``demo_id``, ``start_index``, ``reset_seed``, and the reference τ* (``reference``: the demo
-suffix from k for reverse episodes, the seed's demo or the nearest by φ(s_0) for forward ones)
-plus ``reference_action`` a*_t where the demo's controller is the env's. Finished episodes'
-outcomes queue up until the driver's :class:`~bidirpen_ray.curriculum.callback.CurriculumCallback`
-collects them (:meth:`pop_curriculum_outcomes`) and pushes the advanced state back
+Every info of the episode carries its tags (:mod:`bidirpen_ray.info_keys`): ``is_reverse``,
+``demo_id``, ``start_index``, ``reset_seed``, and the reference τ* (``reference``): the demo
+suffix from k for reverse episodes; for forward ones the env's own reference where it reports one
+(the grid's BFS path from the actual start), else the seed's demo or the nearest by φ(s_0). Where
+the demos' controller is the env's and actions are continuous, ``reference_action`` a*_t too
+(§VI.D). Finished episodes' outcomes queue up until the driver's
+:class:`~bidirpen_ray.curriculum.callback.CurriculumCallback` collects them
+(:meth:`pop_curriculum_outcomes`) and pushes the advanced state back
 (:meth:`load_curriculum_state`).
 """
 
@@ -28,11 +33,13 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
+from bidirpen_ray import info_keys
 from bidirpen_ray.curriculum.forward import ForwardCurriculum
 from bidirpen_ray.curriculum.reverse import ReverseCurriculum
 from bidirpen_ray.demos.maniskill_format import DemoDataset, load_demos
-from bidirpen_ray.envs import info_keys
+from bidirpen_ray.envs.demo_state_env import DEMO_STATE_OPTION, DemoStateEnv
 from bidirpen_ray.reference import ReferenceSet, ReferenceTrajectory
+from bidirpen_ray.specs import CurriculumSpec
 
 logger = logging.getLogger(__name__)
 
@@ -53,98 +60,86 @@ class EpisodeOutcome:
 
 
 def build_curricula(
-    settings: Mapping[str, Any], demo_lengths: tuple[int, ...]
+    spec: CurriculumSpec, demo_lengths: tuple[int, ...]
 ) -> tuple[ReverseCurriculum, ForwardCurriculum]:
-    """The two state machines configured by ``settings`` (the env_config's curriculum dict)."""
-    rev = dict(settings["reverse"])
-    fwd = dict(settings["forward"])
-    seed = int(settings.get("seed", 0))
+    """The two state machines of ``spec`` over demos of lengths ``demo_lengths`` (T_i)."""
+    rev = spec.reverse
+    fwd = spec.forward
     reverse = ReverseCurriculum(
         demo_lengths,
-        step_size=rev["step_size"],
-        success_streak=rev["success_streak"],
-        start_weights=rev["start_weights"],
-        solved_fraction=rev["solved_fraction"],
-        base_time_limit=rev["base_time_limit"],
-        time_limit_divisor=rev["time_limit_divisor"],
-        rng_seed=seed,
+        step_size=rev.step_size,
+        success_streak=rev.success_streak,
+        start_weights=rev.start_weights,
+        solved_fraction=rev.solved_fraction,
+        base_time_limit=rev.base_time_limit,
+        time_limit_divisor=rev.time_limit_divisor,
+        rng_seed=spec.seed,
     )
-    first = int(fwd["first_seed"])
     forward = ForwardCurriculum(
-        range(first, first + int(fwd["num_seeds"])),
-        temperature=fwd["temperature"],
-        staleness_coef=fwd["staleness_coef"],
-        score_window=fwd["score_window"],
-        rng_seed=seed,
+        range(fwd.first_seed, fwd.first_seed + fwd.num_seeds),
+        temperature=fwd.temperature,
+        staleness_coef=fwd.staleness_coef,
+        score_window=fwd.score_window,
+        rng_seed=spec.seed,
     )
     return reverse, forward
 
 
-def demo_features(env: Any, demos: DemoDataset) -> list[np.ndarray]:
-    """φ(s*_k) for every state of every demo: restore each ``env_states[k]`` and read φ.
-
-    ``env`` is the unwrapped :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv`.
-    """
-    from mani_skill.utils import common
-
-    features = []
-    for traj in demos.trajectories:
-        env.reset(seed=traj.seed)
-        rows = []
-        for k in range(traj.length + 1):
-            env.base_env.set_state_dict(common.batch(traj.env_state(k)))
-            rows.append(env.position())
-        features.append(np.stack(rows))
-    return features
+def demo_features(env: DemoStateEnv, demos: DemoDataset) -> list[np.ndarray]:
+    """φ(s*_k) for every state of every demo, ``[T_i + 1, F]`` each (the env restores them)."""
+    return [env.demo_features(traj.seed, traj.states()) for traj in demos.trajectories]
 
 
 class CurriculumResetWrapper(gym.Wrapper[Any, Any, Any, Any]):
-    """Reverse / forward curriculum resets on a ManiSkill task (RFCL, Tao et al. 2024).
+    """Reverse / forward curriculum resets (RFCL, Tao et al. 2024) on a grid maze or ManiSkill task.
 
     Args:
-        env: A :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv` (possibly wrapped by
+        env: An env whose ``unwrapped`` is a
+            :class:`~bidirpen_ray.envs.demo_state_env.DemoStateEnv` (possibly wrapped by
             gymnasium's checkers).
-        settings: Plain dict: ``demos`` (path of the ``.h5``), ``bidirectional``,
-            ``forward_fraction`` (λ), ``reverse`` and ``forward`` (curriculum options, see
-            :func:`build_curricula`), ``seed``.
+        spec: The experiment's :class:`~bidirpen_ray.specs.CurriculumSpec` (demo file, λ, both
+            curricula, seed), built once from the schema.
 
     Raises:
-        ValueError: The demos are of another task, or lack env states.
+        ValueError: The env cannot reset to demo states, or the demos are of another task or
+            lack env states.
     """
 
-    def __init__(self, env: gym.Env[Any, Any], settings: Mapping[str, Any]) -> None:
+    def __init__(self, env: gym.Env[Any, Any], spec: CurriculumSpec) -> None:
         super().__init__(env)
         base: Any = env.unwrapped
-        if not hasattr(base, "reset_to_state"):
+        if not isinstance(base, DemoStateEnv):
             raise ValueError(
-                f"CurriculumResetWrapper needs a ManiSkillEnv, got {type(base).__name__}"
+                f"CurriculumResetWrapper needs an env with task_id, control_mode, reset_to_state "
+                f"and demo_features (DemoStateEnv), got {type(base).__name__}"
             )
-        self._base: Any = base
+        self._base: DemoStateEnv = base
         tick = time.perf_counter()
-        self.demos = load_demos(settings["demos"], env_id=base.task_id)
+        self.demos = load_demos(spec.demos, env_id=base.task_id)
+        continuous = isinstance(env.action_space, gym.spaces.Box)
         same_controller = all(t.control_mode == base.control_mode for t in self.demos.trajectories)
+        # a*_t is for the continuous off-reference term (§VI.D); discrete sets report A*_t.
+        self.has_reference_actions = continuous and same_controller
         self.references = ReferenceSet.from_features(
             demo_features(base, self.demos),
             [t.seed for t in self.demos.trajectories],
-            [t.actions if same_controller else None for t in self.demos.trajectories],
+            [t.actions if self.has_reference_actions else None for t in self.demos.trajectories],
         )
-        self.has_reference_actions = same_controller
         logger.debug(
             "curriculum wrapper: %d demos of %s in %.2fs",
             len(self.references),
             base.task_id,
             time.perf_counter() - tick,
         )
-        self.bidirectional = bool(settings["bidirectional"])
-        self.reverse_probability = (
-            1.0 - float(settings["forward_fraction"]) if self.bidirectional else 0.0
-        )
-        self.reverse, self.forward = build_curricula(settings, self.references.demo_lengths)
-        self._rng = np.random.default_rng(int(settings.get("seed", 0)))
+        self.bidirectional = spec.bidirectional
+        # q_c = λ q_F + (1 − λ) q_R (§III.C): a share 1 − λ of the resets start in reverse.
+        self.reverse_probability = 1.0 - spec.forward_fraction if spec.bidirectional else 0.0
+        self.reverse, self.forward = build_curricula(spec, self.references.demo_lengths)
+        self._rng = np.random.default_rng(spec.seed)
         self._outcomes: list[EpisodeOutcome] = []
         self._tags: dict[str, Any] = {}
         self._reference = ReferenceTrajectory(np.zeros((1, 1)))
-        self._reference_tuple: tuple[tuple[float, ...], ...] = ()
+        self._reference_tuple: tuple[tuple[float, ...], ...] | None = None
         self._time_limit: int | None = None
         self._steps = 0
         self._return = 0.0
@@ -177,8 +172,13 @@ class CurriculumResetWrapper(gym.Wrapper[Any, Any, Any, Any]):
         if self._rng.random() < self.reverse_probability:
             choice = self.reverse.sample_start(self._rng)
             traj = self.demos.trajectories[choice.demo_id]
-            obs, info = self._base.reset_to_state(traj.seed, traj.env_state(choice.start_index))
+            # Through the whole wrapper chain (gymnasium's order checker sees the reset).
+            obs, info = self.env.reset(
+                seed=traj.seed,
+                options={DEMO_STATE_OPTION: traj.env_state(choice.start_index)},
+            )
             self._reference = self.references.reverse(choice.demo_id, choice.start_index)
+            self._reference_tuple = tuple(map(tuple, self._reference.states.tolist()))
             self._time_limit = choice.time_limit
             self._tags = {
                 info_keys.IS_REVERSE: True,
@@ -193,6 +193,12 @@ class CurriculumResetWrapper(gym.Wrapper[Any, Any, Any, Any]):
                 episode_seed = int(self._rng.integers(2**31 - 1))
             obs, info = self.env.reset(seed=episode_seed, options=options)
             self._reference = self.references.forward(episode_seed, info[info_keys.POSITION])
+            # An env that plans its own exact reference (the grid's BFS from this start) keeps it.
+            self._reference_tuple = (
+                None
+                if info_keys.REFERENCE in info
+                else tuple(map(tuple, self._reference.states.tolist()))
+            )
             self._time_limit = None
             self._tags = {
                 info_keys.IS_REVERSE: False,
@@ -200,7 +206,6 @@ class CurriculumResetWrapper(gym.Wrapper[Any, Any, Any, Any]):
                 info_keys.START_INDEX: 0,
                 info_keys.RESET_SEED: episode_seed,
             }
-        self._reference_tuple = tuple(map(tuple, self._reference.states.tolist()))
         return obs, self._tag(info)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -222,14 +227,11 @@ class CurriculumResetWrapper(gym.Wrapper[Any, Any, Any, Any]):
             )
         return obs, reward, terminated, truncated, self._tag(info)
 
-    def reference_trajectory(self) -> np.ndarray:
-        """τ* of the current episode as features ``[T* + 1, F]``."""
-        return self._reference.states
-
     def _tag(self, info: dict[str, Any]) -> dict[str, Any]:
         info = dict(info)
         info.update(self._tags)
-        info[info_keys.REFERENCE] = self._reference_tuple
+        if self._reference_tuple is not None:
+            info[info_keys.REFERENCE] = self._reference_tuple
         if self.has_reference_actions:
             # a*_t from the whole demo, so a reverse start at its final state (an empty
             # suffix) still has one: past the demo's end its last action is repeated.

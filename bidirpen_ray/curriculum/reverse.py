@@ -28,13 +28,16 @@ from typing import Any
 
 import numpy as np
 
+# Keys of :meth:`ReverseCurriculum.progress` (logged under ``env_runners/`` by the callback).
+from bidirpen_ray.metrics import (
+    REVERSE_MEAN_RELATIVE_POINTER,
+    REVERSE_SOLVED_FRACTION,
+    REVERSE_STAGE_DONE,
+    REVERSE_START_POINTERS,
+)
+
 logger = logging.getLogger(__name__)
 
-#: Keys of :meth:`ReverseCurriculum.progress` (logged under ``env_runners/`` by the callback).
-REVERSE_MEAN_RELATIVE_POINTER = "reverse/mean_relative_pointer"
-REVERSE_SOLVED_FRACTION = "reverse/solved_fraction"
-REVERSE_STAGE_DONE = "reverse/stage_done"
-REVERSE_START_POINTERS = "reverse/start_pointers"
 
 _STATE_VERSION = 1
 _WEIGHT_TOLERANCE = 1e-6

@@ -7,10 +7,17 @@ The format is the one ManiSkill's ``RecordEpisode`` wrapper writes and its
 ``episode_seed``, ``reset_kwargs``, ``control_mode``, ``elapsed_steps``, ``success``); the HDF5
 file holds a group ``traj_<episode_id>`` per episode with ``actions [T, A]``, ``env_states``
 (a nested group whose leaves are ``[T + 1, ...]``), optionally ``obs [T + 1, D]``,
-``success [T]``, ``fail [T]``, ``terminated [T]``, ``truncated [T]``.
+``rewards [T]``, ``success [T]``, ``fail [T]``, ``terminated [T]``, ``truncated [T]``.
 
-Demos we generate (:mod:`bidirpen_ray.demos.motion_planning`) are written by ManiSkill's own
-``RecordEpisode``, so downloaded ManiSkill datasets load here and ours replay with ManiSkill's tool.
+This is the project's one demonstration type (README "Method"): the reverse curriculum's start
+states, the penalty's references τ*, ``ppo_kl``'s behaviour-cloned π_target and RLPD's offline
+buffer all read a :class:`DemoDataset`. ManiSkill demos we generate
+(:mod:`bidirpen_ray.demos.motion_planning`) are written by ManiSkill's own ``RecordEpisode``, so
+downloaded ManiSkill datasets load here and ours replay with ManiSkill's tool. The grid maze's BFS
+demos (:mod:`bidirpen_ray.demos.grid_demos`) are written in the same layout (``env_states`` holds
+the agent's cell, actions are move indices ``[T, 1]``) plus one optional dataset of ours,
+``optimal_actions [T + 1, A]`` (the BFS-optimal move mask A* of every state, for discrete
+action sets), which ManiSkill's tools ignore.
 
 :func:`load_demos` checks the whole pair before it returns anything: a missing key, a length
 that disagrees with ``elapsed_steps``, or another task id raises :class:`DemoFileError` naming
@@ -57,6 +64,9 @@ class DemoTrajectory:
         obs: ``float32[T + 1, D]`` state observations, or None when not recorded.
         success: ``bool[T]`` success after each step, or None when the task defines none.
         reset_kwargs: ManiSkill's ``reset_kwargs`` (``seed``, ``options``).
+        rewards: ``float32[T]`` the env's (unshaped) reward of each step, or None.
+        terminated: ``bool[T]`` termination after each step, or None.
+        optimal_actions: ``bool[T + 1, A]`` A* of each state (discrete actions), or None.
     """
 
     episode_id: int
@@ -67,6 +77,9 @@ class DemoTrajectory:
     obs: NDArray[np.float32] | None = None
     success: NDArray[np.bool_] | None = None
     reset_kwargs: Mapping[str, Any] = field(default_factory=dict)
+    rewards: NDArray[np.float32] | None = None
+    terminated: NDArray[np.bool_] | None = None
+    optimal_actions: NDArray[np.bool_] | None = None
 
     @property
     def length(self) -> int:
@@ -83,6 +96,10 @@ class DemoTrajectory:
         if not 0 <= k <= self.length:
             raise IndexError(f"state index must be in [0, {self.length}], got {k}")
         return _index_nested(self.env_states, k)
+
+    def states(self) -> list[NestedArrays]:
+        """Every state dict, index 0 … T."""
+        return [self.env_state(k) for k in range(self.length + 1)]
 
 
 @dataclass(frozen=True)
@@ -297,11 +314,14 @@ def _load_trajectory(
         obs = np.asarray(group["obs"][()], dtype=np.float32)
         if obs.shape[0] != T + 1:
             raise DemoFileError(f"{here}/obs has {obs.shape[0]} entries, expected {T + 1}")
-    success = None
-    if "success" in group:
-        success = np.asarray(group["success"][()], dtype=bool)
-        if success.shape != (T,):
-            raise DemoFileError(f"{here}/success has shape {success.shape}, expected ({T},)")
+    success = _per_step(group, here, "success", bool, T)
+    optimal = None
+    if "optimal_actions" in group:
+        optimal = np.asarray(group["optimal_actions"][()], dtype=bool)
+        if optimal.ndim != 2 or optimal.shape[0] != T + 1:
+            raise DemoFileError(
+                f"{here}/optimal_actions has shape {optimal.shape}, expected [{T + 1}, num_actions]"
+            )
     return DemoTrajectory(
         episode_id=episode_id,
         seed=seed,
@@ -311,7 +331,20 @@ def _load_trajectory(
         obs=obs,
         success=success,
         reset_kwargs=dict(episode.get("reset_kwargs") or {}),
+        rewards=_per_step(group, here, "rewards", np.float32, T),
+        terminated=_per_step(group, here, "terminated", bool, T),
+        optimal_actions=optimal,
     )
+
+
+def _per_step(group: Any, here: str, name: str, dtype: Any, T: int) -> NDArray[Any] | None:
+    """The optional per-transition dataset ``name`` (shape ``[T]``), or None when absent."""
+    if name not in group:
+        return None
+    values = np.asarray(group[name][()], dtype=dtype)
+    if values.shape != (T,):
+        raise DemoFileError(f"{here}/{name} has shape {values.shape}, expected ({T},)")
+    return values
 
 
 def _read_nested(group: Any) -> NestedArrays:

@@ -1,4 +1,4 @@
-"""Offline demonstrations from ManiSkill's own motion-planning solutions (DESIGN.md "demos/").
+"""Offline demonstrations from ManiSkill's own motion-planning solutions (§III.B, §III.C).
 
 The reference ("optimal") trajectories τ* of the penalty (§III.B) and the start states of the
 reverse curriculum (§III.C) come from ManiSkill's scripted motion-planning solutions
@@ -31,6 +31,8 @@ from pathlib import Path
 from typing import Any
 
 from bidirpen_ray.demos.maniskill_format import demo_file_pair
+from bidirpen_ray.envs.maniskill_extra import require_maniskill
+from bidirpen_ray.envs.vulkan import explain_vulkan_errors
 
 logger = logging.getLogger(__name__)
 
@@ -43,7 +45,12 @@ class DemoGenerationError(RuntimeError):
 
 
 def motion_planning_solutions() -> Mapping[str, Callable[..., Any]]:
-    """ManiSkill's table of tasks with a motion-planning solution (``MP_SOLUTIONS``)."""
+    """ManiSkill's table of tasks with a motion-planning solution (``MP_SOLUTIONS``).
+
+    Raises:
+        ManiSkillNotInstalledError: The ``[maniskill]`` extra is not installed.
+    """
+    require_maniskill("ManiSkill's motion-planning solutions")
     with contextlib.redirect_stdout(io.StringIO()):
         import mani_skill.envs  # noqa: F401  (registers the tasks)
         from mani_skill.examples.motionplanning.panda.run import MP_SOLUTIONS
@@ -131,9 +138,14 @@ def generate_demos(
         ValueError: ``num_demos`` < 1, or the target exists and ``overwrite`` is False.
         DemoGenerationError: The task has no motion-planning solution (the message lists the
             supported ones), or fewer than ``num_demos`` plans succeeded in ``max_attempts``.
+        VulkanUnavailableError: SAPIEN found no Vulkan device (the message names the command
+            that installs software Vulkan).
+        ManiSkillNotInstalledError: The ``[maniskill]`` extra is not installed (the message
+            names the command that installs it).
     """
     if num_demos < 1:
         raise ValueError(f"num_demos must be >= 1, got {num_demos}")
+    require_maniskill(f"generating demos of {env_id}")
     solutions = motion_planning_solutions()
     if env_id not in solutions:
         raise DemoGenerationError(
@@ -156,13 +168,14 @@ def generate_demos(
     failed: dict[int, str] = {}
     start = time.perf_counter()
     with tempfile.TemporaryDirectory(dir=h5_path.parent, prefix=".demos-") as tmp:
-        env = gym.make(
-            env_id,
-            obs_mode="state",
-            control_mode=PLANNER_CONTROL_MODE,
-            render_mode="rgb_array",
-            sim_backend="physx_cpu",
-        )
+        with explain_vulkan_errors():
+            env = gym.make(
+                env_id,
+                obs_mode="state",
+                control_mode=PLANNER_CONTROL_MODE,
+                render_mode="rgb_array",
+                sim_backend="physx_cpu",
+            )
         env = RecordEpisode(
             env,
             output_dir=tmp,
@@ -256,7 +269,9 @@ def convert_control_mode(h5_path: Path, control_mode: str) -> tuple[Path, int]:
 
     Raises:
         DemoGenerationError: The tool saved no demo.
+        ManiSkillNotInstalledError: The ``[maniskill]`` extra is not installed.
     """
+    require_maniskill(f"converting demos to {control_mode}")
     from mani_skill.trajectory import replay_trajectory
 
     args = replay_trajectory.Args(
@@ -267,7 +282,11 @@ def convert_control_mode(h5_path: Path, control_mode: str) -> tuple[Path, int]:
         save_traj=True,
     )
     # The tool prints a result line and tqdm bars; the report carries what they say.
-    with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+    with (
+        explain_vulkan_errors(),
+        contextlib.redirect_stdout(io.StringIO()),
+        contextlib.redirect_stderr(io.StringIO()),
+    ):
         replay_trajectory.main(args)
     # The tool names its output after the part of the stem before the first dot.
     base = h5_path.stem.split(".")[0]

@@ -4,19 +4,25 @@ The paper motivates bidirectional learning with a maze explored "from both the s
 points" (§III.A, Fig. 5), works its penalty arithmetic on a 5x5 grid with eight moves (§III.D),
 and its pseudo-code (§III.E) runs a second pass from ``environment.goal`` through
 ``environment.reverse_step(reverse_action)`` where the reverse action is "the inverse of forward
-actions". This module fixes one concrete reading of that (DESIGN.md, "Bidirectional learning"):
+actions".
 
 * **forward** episode: start at the task's ordinary initial state (the layout's ``S`` cell, or a
   seeded random free cell), target = goal ``G``; action ``a`` moves the agent by ``δ(a)``.
-* **reverse** episode (``reverse_step``): start at the goal, target = that reset's forward start
-  cell; action ``a`` moves the agent by ``-δ(a)``. Replaying a forward optimal action sequence
-  backwards therefore walks the forward optimal path backwards, which is the reverse reference
-  ``τ*_R`` (§III.C).
+* **reverse starts in training** come from the curriculum wrapper, as on ManiSkill tasks
+  (README "Method"): :meth:`GridMazeEnv.reset_to_state` starts an ordinary forward episode at a
+  BFS demo's cell k near the goal, chosen by the RFCL reverse curriculum; the reference is the
+  demo's suffix from k. The env implements :class:`~bidirpen_ray.envs.demo_state_env.DemoStateEnv`
+  for that (a demo state is ``{"agent_cell": (row, col)}``, φ is the cell).
+* **reverse_step** episode (the paper's §III.E pass, kept as an explicit env option,
+  ``reverse_probability`` or ``options["direction"] = "reverse"``; training never sets it):
+  start at the goal, target = that reset's forward start cell; action ``a`` moves the agent by
+  ``-δ(a)``. Replaying a forward optimal action sequence backwards therefore walks the forward
+  optimal path backwards.
 
 Cells are ``(row, col)``, 0-indexed, row 0 at the top: the paper's 1-indexed ``(1,1) → (5,5)``
 is ``(0,0) → (4,4)`` here. Every part of the step is deterministic; only resets draw from the
-seeded RNG (reverse direction with probability 1 − λ, §III.C ``q_c = λ q_F + (1-λ) q_R``, and
-optional random starts).
+seeded RNG (the ``reverse_step`` direction with probability ``reverse_probability``, and optional
+random starts).
 
 Movement rules (shared by both directions, so the move graph is undirected and one BFS per target
 serves both):
@@ -45,6 +51,9 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
+from bidirpen_ray import info_keys
+from bidirpen_ray.envs.demo_state_env import DEMO_STATE_OPTION
+
 logger = logging.getLogger(__name__)
 
 Cell: TypeAlias = tuple[int, int]
@@ -63,6 +72,11 @@ _LAYOUT_CHARS: Final = frozenset({WALL, FREE, START, GOAL})
 
 UNREACHABLE: Final = -1
 """Value of :func:`bfs_distances` at walls and at free cells not connected to the target."""
+
+CONTROL_MODE: Final = "grid_moves"
+"""``control_mode`` of the grid's action set (the eight moves), as recorded in its demos."""
+AGENT_CELL: Final = "agent_cell"
+"""Key of the agent's cell in a grid env state (a demo's ``env_states``, ``int64[2]``)."""
 
 
 class Move(NamedTuple):
@@ -94,7 +108,7 @@ INVERSE_ACTION: Final[tuple[int, ...]] = tuple(
 """``INVERSE_ACTION[a]``: the action whose forward move is ``-δ(a)`` (``down_right → up_left``)."""
 
 # Observation layout. Exposed so penalty configs can name the deviation features φ(s) as an
-# obs slice (DESIGN.md "The penalty, concretely") without hard-coding numbers.
+# obs slice (§III.B) without hard-coding numbers.
 OBS_ROW: Final = 0
 OBS_COL: Final = 1
 OBS_TARGET_ROW: Final = 2
@@ -544,24 +558,25 @@ def resolve_layout(layout: MazeLayout | str | Sequence[str]) -> MazeLayout:
 
 
 class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
-    """The paper's grid maze (§III.A, §III.D) with forward and true reverse episodes (§III.E).
+    """The paper's grid maze (§III.A, §III.D), with demo-state resets and ``reverse_step``.
 
     Observation ``Box(0, 1, (5,), float32)``:
     ``[row/(H-1), col/(W-1), target_row/(H-1), target_col/(W-1), direction]`` with direction 0
-    forward, 1 reverse; the policy is told the direction because the same action moves the
-    opposite way in a reverse episode. Action ``Discrete(8)``, see ``MOVES``.
+    for the ordinary dynamics, 1 for ``reverse_step`` ones; the policy is told because the same
+    action moves the opposite way there. Action ``Discrete(8)``, see ``MOVES``.
 
     Reward: sparse, 1.0 on the step that reaches the target (``terminated=True``), else 0.0.
     ``truncated=True`` once ``max_episode_steps`` steps have passed without reaching the target.
 
-    Resets (§III.C, ``q_c = λ q_F + (1-λ) q_R``): the direction comes from
-    ``options["direction"]`` or, when absent, is ``"reverse"`` with probability
-    ``reverse_probability`` (1 − λ) drawn from the env's seeded RNG. The *forward start* of the
-    reset is ``options["start_cell"]``, else a random free cell at BFS distance
-    ≥ ``min_start_distance`` from the goal when ``random_start`` (the ordinary initial
-    distribution), else the layout's ``S``. A forward episode starts there with target = goal; a
-    reverse episode starts at the goal with target = that forward start, and every action moves
-    by ``-δ(a)``.
+    Resets: the *forward start* of a reset is ``options["start_cell"]``, else a random free cell
+    at BFS distance ≥ ``min_start_distance`` from the goal when ``random_start`` (the ordinary
+    initial distribution), else the layout's ``S``. A forward episode starts there with
+    target = goal. Training's reverse starts (§III.C) are forward episodes started at a demo
+    state by :meth:`reset_to_state` (the curriculum wrapper calls it). The ``reverse_step``
+    option (§III.E) is separate: the direction comes from ``options["direction"]`` or, when
+    absent, is ``"reverse"`` with probability ``reverse_probability`` (default 0) drawn from the
+    env's seeded RNG; such an episode starts at the goal with target = that forward start, and
+    every action moves by ``-δ(a)``.
 
     ``info`` (at reset and every step): ``direction`` (str), ``is_reverse`` (bool), ``position``
     and ``target`` and ``episode_start`` (``np.int64[2]``), ``optimal_actions`` (``bool[8]``,
@@ -569,7 +584,7 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
     ``distance_to_target`` (int, BFS moves), ``reference`` (this episode's
     :meth:`reference_trajectory` as a tuple of ``T*+1`` cells, one shared object) and
     ``actions_taken`` (``bool[8]``, the moves used so far); key names in
-    :mod:`bidirpen_ray.envs.info_keys`.
+    :mod:`bidirpen_ray.info_keys`.
 
     Args:
         layout: Preset name (``LAYOUTS``), ASCII rows or a ``MazeLayout``; default ``"open5"``.
@@ -582,8 +597,8 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
         max_episode_steps: Truncation horizon; default ``4 * (H + W)``.
         random_start: Sample forward starts from the seeded RNG instead of using ``S``.
         min_start_distance: Minimum BFS distance to the goal of a random start (≥ 1).
-        reverse_probability: 1 − λ, the probability that a reset without an explicit direction is a
-            reverse one.
+        reverse_probability: Probability that a reset without an explicit direction is a
+            ``reverse_step`` one (§III.E; an env option only, the curriculum never sets it).
         observation: ``"coordinates"`` (the 5 numbers above) or ``"onehot"``
             (``[one-hot(position) | one-hot(target) | direction]``, length ``2·H·W + 1``).
         render_mode: ``None`` or ``"ansi"``.
@@ -673,9 +688,10 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
 
     @property
     def reverse_probability(self) -> float:
-        """1 − λ (§III.C): probability that a reset without an explicit direction is reverse.
+        """Probability that a reset without an explicit direction is a ``reverse_step`` one.
 
-        Settable, so a curriculum callback can change it on running EnvRunners.
+        An env option for the paper's §III.E pass; training's reverse starts (λ) come from the
+        curriculum wrapper instead.
         """
         return self._reverse_probability
 
@@ -691,18 +707,25 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
-        """Start an episode; ``options`` may hold ``direction`` and ``start_cell``.
+        """Start an episode; ``options`` may hold ``direction`` and ``start_cell``, or a demo state.
 
         ``start_cell`` is the *forward* start of the reset: where a forward episode begins, and
-        the target of a reverse one (which begins at the goal).
+        the target of a ``reverse_step`` one (which begins at the goal). ``demo_state``
+        (:data:`~bidirpen_ray.envs.demo_state_env.DEMO_STATE_OPTION`, a demo's
+        ``{"agent_cell": (row, col)}``) starts a forward episode in that cell, the goal included:
+        the reverse curriculum's start (§III.C), see :meth:`reset_to_state`.
         """
         super().reset(seed=seed)
         options = dict(options or {})
-        unknown = set(options) - {"direction", "start_cell"}
+        valid = {"direction", "start_cell", DEMO_STATE_OPTION}
+        unknown = set(options) - valid
         if unknown:
-            raise ValueError(
-                f"unknown reset options {sorted(unknown)}; valid: ['direction', 'start_cell']"
-            )
+            raise ValueError(f"unknown reset options {sorted(unknown)}; valid: {sorted(valid)}")
+        if options.get(DEMO_STATE_OPTION) is not None:
+            if options.get("direction") is not None or options.get("start_cell") is not None:
+                raise ValueError("reset option demo_state excludes direction and start_cell")
+            self._begin("forward", self._demo_cell(options[DEMO_STATE_OPTION]))
+            return self._obs(), self._info()
 
         direction_opt = options.get("direction")
         if direction_opt is None:
@@ -726,7 +749,11 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
             forward_start = self._start_candidates[idx]
         else:
             forward_start = self.layout.start
+        self._begin(direction, forward_start)
+        return self._obs(), self._info()
 
+    def _begin(self, direction: Direction, forward_start: Cell) -> None:
+        """Set up the episode state of a reset (forward start may be the goal: a demo's end)."""
         self._direction = direction
         self._forward_start = forward_start
         if direction == "forward":
@@ -749,7 +776,57 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
         # key, which fails for references of different lengths; objects pass through as-is.
         self._reference_cache = tuple(map(tuple, self.reference_trajectory().tolist()))
         self._actions_taken = np.zeros(NUM_ACTIONS, dtype=bool)
-        return self._obs(), self._info()
+
+    # -- demo states (DemoStateEnv, §III.C reverse curriculum) -----------------------------------
+
+    @property
+    def task_id(self) -> str:
+        """The registered task name (``GridMaze-8x8-v0``), or ``GridMaze-<layout>`` when built
+        directly; the ``env_info.env_id`` of this env's demos."""
+        spec = self.spec
+        return spec.id if spec is not None else f"GridMaze-{self.layout.name}"
+
+    @property
+    def control_mode(self) -> str:
+        """:data:`CONTROL_MODE`: the eight moves of ``MOVES``, the action set of the demos."""
+        return CONTROL_MODE
+
+    def state_dict(self) -> dict[str, NDArray[np.int64]]:
+        """The env state a demo records per step: ``{"agent_cell": int64[2]}``."""
+        return {AGENT_CELL: np.asarray(self._require_position(), dtype=np.int64)}
+
+    def reset_to_state(
+        self, seed: int, state: Mapping[str, Any]
+    ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """Reset with ``seed``, then start a forward episode in the demo state's cell.
+
+        The task is unchanged (target = goal, ordinary moves, elapsed steps 0); the reference is
+        the BFS path from that cell, i.e. the BFS demo's suffix from it, and ``optimal_actions``
+        is the BFS-optimal mask toward the goal. At the goal itself (a demo's final state) a
+        move that stays there (into a wall or off the grid) succeeds at once.
+        """
+        return self.reset(seed=seed, options={DEMO_STATE_OPTION: state})
+
+    def demo_features(self, seed: int, states: Sequence[Mapping[str, Any]]) -> NDArray[np.float64]:
+        """φ of demo states: their cells as ``float64[K, 2]``, as ``info["position"]`` reports.
+
+        ``seed`` is not needed on the grid (a cell is the whole state).
+        """
+        return np.asarray([self._demo_cell(s) for s in states], dtype=np.float64).reshape(-1, 2)
+
+    def _demo_cell(self, state: Mapping[str, Any]) -> Cell:
+        if not isinstance(state, Mapping) or AGENT_CELL not in state:
+            raise ValueError(
+                f"a grid demo state must be a mapping with {AGENT_CELL!r}, got {state!r}"
+            )
+        cell = _as_cell(np.asarray(state[AGENT_CELL]).tolist(), AGENT_CELL)
+        if not self.layout.is_free(cell):
+            raise ValueError(
+                f"demo state cell {cell} is a wall or off the grid of {self.layout.name!r}"
+            )
+        if bfs_distances(self.layout, self.layout.goal)[cell] == UNREACHABLE:
+            raise ValueError(f"demo state cell {cell} is not connected to the goal")
+        return cell
 
     def step(
         self, action: np.int64 | SupportsInt
@@ -864,17 +941,17 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
     def _info(self) -> dict[str, Any]:
         position = self._require_position()
         return {
-            "direction": self._direction,
-            "is_reverse": self._direction == "reverse",
-            "position": np.asarray(position, dtype=np.int64),
-            "target": np.asarray(self._target, dtype=np.int64),
-            "episode_start": np.asarray(self._episode_start, dtype=np.int64),
-            "optimal_actions": optimal_action_mask(
+            info_keys.DIRECTION: self._direction,
+            info_keys.IS_REVERSE: self._direction == "reverse",
+            info_keys.POSITION: np.asarray(position, dtype=np.int64),
+            info_keys.TARGET: np.asarray(self._target, dtype=np.int64),
+            info_keys.EPISODE_START: np.asarray(self._episode_start, dtype=np.int64),
+            info_keys.OPTIMAL_ACTIONS: optimal_action_mask(
                 self.layout, position, self._target, self._direction
             ),
-            "success": position == self._target,
-            "elapsed_steps": self._elapsed_steps,
-            "distance_to_target": int(bfs_distances(self.layout, self._target)[position]),
-            "reference": self._reference_cache,
-            "actions_taken": self._actions_taken.copy(),
+            info_keys.SUCCESS: position == self._target,
+            info_keys.ELAPSED_STEPS: self._elapsed_steps,
+            info_keys.DISTANCE_TO_TARGET: int(bfs_distances(self.layout, self._target)[position]),
+            info_keys.REFERENCE: self._reference_cache,
+            info_keys.ACTIONS_TAKEN: self._actions_taken.copy(),
         }

@@ -1,4 +1,4 @@
-"""ManiSkill3 tasks as plain single-env gymnasium envs for RLlib (DESIGN.md "envs/").
+"""ManiSkill3 tasks (the paper's benchmark, §V) as plain single-env gymnasium envs for RLlib.
 
 :class:`ManiSkillEnv` builds one ManiSkill3 task (any registered task id) with one parallel env
 and presents it the way RLlib's single-agent EnvRunners expect: ``float32`` numpy observations
@@ -7,7 +7,7 @@ termination flags. On the CPU backend the numpy conversion is ManiSkill's own
 :class:`~mani_skill.utils.wrappers.gymnasium.CPUGymWrapper`; the GPU backend (one env, only when
 CUDA exists) is converted here.
 
-Every ``reset``/``step`` info follows the contract of :mod:`bidirpen_ray.envs.info_keys`:
+Every ``reset``/``step`` info follows the contract of :mod:`bidirpen_ray.info_keys`:
 
 * ``info["success"]``: ``bool``, ManiSkill's ``success`` of the current state;
 * ``info["is_reverse"]``: ``False`` (reverse episodes are started by
@@ -24,16 +24,17 @@ tasks that define one) and truncate at ``max_episode_steps`` (the task's registe
 
 ManiSkill needs a Vulkan device even for state observations; on a machine without a GPU that is
 software Vulkan (lavapipe, Mesa >= 23). Construction turns SAPIEN's Vulkan error into a
-``RuntimeError`` that says what to install.
+:class:`~bidirpen_ray.envs.vulkan.VulkanUnavailableError` that names the command installing it.
 
-``mani_skill`` is imported only when an env is built, so importing this module is cheap.
+``mani_skill`` is imported only when an env is built, so importing this module is cheap and
+works without the ``[maniskill]`` extra (:mod:`bidirpen_ray.envs.maniskill_extra`); building an
+env without it raises :class:`~bidirpen_ray.envs.maniskill_extra.ManiSkillNotInstalledError`.
 """
 
 from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
 from typing import Any, Final, Literal, SupportsFloat, TypeAlias
 
 import gymnasium as gym
@@ -41,7 +42,10 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 
-from bidirpen_ray.envs import info_keys
+from bidirpen_ray import info_keys
+from bidirpen_ray.envs.demo_state_env import DEMO_STATE_OPTION
+from bidirpen_ray.envs.maniskill_extra import require_maniskill
+from bidirpen_ray.envs.vulkan import explain_vulkan_errors
 
 logger = logging.getLogger(__name__)
 
@@ -131,44 +135,6 @@ def resolve_features(task_id: str, names: Sequence[str] | None) -> tuple[str, ..
     return resolved
 
 
-def _debian_codename() -> str:
-    try:
-        for line in Path("/etc/os-release").read_text().splitlines():
-            if line.startswith("VERSION_CODENAME="):
-                return line.split("=", 1)[1].strip().strip('"') or "<codename>"
-    except OSError:
-        pass
-    return "<codename>"
-
-
-_VULKAN_ERROR_MARKERS: Final = (
-    "vk::",
-    "vulkan",
-    "rendering device",
-    "ErrorIncompatibleDriver",
-    "ErrorInitializationFailed",
-    "descriptorBindingPartiallyBound",
-)
-
-
-def _is_vulkan_error(err: BaseException) -> bool:
-    text = str(err).lower()
-    return any(marker.lower() in text for marker in _VULKAN_ERROR_MARKERS)
-
-
-def vulkan_help(err: BaseException) -> str:
-    """The message of the ``RuntimeError`` raised when SAPIEN finds no Vulkan device."""
-    codename = _debian_codename()
-    return (
-        f"ManiSkill/SAPIEN could not create a Vulkan device ({err}). ManiSkill needs Vulkan even "
-        "for state observations; without a GPU use software Vulkan (lavapipe) from Mesa >= 23: "
-        f"`apt-get install -t {codename}-backports mesa-vulkan-drivers libvulkan1` (add the "
-        f"{codename}-backports suite to apt's sources first), or run scripts/setup.sh as root. "
-        "Check with `python -c 'import sapien; sapien.render.get_device_summary()'`, which "
-        "should list llvmpipe as supported."
-    )
-
-
 def _to_numpy(value: Any) -> Any:
     """Tensors (and dicts of them) to numpy, leaving numpy and Python values alone."""
     if isinstance(value, dict):
@@ -207,9 +173,13 @@ def _maniskill_tasks() -> Mapping[str, Any]:
 
     Tasks are built from this table rather than through ``gymnasium.make``, so the adapter does
     not depend on what gymnasium's registry holds under ManiSkill's ids.
+
+    Raises:
+        ManiSkillNotInstalledError: The ``[maniskill]`` extra is not installed.
     """
     import warnings
 
+    require_maniskill("ManiSkill3's task table")
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*Overriding environment")
         import mani_skill.envs  # noqa: F401  (registers the ManiSkill tasks)
@@ -225,6 +195,10 @@ def maniskill_task_ids() -> frozenset[str]:
 
 class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     """One ManiSkill3 task as a single, unbatched gymnasium env.
+
+    Implements :class:`~bidirpen_ray.envs.demo_state_env.DemoStateEnv` (``task_id``,
+    ``control_mode``, :meth:`reset_to_state` / the ``demo_state`` reset option,
+    :meth:`demo_features`), so the curriculum wrapper starts episodes in demo states (§III.C).
 
     Args:
         task_id: A ManiSkill3 task id, e.g. ``"PickCube-v1"``.
@@ -242,7 +216,10 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     Raises:
         ValueError: Bad ``reward_mode``/``sim_backend``, ``"gpu"`` without CUDA, unknown
             deviation feature, or a task id ManiSkill does not know.
-        RuntimeError: SAPIEN cannot create a Vulkan device (the message says what to install).
+        VulkanUnavailableError: SAPIEN cannot create a Vulkan device (the message names the
+            command that installs software Vulkan).
+        ManiSkillNotInstalledError: The ``[maniskill]`` extra is not installed (the message
+            names the command that installs it).
 
     Example:
         >>> env = ManiSkillEnv("PickCube-v1", deviation_features=["tcp_pos", "goal_pos"])
@@ -284,6 +261,7 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.feature_names: tuple[str, ...] = resolve_features(task_id, deviation_features)
         self.render_mode = render_mode
 
+        require_maniskill(f"ManiSkill task {task_id}")
         registered = _maniskill_tasks()
         if task_id not in registered:
             raise ValueError(
@@ -313,12 +291,8 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             make_kwargs["render_backend"] = "cpu"
         # Built from ManiSkill's own task table, not through gymnasium's registry: once this
         # project registers the same ids for this adapter (issue #4), gym.make would recurse.
-        try:
+        with explain_vulkan_errors():
             base = registered[task_id].make(**make_kwargs)
-        except RuntimeError as err:
-            if _is_vulkan_error(err):
-                raise RuntimeError(vulkan_help(err)) from err
-            raise
         inner: gym.Env[Any, Any] = TimeLimitWrapper(base, self.max_episode_steps)
         if sim_backend == "cpu":
             from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
@@ -399,7 +373,7 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
 
     def _info(self, raw: Mapping[str, Any]) -> dict[str, Any]:
         info = {k: _scalar(v) for k, v in self._convert(dict(raw)).items()}
-        info[info_keys.SUCCESS] = bool(info.get("success", False))
+        info[info_keys.SUCCESS] = bool(info.get(info_keys.MANISKILL_SUCCESS, False))
         info[info_keys.IS_REVERSE] = False
         info[info_keys.ELAPSED_STEPS] = int(self._base.elapsed_steps.reshape(-1)[0].item())
         info[info_keys.POSITION] = self.position()
@@ -410,9 +384,20 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """ManiSkill's reset; ``options[DEMO_STATE_OPTION]`` restores a demo state after it
+        (:meth:`reset_to_state`); the other options go to ManiSkill."""
+        options = dict(options or {})
+        demo_state = options.pop(DEMO_STATE_OPTION, None)
         super().reset(seed=seed)
-        obs, info = self._env.reset(seed=seed, options=options)
-        return self._obs(obs), self._info(info)
+        obs, info = self._env.reset(seed=seed, options=options or None)
+        if demo_state is None:
+            return self._obs(obs), self._info(info)
+        from mani_skill.utils import common
+
+        self._base.set_state_dict(common.batch(dict(demo_state)))
+        obs = _unbatch(_to_numpy(self._base.get_obs()))
+        raw_info = _unbatch(_to_numpy(self._base.get_info()))
+        return self._obs(obs), self._info(raw_info)
 
     def step(
         self, action: Any
@@ -453,13 +438,21 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         from the last simulation step's contacts, so they describe the restored state only
         after the first step; every other entry equals the demo's observation at k.
         """
+        return self.reset(seed=seed, options={DEMO_STATE_OPTION: state})
+
+    def demo_features(self, seed: int, states: Sequence[Mapping[str, Any]]) -> NDArray[np.float64]:
+        """φ(s*_k) of one demo's states: reset with its ``seed``, restore each state, read φ.
+
+        Returns ``float64[len(states), F]``, the features ``info["position"]`` reports.
+        """
         from mani_skill.utils import common
 
         self.reset(seed=seed)
-        self._base.set_state_dict(common.batch(dict(state)))
-        obs = _unbatch(_to_numpy(self._base.get_obs()))
-        raw_info = _unbatch(_to_numpy(self._base.get_info()))
-        return self._obs(obs), self._info(raw_info)
+        rows = []
+        for state in states:
+            self._base.set_state_dict(common.batch(dict(state)))
+            rows.append(self.position())
+        return np.stack(rows) if rows else np.zeros((0, sum(self.feature_dims)))
 
     def render(self) -> Any:
         return self._convert(self._env.render())

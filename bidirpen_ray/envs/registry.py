@@ -1,11 +1,12 @@
-"""Registered task names and how to build them (DESIGN.md "envs/", STYLE.md rule 3).
+"""Registered task names and how to build them (one table, no if/elif chain over names).
 
 One table, ``ENV_REGISTRY``, maps every task name this project knows to a gymnasium entry point
 and its default kwargs. ``register_envs`` puts them into gymnasium's registry (idempotent),
 ``make_env`` builds one by name, and ``env_creator`` is the same thing in the shape RLlib's
 ``tune.register_env`` wants. The paper's ManiSkill3 tasks have rows of their own; any other
 ManiSkill3 task id gets a row on first use (:func:`is_known_env`). Nothing here imports an
-adapter until an env is built, so this module stays cheap to import.
+adapter until an env is built, so this module stays cheap to import and works without the
+``[maniskill]`` extra (:func:`require_installed` says whether a task can be built here).
 
 Example:
     >>> env = make_env("GridMaze-5x5-v0", reverse_probability=0.5)
@@ -24,6 +25,9 @@ from types import MappingProxyType
 from typing import Any, Final, Literal, TypeAlias
 
 import gymnasium as gym
+
+from bidirpen_ray.envs.maniskill_extra import maniskill_installed, require_maniskill
+from bidirpen_ray.envs.vulkan import INSTALL_COMMAND
 
 logger = logging.getLogger(__name__)
 
@@ -120,11 +124,13 @@ def get_entry(name: str) -> EnvEntry:
 def is_known_env(name: str) -> bool:
     """Whether ``name`` is registered here, or is a ManiSkill3 task id (then it is added).
 
-    Only names shaped like gymnasium ids that are not in the table import ManiSkill.
+    Only names shaped like gymnasium ids that are not in the table import ManiSkill. Without the
+    ``[maniskill]`` extra such a name cannot be checked and is not known (the table's own
+    ManiSkill rows still are); :func:`unknown_env_message` then says how to install the extra.
     """
     if name in ENV_REGISTRY:
         return True
-    if "-v" not in name:
+    if "-v" not in name or not maniskill_installed():
         return False
     from bidirpen_ray.envs.maniskill import maniskill_task_ids
 
@@ -132,6 +138,32 @@ def is_known_env(name: str) -> bool:
         return False
     add_env(EnvEntry(name, _MANISKILL_ENTRY_POINT, "maniskill", {"task_id": name}, "ManiSkill3"))
     return True
+
+
+def unknown_env_message(name: str) -> str:
+    """Why ``name`` is refused (``is_known_env(name)`` is False): the allowed names, and, where
+    ``name`` might be a ManiSkill3 task id and the extra is missing, the command installing it."""
+    text = f"unknown env {name!r}; allowed: {', '.join(available_envs())} or any ManiSkill3 task id"
+    if "-v" in name and not maniskill_installed():
+        text += (
+            f" (other ManiSkill3 ids are checked against ManiSkill itself, which is not "
+            f"installed here: `{INSTALL_COMMAND}` installs the [maniskill] extra)"
+        )
+    return text
+
+
+def require_installed(name: str) -> None:
+    """Raise unless the task ``name`` can be built here: a ManiSkill task needs the extra.
+
+    Raises:
+        ValueError: Unknown ``name`` (:func:`unknown_env_message`).
+        ManiSkillNotInstalledError: ``name`` is a ManiSkill task and the ``[maniskill]`` extra
+            is not installed (the message names the command that installs it).
+    """
+    if not is_known_env(name):
+        raise ValueError(unknown_env_message(name))
+    if ENV_REGISTRY[name].family == "maniskill":
+        require_maniskill(f"env {name}")
 
 
 def add_env(entry: EnvEntry, *, overwrite: bool = False) -> None:
@@ -197,8 +229,8 @@ def env_creator(env_config: Mapping[str, Any]) -> gym.Env[Any, Any]:
 
     ``env_config`` holds ``{"name": <task>, "env_kwargs": {<constructor kwargs>}}``. Other top-level
     keys are left alone: the same ``env_config`` also carries settings for wrappers and
-    connectors (DESIGN.md: searched weights travel in ``env_config``). RLlib's ``EnvContext`` is a
-    ``dict`` subclass, so it can be passed as is.
+    connectors (weights that Tune searches travel in ``env_config``, never in closures). RLlib's
+    ``EnvContext`` is a ``dict`` subclass, so it can be passed as is.
 
     Raises:
         ValueError: ``name`` missing or unknown, or ``kwargs`` not a mapping.

@@ -6,7 +6,6 @@ file store errors from 3.13 on). A server URI (``http://127.0.0.1:5000``) works 
 
 from __future__ import annotations
 
-import logging
 import math
 import subprocess
 from collections.abc import Iterator, Mapping
@@ -20,10 +19,8 @@ import ray
 from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
 
-logger = logging.getLogger(__name__)
-
 #: MLflow's limit on one param value's length.
-_MAX_PARAM_LENGTH = 6000
+MAX_PARAM_LENGTH = 6000
 
 
 def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -65,10 +62,6 @@ class RunRecorder:
 @contextmanager
 def recorded_run(exp: ExperimentConfig, run_name: str | None = None) -> Iterator[RunRecorder]:
     """Open an MLflow run for ``exp`` with its resolved config, tags and config artifact."""
-    if not logger.isEnabledFor(logging.INFO):
-        # MLflow sets its own logger to INFO at import; its schema-migration chatter is noise here.
-        for name in ("mlflow", "alembic"):
-            logging.getLogger(name).setLevel(logging.WARNING)
     mlflow.set_tracking_uri(exp.tracking.tracking_uri)
     mlflow.set_experiment(exp.tracking.experiment_name)
     tags = {
@@ -81,7 +74,7 @@ def recorded_run(exp: ExperimentConfig, run_name: str | None = None) -> Iterator
     }
     with mlflow.start_run(run_name=run_name or exp.name, tags=tags) as run:
         params = {
-            key: str(value)[:_MAX_PARAM_LENGTH]
+            key: str(value)[:MAX_PARAM_LENGTH]
             for key, value in flatten(exp.model_dump(mode="json")).items()
         }
         mlflow.log_params(params)

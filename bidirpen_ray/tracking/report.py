@@ -1,5 +1,5 @@
 """Reports from MLflow alone: the paper's Table I, per-algorithm heatmaps (Fig. 8–12), learning
-curves with interval bands, and a markdown summary (DESIGN.md "Experiment protocol").
+curves with interval bands, and a markdown summary (§V; README "Method").
 
 The data is an ablation's parent run and its child runs (one per algorithm × variant × seed), as
 :mod:`bidirpen_ray.tracking.tune_runs` recorded them; nothing is read from Ray's result folders,
@@ -12,7 +12,6 @@ curves give the mean over seeds with a 95 % normal-approximation band (mean ± 1
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,8 +24,6 @@ from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID
 from bidirpen_ray import metrics
 from bidirpen_ray.config.schema import VARIANTS
 from bidirpen_ray.tracking.tune_runs import TAG_JOB, TAG_NAME
-
-logger = logging.getLogger(__name__)
 
 #: Column titles of Table I, in the paper's order.
 VARIANT_TITLES = {

@@ -1,4 +1,4 @@
-"""MLflow records of a Tune job: one parent run, one nested child run per trial (DESIGN.md).
+"""MLflow records of a Tune job: one parent run, one nested child run per trial.
 
 Everything is written from the driver by :class:`TrialRunRecorder`, a Tune ``Callback``: a single
 writer, so the embedded sqlite store is safe with concurrent trials, and trials need no MLflow
@@ -16,9 +16,8 @@ from __future__ import annotations
 
 import hashlib
 import json
-import logging
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import mlflow
@@ -27,20 +26,16 @@ from mlflow.tracking import MlflowClient
 from mlflow.utils.mlflow_tags import MLFLOW_PARENT_RUN_ID, MLFLOW_RUN_NAME
 from ray import tune
 
+from bidirpen_ray import metrics
 from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
-from bidirpen_ray.tracking.mlflow_run import flatten, git_commit
-from bidirpen_ray.tune.search_space import experiment_for
-from bidirpen_ray.tune.trainable import NODE_ID_KEY, PLACEMENT_KEYS, REPLAYED_KEY
-
-logger = logging.getLogger(__name__)
+from bidirpen_ray.tracking.mlflow_run import MAX_PARAM_LENGTH, flatten, git_commit
 
 TAG_JOB = "bidirpen.job"
 TAG_NAME = "bidirpen.name"
 TAG_EXPERIMENT_PATH = "bidirpen.tune_experiment_path"
 TAG_TRIAL_ID = "bidirpen.trial_id"
 TAG_CONFIG_HASH = "bidirpen.config_hash"
-_MAX_PARAM_LENGTH = 6000
 _BATCH = 900  # MLflow's log_batch takes at most 1000 metrics per call
 
 
@@ -105,6 +100,11 @@ def finish_parent(tracking_uri: str, run_id: str, status: str) -> None:
     MlflowClient(tracking_uri=tracking_uri).set_terminated(run_id, status=status)
 
 
+def log_text(tracking_uri: str, run_id: str, text: str, artifact_file: str) -> None:
+    """Store ``text`` as the artifact ``artifact_file`` of the run (e.g. the best trial's YAML)."""
+    MlflowClient(tracking_uri=tracking_uri).log_text(run_id, text, artifact_file)
+
+
 def _finite(values: Mapping[str, Any]) -> dict[str, float]:
     out = {}
     for key, value in values.items():
@@ -116,13 +116,30 @@ def _finite(values: Mapping[str, Any]) -> dict[str, float]:
 
 
 class TrialRunRecorder(tune.Callback):
-    """Driver-side Tune callback writing each trial to its own nested MLflow run."""
+    """Driver-side Tune callback writing each trial to its own nested MLflow run.
 
-    def __init__(self, tracking_uri: str, experiment_name: str, parent_run_id: str, job: str):
+    Args:
+        tracking_uri: The MLflow store.
+        experiment_name: The MLflow experiment of the parent and child runs.
+        parent_run_id: The job's parent run (:func:`parent_run`).
+        job: ``tune`` or ``ablation`` (a tag).
+        experiment_of: A trial's config -> its experiment (tags and params of its run); a
+            module-level function, since the callback is pickled with the Tuner's state.
+    """
+
+    def __init__(
+        self,
+        tracking_uri: str,
+        experiment_name: str,
+        parent_run_id: str,
+        job: str,
+        experiment_of: Callable[[Mapping[str, Any]], ExperimentConfig],
+    ):
         self.tracking_uri = tracking_uri
         self.experiment_name = experiment_name
         self.parent_run_id = parent_run_id
         self.job = job
+        self.experiment_of = experiment_of
         self._client: MlflowClient | None = None
         self._runs: dict[str, str] = {}
         self._nodes: dict[str, dict[str, str]] = {}
@@ -154,7 +171,7 @@ class TrialRunRecorder(tune.Callback):
         return run_id
 
     def _create_child(self, trial: Any, experiment_id: str) -> str:
-        exp = experiment_for(trial.config["experiment"], trial.config.get("params") or {})
+        exp = self.experiment_of(trial.config)
         tags = {
             **version_tags(),
             MLFLOW_PARENT_RUN_ID: self.parent_run_id,
@@ -170,11 +187,11 @@ class TrialRunRecorder(tune.Callback):
         run = self.client.create_run(experiment_id, tags=tags, run_name=str(trial))
         run_id = str(run.info.run_id)
         params = [
-            Param(key, str(value)[:_MAX_PARAM_LENGTH])
+            Param(key, str(value)[:MAX_PARAM_LENGTH])
             for key, value in flatten(exp.model_dump(mode="json")).items()
         ]
         sampled = [
-            Param(f"sampled.{key}", str(value)[:_MAX_PARAM_LENGTH])
+            Param(f"sampled.{key}", str(value)[:MAX_PARAM_LENGTH])
             for key, value in (trial.config.get("params") or {}).items()
         ]
         for start in range(0, len(params) + len(sampled), 90):
@@ -192,18 +209,22 @@ class TrialRunRecorder(tune.Callback):
         self, iteration: int, trials: list[Any], trial: Any, result: dict[str, Any], **info: Any
     ) -> None:
         run_id = self._child_run(trial)
-        if result.get(REPLAYED_KEY):
+        if result.get(metrics.REPLAYED_FINAL_RESULT):
             return  # the same final result was logged before the driver died
         # Where the trial and its remote actors run (they move after a node failure).
-        placement = {key: str(result[key]) for key in PLACEMENT_KEYS if key in result}
-        if result.get(NODE_ID_KEY) and self._nodes.get(trial.trial_id) != placement:
+        placement = {key: str(result[key]) for key in metrics.PLACEMENT_KEYS if key in result}
+        if result.get(metrics.NODE_ID) and self._nodes.get(trial.trial_id) != placement:
             self._nodes[trial.trial_id] = placement
             for key, value in placement.items():
                 self.client.set_tag(run_id, key, value)
-        step = int(result.get("env_steps", result.get("training_iteration", 0)))
-        timestamp = int(1000 * float(result.get("timestamp", 0)))
+        step = int(result.get(metrics.ENV_STEPS, result.get(metrics.TUNE_TRAINING_ITERATION, 0)))
+        timestamp = int(1000 * float(result.get(metrics.TUNE_TIMESTAMP, 0)))
         values = _finite(
-            {k: v for k, v in result.items() if "/" in k or k in ("score", "penalty_cost")}
+            {
+                k: v
+                for k, v in result.items()
+                if "/" in k or k in (metrics.SCORE, metrics.PENALTY_COST)
+            }
         )
         batch = [Metric(k, v, timestamp, step) for k, v in values.items()]
         for start in range(0, len(batch), _BATCH):

@@ -1,1 +1,1 @@
-"""Ray Tune + Optuna search over penalty weights and the Table I ablation grid (DESIGN.md)."""
+"""Ray Tune + Optuna search over penalty weights and the ablation grid of Table I."""

@@ -39,8 +39,6 @@ PREEMPTED_EXIT = 75
 REQUEST_SUFFIX = ".checkpoint_request.json"
 #: Trial config key of the request file's path.
 REQUEST_KEY = "checkpoint_request_file"
-#: Set on the result a trial reports with its requested checkpoint.
-CHECKPOINT_KEY = "preemption_checkpoint"
 
 
 def request_path(experiment_dir: Path) -> Path:

@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import signal
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -24,13 +24,21 @@ from typing import Any, Literal
 from ray import tune
 from ray.tune import PlacementGroupFactory
 
-from bidirpen_ray.config.bridge import trial_resources
+from bidirpen_ray import metrics
+from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.runtime.bridge import trial_resources
 from bidirpen_ray.tracking import tune_runs
 from bidirpen_ray.tune.preemption import REQUEST_KEY, PreemptionGuard, request_path
 from bidirpen_ray.tune.search_space import VARIANT_KEY, experiment_for, to_tune_space
-from bidirpen_ray.tune.trainable import DONE_KEY, FINAL_RESULTS_KEY, SCORE, run_trial
+from bidirpen_ray.tune.trainable import (
+    EXPERIMENT_KEY,
+    FINAL_RESULTS_KEY,
+    PARAMS_KEY,
+    run_trial,
+    trial_experiment,
+)
 
 logger = logging.getLogger(__name__)
 
@@ -76,9 +84,7 @@ def _trainable(exp: ExperimentConfig) -> Any:
     # bundle of 1 + n CPUs would leave the trial's EnvRunner actors no room inside its placement
     # group (they wait forever). Per trial, since a search may vary the counts.
     def resources(trial_config: dict[str, Any]) -> PlacementGroupFactory:
-        return trial_resources(
-            experiment_for(trial_config["experiment"], trial_config.get("params") or {})
-        )
+        return trial_resources(trial_experiment(trial_config))
 
     return tune.with_resources(run_trial, resources)
 
@@ -89,17 +95,17 @@ def _param_space(exp: ExperimentConfig, job: Job) -> dict[str, Any]:
     request = str(request_path(experiment_path(exp, job)))
     if job == "tune":
         return {
-            "experiment": base,
-            "params": to_tune_space(exp),
+            EXPERIMENT_KEY: base,
+            PARAMS_KEY: to_tune_space(exp),
             FINAL_RESULTS_KEY: results,
             REQUEST_KEY: request,
         }
     ab = exp.ablation
     return {
-        "experiment": base,
+        EXPERIMENT_KEY: base,
         FINAL_RESULTS_KEY: results,
         REQUEST_KEY: request,
-        "params": {
+        PARAMS_KEY: {
             "algorithm.name": tune.grid_search(list(ab.algorithms)),
             VARIANT_KEY: tune.grid_search(list(ab.variants)),
             "seed": tune.grid_search(list(ab.seeds)),
@@ -142,7 +148,7 @@ def _tune_config(exp: ExperimentConfig, job: Job) -> tune.TuneConfig:
     searcher = OptunaSearch(metric=t.metric, mode=t.mode, sampler=sampler)
     scheduler: Any = (
         ASHAScheduler(
-            time_attr="training_iteration",
+            time_attr=metrics.TUNE_TRAINING_ITERATION,
             grace_period=t.grace_period,
             reduction_factor=t.reduction_factor,
         )
@@ -166,141 +172,52 @@ def run_job(
     *,
     resume: bool = False,
     best_config_out: Path | None = None,
-    progress: Callable[[Any], None] | None = None,
+    progress: Any | None = None,
 ) -> JobResult:
     """Run (or resume) the tune or ablation job of ``exp`` to the end.
+
+    The steps, in order: prepare the demos once on the driver (:func:`prepare_job_demos`), open
+    the MLflow parent run (:func:`_open_parent_run`), build or restore the Tuner with its
+    callbacks (:func:`_build_tuner`), fit it with the signal handlers restored afterwards
+    (:func:`_fit`), summarise the trials (:func:`summarize_trials`), and for a tune job choose the
+    best trial on the Pareto front (:func:`choose_best`) and write its experiment
+    (:func:`write_best_config`).
 
     Args:
         exp: The validated experiment (its ``tune`` / ``ablation`` sections drive the job).
         job: ``"tune"`` or ``"ablation"``.
         resume: Continue the interrupted job at :func:`experiment_path` (``Tuner.restore``).
         best_config_out: Where the tune job writes the best experiment's YAML.
-        progress: Extra Tune callback (the CLI's live table).
+        progress: Extra Tune callback (the CLI's live progress).
 
     Raises:
         ValueError: ``resume`` without a restorable experiment at the path.
     """
-    # Tune's new console output prints its own header and paths even at verbose=0; the legacy
-    # reporter honours verbose=0, and the CLI draws its own progress (TrialProgress).
-    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
-    import optuna
-
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    if not logger.isEnabledFor(logging.INFO):
-        # MLflow resets its logger to INFO at import (schema-migration chatter).
-        import mlflow  # noqa: F401
-
-        for name in ("mlflow", "alembic"):
-            logging.getLogger(name).setLevel(logging.WARNING)
+    _silence_tune_console()
     path = experiment_path(exp, job)
-    _prepare_demos(exp, job)
-    parent_id = None
-    callbacks: list[Any] = []
-    if exp.tracking.enabled:
-        parent_id = tune_runs.parent_run(
-            exp, job=job, name=exp.name, experiment_path=str(path), resume=resume
-        )
-        callbacks.append(
-            tune_runs.TrialRunRecorder(
-                exp.tracking.tracking_uri, exp.tracking.experiment_name, parent_id, job
-            )
-        )
-    if progress is not None:
-        callbacks.append(progress)
+    prepare_job_demos(exp, job)
+    parent_id = _open_parent_run(exp, job, path, resume)
     guard = PreemptionGuard(request_path(path), exp.tune.preempt_grace_s)
-    callbacks.append(guard)
-    run_config = tune.RunConfig(
-        name=path.name,
-        storage_path=str(path.parent),
-        failure_config=tune.FailureConfig(max_failures=exp.tune.max_failures),
-        callbacks=callbacks,
-        verbose=0,
-    )
-    if resume:
-        if not tune.Tuner.can_restore(str(path)):
-            raise ValueError(f"nothing to resume at {path}: no Tune experiment state there")
-        # The saved state holds the run config with its callbacks (the MLflow recorder finds
-        # its parent and child runs again by tag; see tracking/tune_runs.py).
-        tuner = tune.Tuner.restore(
-            str(path),
-            trainable=_trainable(exp),
-            resume_unfinished=True,
-            resume_errored=True,
-            param_space=_param_space(exp, job),
-        )
-    else:
-        tuner = tune.Tuner(
-            _trainable(exp),
-            param_space=_param_space(exp, job),
-            tune_config=_tune_config(exp, job),
-            run_config=run_config,
-        )
-    status = "FAILED"
-    PreemptionGuard.active = None
-    # Tune (SIGUSR1) and the guard (SIGUSR1, SIGTERM) install handlers for the run only.
-    handlers = {s: signal.getsignal(s) for s in (signal.SIGUSR1, signal.SIGTERM)}
-    try:
-        grid = tuner.fit()
-        # A restored run uses the guard pickled with its first run's callbacks.
-        guard = PreemptionGuard.active or guard
-        status = "KILLED" if guard.interrupted else "FAILED" if grid.num_errors else "FINISHED"
-    finally:
-        for signum, handler in handlers.items():
-            signal.signal(signum, handler)
-        if parent_id is not None:
-            tune_runs.finish_parent(exp.tracking.tracking_uri, parent_id, status)
-    trials = []
-    for result in grid:
-        last = result.metrics or {}
-        params = dict((result.config or {}).get("params") or {})
-        trials.append(
-            TrialSummary(
-                trial_id=str(last.get("trial_id", "")),
-                params=params,
-                status="error" if result.error else "done",
-                score=last.get(SCORE),
-                evaluated=bool(last.get(DONE_KEY, False)),
-                last=dict(last),
-            )
-        )
-    best_params = None
-    best_path = None
-    pareto: list[TrialSummary] = []
+    callbacks = [*_recorders(exp, job, parent_id), *([] if progress is None else [progress]), guard]
+    tuner = _build_tuner(exp, job, path, callbacks, resume)
+    grid, guard = _fit(tuner, guard, exp, parent_id)
+    trials = summarize_trials(grid)
     if guard.interrupted:
         logger.warning("%s %s stopped by %s; state in %s", job, exp.name, guard.received, path)
         return JobResult(
             job, exp.name, str(path), parent_id, trials, None, None, [], interrupted=True
         )
-    if job == "tune":
-        objectives = [(o.metric, o.mode) for o in exp.tune.objectives or []] or [
-            (exp.tune.metric, exp.tune.mode)
-        ]
-        scored = [
-            t
-            for t in trials
-            if t.status == "done" and all(t.last.get(m) is not None for m, _ in objectives)
-        ]
-        pareto = pareto_front(scored, objectives)
-        if pareto:
-            # The front member best on the first objective.
-            metric, mode = objectives[0]
-            sign = 1.0 if mode == "max" else -1.0
-            best = max(pareto, key=lambda t: sign * float(t.last[metric]))
-            best_params = best.params
-            best_path = best_config_out or path / "best.yaml"
-            best_exp = experiment_for(exp.model_dump(mode="json"), best.params)
-            best_path.parent.mkdir(parents=True, exist_ok=True)
-            best_path.write_text(
-                f"# Best trial of `bidirpen tune` {exp.name} ("
-                + ", ".join(f"{m} = {float(best.last[m]):.4f}" for m, _ in objectives)
-                + f"); train it with: bidirpen train --config {best_path}\n"
-                + config_to_yaml(best_exp)
+    if job != "tune":
+        return JobResult(job, exp.name, str(path), parent_id, trials, None, None, [])
+    pareto, best = choose_best(trials, objectives(exp))
+    best_path = None
+    if best is not None:
+        best_path = write_best_config(exp, best, best_config_out or path / "best.yaml")
+        if parent_id is not None:
+            tune_runs.log_text(
+                exp.tracking.tracking_uri, parent_id, best_path.read_text(), "best.yaml"
             )
-            if parent_id is not None:
-                from mlflow.tracking import MlflowClient
-
-                client = MlflowClient(tracking_uri=exp.tracking.tracking_uri)
-                client.log_text(parent_id, best_path.read_text(), "best.yaml")
+    best_params = None if best is None else best.params
     return JobResult(job, exp.name, str(path), parent_id, trials, best_params, best_path, pareto)
 
 
@@ -309,18 +226,168 @@ def can_resume(exp: ExperimentConfig, job: Job) -> bool:
     return bool(tune.Tuner.can_restore(str(experiment_path(exp, job))))
 
 
-def _prepare_demos(exp: ExperimentConfig, job: Job) -> None:
-    """Generate (or validate) ManiSkill demos once on the driver, not in every trial at once."""
-    from bidirpen_ray.config.bridge import env_config_for
-    from bidirpen_ray.curriculum.callback import CURRICULUM_KEY
-    from bidirpen_ray.demos.cache import ensure_demos
+def _silence_tune_console() -> None:
+    """Keep Tune off the terminal: its new console output prints a header and paths even at
+    ``verbose=0``, the legacy reporter honours ``verbose=0``. The CLI draws the progress."""
+    os.environ.setdefault("RAY_AIR_NEW_OUTPUT", "0")
 
-    variants = exp.ablation.variants if job == "ablation" else [exp.variant]
-    for variant in variants:
-        candidate = experiment_for(exp.model_dump(mode="json"), {"variant": variant})
-        if env_config_for(candidate)[CURRICULUM_KEY]:
-            ensure_demos(candidate)
+
+def prepare_job_demos(exp: ExperimentConfig, job: Job) -> None:
+    """Make (or validate) the demos on the driver once, before any trial starts, so concurrent
+    trials find the file made instead of all making it at once (they only validate it).
+
+    The candidates are the job's experiment and, for an ablation, every algorithm × variant of
+    its grid (the demo file depends on the task only, so the first that needs demos makes it).
+    """
+    if job == "ablation":
+        base = exp.model_dump(mode="json")
+        candidates = [
+            experiment_for(base, {"algorithm.name": algorithm, VARIANT_KEY: variant})
+            for algorithm in exp.ablation.algorithms
+            for variant in exp.ablation.variants
+        ]
+    else:
+        candidates = [exp]
+    for candidate in candidates:
+        if prepare_demos(candidate) is not None:
             return
+
+
+def _open_parent_run(exp: ExperimentConfig, job: Job, path: Path, resume: bool) -> str | None:
+    """The job's MLflow parent run (found again on resume), or ``None`` with tracking off."""
+    if not exp.tracking.enabled:
+        return None
+    return tune_runs.parent_run(
+        exp, job=job, name=exp.name, experiment_path=str(path), resume=resume
+    )
+
+
+def _recorders(exp: ExperimentConfig, job: Job, parent_id: str | None) -> list[Any]:
+    """The driver-side MLflow recorder of the trials (none with tracking off)."""
+    if parent_id is None:
+        return []
+    return [
+        tune_runs.TrialRunRecorder(
+            exp.tracking.tracking_uri,
+            exp.tracking.experiment_name,
+            parent_id,
+            job,
+            trial_experiment,
+        )
+    ]
+
+
+def _build_tuner(
+    exp: ExperimentConfig, job: Job, path: Path, callbacks: list[Any], resume: bool
+) -> tune.Tuner:
+    """A new Tuner for the job, or the interrupted one at ``path`` restored (``resume``)."""
+    if resume:
+        if not tune.Tuner.can_restore(str(path)):
+            raise ValueError(f"nothing to resume at {path}: no Tune experiment state there")
+        # The saved state holds the run config with its callbacks (the MLflow recorder finds
+        # its parent and child runs again by tag; see tracking/tune_runs.py).
+        return tune.Tuner.restore(
+            str(path),
+            trainable=_trainable(exp),
+            resume_unfinished=True,
+            resume_errored=True,
+            param_space=_param_space(exp, job),
+        )
+    run_config = tune.RunConfig(
+        name=path.name,
+        storage_path=str(path.parent),
+        failure_config=tune.FailureConfig(max_failures=exp.tune.max_failures),
+        callbacks=callbacks,
+        verbose=0,
+    )
+    return tune.Tuner(
+        _trainable(exp),
+        param_space=_param_space(exp, job),
+        tune_config=_tune_config(exp, job),
+        run_config=run_config,
+    )
+
+
+def _fit(
+    tuner: tune.Tuner, guard: PreemptionGuard, exp: ExperimentConfig, parent_id: str | None
+) -> tuple[Any, PreemptionGuard]:
+    """``Tuner.fit`` with this process's SIGUSR1 / SIGTERM handlers put back afterwards and the
+    parent run ended (``FINISHED``, ``FAILED``, or ``KILLED`` when a signal stopped it).
+
+    Returns:
+        The result grid and the preemption guard that was in use (a restored run uses the one
+        pickled with its first run's callbacks).
+    """
+    status = "FAILED"
+    PreemptionGuard.active = None
+    # Tune (SIGUSR1) and the guard (SIGUSR1, SIGTERM) install handlers for the run only.
+    handlers = {s: signal.getsignal(s) for s in (signal.SIGUSR1, signal.SIGTERM)}
+    try:
+        grid = tuner.fit()
+        guard = PreemptionGuard.active or guard
+        status = "KILLED" if guard.interrupted else "FAILED" if grid.num_errors else "FINISHED"
+    finally:
+        for signum, handler in handlers.items():
+            signal.signal(signum, handler)
+        if parent_id is not None:
+            tune_runs.finish_parent(exp.tracking.tracking_uri, parent_id, status)
+    return grid, guard
+
+
+def summarize_trials(grid: Any) -> list[TrialSummary]:
+    """One :class:`TrialSummary` per trial of a result grid, from its last result."""
+    trials = []
+    for result in grid:
+        last = result.metrics or {}
+        trials.append(
+            TrialSummary(
+                trial_id=str(last.get(metrics.TUNE_TRIAL_ID, "")),
+                params=dict((result.config or {}).get(PARAMS_KEY) or {}),
+                status="error" if result.error else "done",
+                score=last.get(metrics.SCORE),
+                evaluated=bool(last.get(metrics.TRIAL_DONE, False)),
+                last=dict(last),
+            )
+        )
+    return trials
+
+
+def objectives(exp: ExperimentConfig) -> list[tuple[str, str]]:
+    """``(metric, mode)`` of the search: ``tune.objectives``, else ``tune.metric`` alone."""
+    return [(o.metric, o.mode) for o in exp.tune.objectives or []] or [
+        (exp.tune.metric, exp.tune.mode)
+    ]
+
+
+def choose_best(
+    trials: Sequence[TrialSummary], objectives: Sequence[tuple[str, str]]
+) -> tuple[list[TrialSummary], TrialSummary | None]:
+    """The Pareto front of the finished trials that report every objective, and its member best
+    on the first objective (``None`` when no trial qualifies)."""
+    scored = [
+        t
+        for t in trials
+        if t.status == "done" and all(t.last.get(m) is not None for m, _ in objectives)
+    ]
+    pareto = pareto_front(scored, objectives)
+    if not pareto:
+        return pareto, None
+    metric, mode = objectives[0]
+    sign = 1.0 if mode == "max" else -1.0
+    return pareto, max(pareto, key=lambda t: sign * float(t.last[metric]))
+
+
+def write_best_config(exp: ExperimentConfig, best: TrialSummary, path: Path) -> Path:
+    """Write the best trial's experiment to ``path`` as a YAML ``bidirpen train`` runs as is."""
+    best_exp = experiment_for(exp.model_dump(mode="json"), best.params)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(
+        f"# Best trial of `bidirpen tune` {exp.name} ("
+        + ", ".join(f"{m} = {float(best.last[m]):.4f}" for m, _ in objectives(exp))
+        + f"); train it with: bidirpen train --config {path}\n"
+        + config_to_yaml(best_exp)
+    )
+    return path
 
 
 def pareto_front(

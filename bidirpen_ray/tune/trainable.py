@@ -1,12 +1,17 @@
-"""The Tune trial: train one experiment, report every iteration, evaluate at the end.
+"""The Tune trial: the run loop of :class:`~bidirpen_ray.training.TrainingRun`, reported to Tune.
 
 A function trainable (not RLlib's ``Algorithm`` as a Trainable) because a trial must end with the
-protocol's evaluation (DESIGN.md "Experiment protocol") and report a ``score`` ASHA can compare
-mid-way: the training success rate while training, the evaluation success rate at the end.
+protocol's evaluation (§V; README "Method") and report a ``score`` ASHA can compare mid-way: the
+training success rate while training, the evaluation success rate at the end. The loop itself
+(build → train until stop → evaluate) is the one ``bidirpen train`` runs; this module adds what
+only a trial does, per iteration: the Tune report (score, penalty cost, placement), periodic and
+requested checkpoints (``tune/preemption.py``) and, at the end, the final result kept on disk.
 
 Checkpoints (every ``tune.checkpoint_every`` iterations and at the end) hold the RLlib algorithm
-and the trial's progress, so ``Tuner.restore`` and ``FailureConfig`` retries resume a trial where
-it stopped instead of starting it over.
+and the trial's progress (:meth:`TrainingRun.save`), so ``Tuner.restore`` and ``FailureConfig``
+retries resume a trial where it stopped instead of starting it over. The job's driver made the
+demos before the trials started (``tune/runner.py``), so a trial's own preparation step only
+validates the file.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import math
 import os
 import socket
 import tempfile
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -24,38 +30,25 @@ import ray
 from ray import tune
 
 from bidirpen_ray import metrics
-from bidirpen_ray.tune.preemption import CHECKPOINT_KEY, REQUEST_KEY, checkpoint_requested
+from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.training import EvaluationResult, IterationReport, TrainingRun
+from bidirpen_ray.tune.preemption import REQUEST_KEY, checkpoint_requested
 from bidirpen_ray.tune.search_space import experiment_for
 
 logger = logging.getLogger(__name__)
 
-#: Reported every iteration: the metric ASHA and Optuna see (see the module docstring).
-SCORE = "score"
-#: Reported every iteration: the episode penalty P_total (learner side for PPO, env side for
-#: SAC / RLPD; 0 with the penalty off), the second objective of a multi-objective search.
-PENALTY_COST = "penalty_cost"
-#: Reported once, on the trial's last result.
-DONE_KEY = "trial_done"
-#: Set on a result that repeats a finished trial's final result (see ``run_trial``).
-REPLAYED_KEY = "replayed_final_result"
-#: Reported every iteration: the trial's own iteration count, continued across restores.
-ITERATION_KEY = "trial_iteration"
-#: Reported every iteration: the Ray node the trial runs on (and its host), for cluster runs.
-NODE_ID_KEY = "ray_node_id"
-HOSTNAME_KEY = "hostname"
-#: Reported every iteration: the Ray nodes of the trial's remote EnvRunners and remote learners
-#: (comma-separated node ids, one per actor; empty when they run inside the trial's process).
-ENV_RUNNER_NODES_KEY = "env_runner_node_ids"
-LEARNER_NODES_KEY = "learner_node_ids"
-#: The placement keys, tagged on the trial's MLflow run (``tracking.tune_runs``).
-PLACEMENT_KEYS = (NODE_ID_KEY, HOSTNAME_KEY, ENV_RUNNER_NODES_KEY, LEARNER_NODES_KEY)
 #: Env var for fault-injection tests: a trial whose params match fails once, before training.
 FAIL_ONCE_ENV = "BIDIRPEN_FAIL_ONCE_DIR"
-
-_STATE_FILE = "bidirpen_trial.json"
-#: Trial config key of the folder holding each finished trial's final result (by trial id).
+#: Trial config keys: the job's resolved experiment, the sampled point (dotted fields), and the
+#: folder holding each finished trial's final result (by trial id).
+EXPERIMENT_KEY = "experiment"
+PARAMS_KEY = "params"
 FINAL_RESULTS_KEY = "final_results_dir"
-_ALGO_DIR = "algorithm"
+
+
+def trial_experiment(config: Mapping[str, Any]) -> ExperimentConfig:
+    """The experiment of one trial: the job's experiment with the trial's sampled params."""
+    return experiment_for(config[EXPERIMENT_KEY], config.get(PARAMS_KEY) or {})
 
 
 def _maybe_fail_once(trial_name: str) -> None:
@@ -102,20 +95,61 @@ def remote_placement(algo: Any) -> dict[str, str]:
     learners: list[str] = []
     if not algo.learner_group.is_local:
         learners = [r.get() for r in algo.learner_group.foreach_learner(_node_id)]
-    return {ENV_RUNNER_NODES_KEY: ",".join(runners), LEARNER_NODES_KEY: ",".join(learners)}
+    return {
+        metrics.ENV_RUNNER_NODES: ",".join(runners),
+        metrics.LEARNER_NODES: ",".join(learners),
+    }
+
+
+def iteration_values(report: IterationReport, algo: Any) -> dict[str, Any]:
+    """The result a trial reports to Tune for one iteration (before any evaluation)."""
+    return {
+        **report.metrics,
+        metrics.ENV_STEPS: report.env_steps,
+        metrics.SUCCESS_RATE: report.success_rate,
+        # No finished episode yet reads as 0, so ASHA can still rank the trial.
+        metrics.SCORE: 0.0 if math.isnan(report.success_rate) else report.success_rate,
+        metrics.PENALTY_COST: _penalty_cost(report.metrics),
+        metrics.TRIAL_DONE: False,
+        metrics.PREEMPTION_CHECKPOINT: False,
+        metrics.TRIAL_ITERATION: report.iteration,
+        metrics.NODE_ID: _node_id(),
+        metrics.HOSTNAME: socket.gethostname(),
+        # Asked every iteration: restarted EnvRunners may come back on other nodes.
+        **remote_placement(algo),
+    }
+
+
+def final_values(values: dict[str, Any], evaluation: EvaluationResult) -> dict[str, Any]:
+    """The last iteration's result with the protocol's evaluation: ``score`` is its success."""
+    return {
+        **values,
+        **evaluation.as_metrics(),
+        metrics.SCORE: evaluation.success_rate,
+        metrics.TRIAL_DONE: True,
+    }
+
+
+def _report_with_checkpoint(
+    run: TrainingRun, values: dict[str, Any], final_file: Path | None
+) -> None:
+    """``tune.report`` with a checkpoint of ``run``; the final result also goes to ``final_file``
+    (written before the report, so a driver that dies right after can replay it)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        run.save(Path(tmp))
+        if final_file is not None:
+            final_file.parent.mkdir(parents=True, exist_ok=True)
+            final_file.write_text(json.dumps(_json_safe(values)))
+        tune.report(values, checkpoint=tune.Checkpoint.from_directory(tmp))
 
 
 def run_trial(config: dict[str, Any]) -> None:
     """Tune entry point.
 
-    ``config = {"experiment": dict, "params": {dotted: value}, "final_results_dir": str}``.
+    ``config = {"experiment": dict, "params": {dotted: value}, "final_results_dir": str,
+    "checkpoint_request_file": str}``.
     """
-    from bidirpen_ray.config.bridge import build_algorithm_config, env_config_for
-    from bidirpen_ray.curriculum.callback import CURRICULUM_KEY
-    from bidirpen_ray.demos.cache import ensure_demos
-    from bidirpen_ray.training import evaluate_module, iteration_report
-
-    exp = experiment_for(config["experiment"], config.get("params") or {})
+    exp = trial_experiment(config)
     context = tune.get_context()
     _maybe_fail_once(context.get_trial_name())
     # In the job's own folder (the trial's working folder is per Ray session, not persistent).
@@ -123,72 +157,27 @@ def run_trial(config: dict[str, Any]) -> None:
     if final_file.exists():
         # The trial had finished, but the driver died before Tune's experiment state recorded
         # it (SIGKILL): hand back the final result instead of training and evaluating again.
-        tune.report({**json.loads(final_file.read_text()), REPLAYED_KEY: True})
+        tune.report({**json.loads(final_file.read_text()), metrics.REPLAYED_FINAL_RESULT: True})
         return
-    if env_config_for(exp)[CURRICULUM_KEY]:
-        ensure_demos(exp)  # made on the driver by run_job; this validates the file
-    iteration = 0
-    checkpoint = tune.get_checkpoint()
-    state: dict[str, Any] = {}
-    if checkpoint is not None:
-        with checkpoint.as_directory() as directory:
-            state = json.loads((Path(directory) / _STATE_FILE).read_text())
-    algo = build_algorithm_config(exp).build_algo()
-    if checkpoint is not None:
-        with checkpoint.as_directory() as directory:
-            algo.restore_from_path(str(Path(directory) / _ALGO_DIR))
-        iteration = int(state["iteration"])
-        logger.info("trial %s resumed at iteration %d", context.get_trial_name(), iteration)
     every = exp.tune.checkpoint_every
     request = Path(config[REQUEST_KEY]) if config.get(REQUEST_KEY) else None
     answered: set[str] = set()
-    where = {
-        NODE_ID_KEY: _node_id(),
-        HOSTNAME_KEY: socket.gethostname(),
-    }
-    try:
-        while True:
-            result = algo.train()
-            iteration += 1
-            report = iteration_report(iteration, result, 0.0)
-            done = report.env_steps >= exp.stop.env_steps or (
-                exp.stop.iterations is not None and iteration >= exp.stop.iterations
-            )
-            values: dict[str, Any] = {
-                **report.metrics,
-                "env_steps": report.env_steps,
-                metrics.SUCCESS_RATE: report.success_rate,
-                # No finished episode yet reads as 0, so ASHA can still rank the trial.
-                SCORE: 0.0 if math.isnan(report.success_rate) else report.success_rate,
-                PENALTY_COST: _penalty_cost(report.metrics),
-                DONE_KEY: False,
-                CHECKPOINT_KEY: False,
-                ITERATION_KEY: iteration,
-                **where,
-                # Asked every iteration: restarted EnvRunners may come back on other nodes.
-                **remote_placement(algo),
-            }
-            if done:
-                module = algo.get_module()
-                if module is None:
-                    raise RuntimeError("the algorithm has no default RLModule to evaluate")
-                evaluation = evaluate_module(module, exp)
-                values.update(evaluation.as_metrics())
-                values[SCORE] = evaluation.success_rate
-                values[DONE_KEY] = True
-            if not done and checkpoint_requested(request, answered):
-                values[CHECKPOINT_KEY] = True  # the job is being stopped (preemption.py)
-            if done or iteration % every == 0 or values[CHECKPOINT_KEY]:
-                with tempfile.TemporaryDirectory() as tmp:
-                    algo.save_to_path(str(Path(tmp) / _ALGO_DIR))
-                    (Path(tmp) / _STATE_FILE).write_text(json.dumps({"iteration": iteration}))
-                    if done:
-                        final_file.parent.mkdir(parents=True, exist_ok=True)
-                        final_file.write_text(json.dumps(_json_safe(values)))
-                    tune.report(values, checkpoint=tune.Checkpoint.from_directory(tmp))
+    checkpoint = tune.get_checkpoint()
+    with TrainingRun(exp) as run:
+        if checkpoint is not None:
+            with checkpoint.as_directory() as directory:
+                run.restore(Path(directory))
+        for report in run.iterations():
+            values = iteration_values(report, run.algorithm)
+            if report.last:
+                values = final_values(values, run.evaluate())
+            elif checkpoint_requested(request, answered):
+                values[metrics.PREEMPTION_CHECKPOINT] = True  # the job is being stopped
+            if (
+                report.last
+                or report.iteration % every == 0
+                or values[metrics.PREEMPTION_CHECKPOINT]
+            ):
+                _report_with_checkpoint(run, values, final_file if report.last else None)
             else:
                 tune.report(values)
-            if done:
-                break
-    finally:
-        algo.stop()

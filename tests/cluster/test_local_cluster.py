@@ -20,10 +20,11 @@ from pathlib import Path
 
 import pytest
 import yaml
+from grid_evaluation import assert_grid_evaluation_metrics
 from mlflow.tracking import MlflowClient
-from support import runs_of, tune_experiment
+from support import TINY, runs_of, tune_experiment
 
-from bidirpen_ray.tune.trainable import ENV_RUNNER_NODES_KEY, LEARNER_NODES_KEY
+from bidirpen_ray.metrics import ENV_RUNNER_NODES, LEARNER_NODES
 
 NODE_PROBE = """
 import ray
@@ -292,12 +293,12 @@ def test_tune_trials_sample_on_remote_env_runners_side_by_side(
         finals = [json.loads(p.read_text()) for p in (experiment / "final_results").iterdir()]
         assert len(finals) == 2
         for final in finals:
-            runners = final[ENV_RUNNER_NODES_KEY].split(",")
-            assert len(runners) == 1, final[ENV_RUNNER_NODES_KEY]
-            assert runners[0] in nodes, final[ENV_RUNNER_NODES_KEY]
-            assert final[LEARNER_NODES_KEY] == ""
+            runners = final[ENV_RUNNER_NODES].split(",")
+            assert len(runners) == 1, final[ENV_RUNNER_NODES]
+            assert runners[0] in nodes, final[ENV_RUNNER_NODES]
+            assert final[LEARNER_NODES] == ""
             assert final["env_steps"] >= 3000
-            assert 0 <= final["evaluation/success_rate"] <= 1
+            assert_grid_evaluation_metrics(final, episodes=TINY["evaluation"]["episodes"])
 
         # Both trials were training at the same time (their reporting periods overlap).
         periods = []
@@ -315,7 +316,7 @@ def test_tune_trials_sample_on_remote_env_runners_side_by_side(
         client = MlflowClient(tracking_uri=mlflow_server)
         runs = runs_of(client, "bidirpen-tests", "tune", "cluster-remote-runners")
         assert len(runs) == 2
-        assert all(r.data.tags[ENV_RUNNER_NODES_KEY] in nodes for r in runs)
+        assert all(r.data.tags[ENV_RUNNER_NODES] in nodes for r in runs)
         assert all(r.info.status == "FINISHED" for r in runs)
     finally:
         _bidirpen("cluster", "down", "--state-dir", str(state), cwd=tmp_path)

@@ -27,7 +27,7 @@ from bidirpen_ray.cluster import job_record
 pytestmark = [
     pytest.mark.skipif(
         not slurm_available(),
-        reason="slurm-wlm / munge not installed (scripts/setup.sh does, as root)",
+        reason="slurm-wlm / munge not installed (bash scripts/setup.sh --slurm does, as root)",
     ),
     pytest.mark.skipif(os.geteuid() != 0, reason="slurmd runs as root (CI does)"),
 ]
@@ -143,8 +143,9 @@ def test_sbatch_runs_a_two_trial_tune_across_the_allocation(
     ]
     assert len(finals) == 2
     assert all(f["trial_done"] for f in finals)
-    if nodes == 2:
-        assert len({f["ray_node_id"] for f in finals}) == 2, "both trials ran on one Ray node"
+    # Two trials on `nodes` Ray nodes (2, or 1 where this Slurm runs one slurmd per host): with
+    # two nodes the trials ran one per node.
+    assert len({f["ray_node_id"] for f in finals}) == nodes, "the trials shared a Ray node"
     client = MlflowClient(tracking_uri=mlflow_server)
     runs = runs_of(client, EXPERIMENT, "tune", "slurm-tune")
     assert len(runs) == 2

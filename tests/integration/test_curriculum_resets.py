@@ -9,24 +9,27 @@ import numpy as np
 import pytest
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.schema import ForwardCurriculumConfig, ReverseCurriculumConfig
 from bidirpen_ray.curriculum.callback import CurriculumCallback
 from bidirpen_ray.curriculum.reset_wrapper import CurriculumResetWrapper, build_curricula
 from bidirpen_ray.envs.maniskill import ManiSkillEnv
+from bidirpen_ray.runtime.bridge import curriculum_settings
+from bidirpen_ray.specs import CurriculumSpec
 
 PICKCUBE_IS_GRASPED = 18  # contact-derived, stale right after a restore (see test_maniskill_demos)
 
 
-def _settings(demos: Path, forward_fraction: float, **extra: Any) -> dict[str, Any]:
-    return {
-        "demos": str(demos),
-        "bidirectional": True,
-        "forward_fraction": forward_fraction,
-        "reverse": ReverseCurriculumConfig().model_dump(),
-        "forward": ForwardCurriculumConfig(num_seeds=50).model_dump(),
-        "seed": 0,
-        **extra,
-    }
+def _settings(demos: Path, forward_fraction: float) -> CurriculumSpec:
+    exp = load_config(
+        None,
+        [
+            "env.name=PickCube-v1",
+            f"env.demos={demos}",
+            "curriculum.bidirectional=true",
+            f"curriculum.forward_fraction={forward_fraction}",
+            "curriculum.forward.num_seeds=50",
+        ],
+    )
+    return curriculum_settings(exp)
 
 
 @pytest.fixture(scope="module")
@@ -93,9 +96,8 @@ def test_reverse_episodes_get_rfcl_time_limits(reverse_env: Any) -> None:
         done = terminated or truncated
         assert step_info["is_reverse"]
         assert step_info["demo_id"] == info["demo_id"]
-    assert steps <= limit
-    if truncated and not terminated:
-        assert steps == limit
+    # It ends by termination (success or failure) within the limit, or is truncated exactly at it.
+    assert (terminated and steps <= limit) or (truncated and steps == limit), (steps, limit)
     outcomes = reverse_env.pop_curriculum_outcomes()
     assert outcomes[-1]["direction"] == "reverse"
     assert outcomes[-1]["start_index"] == info["start_index"]
@@ -124,6 +126,8 @@ def test_forward_resets_replay_seeds_with_their_references(pickcube_demos: Path)
         # Without recorded outcomes every seed is unseen, so PLR samples uniformly over the
         # pool: ~35 distinct of 50 expected in 60 draws.
         assert len(seen) > 25
+        # The reference check above ran: some draws were seeds the demos were recorded from.
+        assert seen & demo_seeds.keys(), (sorted(seen), sorted(demo_seeds))
     finally:
         env.close()
 
@@ -131,7 +135,7 @@ def test_forward_resets_replay_seeds_with_their_references(pickcube_demos: Path)
 def test_ppo_on_pickcube_samples_both_directions_and_advances_the_curriculum(
     ray_local: None, pickcube_demos: Path
 ) -> None:
-    from bidirpen_ray.config.bridge import build_algorithm_config
+    from bidirpen_ray.runtime.bridge import build_algorithm_config
 
     exp = load_config(
         None,
@@ -171,14 +175,23 @@ def test_ppo_on_pickcube_samples_both_directions_and_advances_the_curriculum(
         runners = result["env_runners"]
         assert runners["curriculum/episodes_recorded"] > 0
         assert 0.0 < runners["reverse_episode_fraction"] < 1.0
-        assert runners["curriculum/reverse/mean_relative_pointer"] <= 1.0
-        # The connector logged P_total of the PickCube episodes (no module: learners/...).
-        assert result["learners"]["penalty/total"] >= 0.0
-        assert result["learners"]["penalty/dev_reverse"] >= 0.0
+        # The connector logged P_total of the PickCube episodes (no module: learners/...). An
+        # untrained policy's states are never exactly the demo's: both are strictly positive.
+        assert result["learners"]["penalty/total"] > 0.0
+        assert result["learners"]["penalty/dev_reverse"] > 0.0
 
         # The driver's state reaches every sub-env after each iteration.
         callback = next(c for c in algo.callbacks if isinstance(c, CurriculumCallback))
         assert callback.reverse is not None
+        # The logged mean t_i / T_i is the driver's curriculum after this (first) iteration:
+        # below 1 exactly when a start pointer moved back from its demo's end in it.
+        reverse = callback.reverse
+        relative = np.mean(
+            [t / T for t, T in zip(reverse.start_pointers, reverse.demo_lengths, strict=True)]
+        )
+        logged = runners["curriculum/reverse/mean_relative_pointer"]
+        assert logged == pytest.approx(relative)
+        assert (logged < 1.0) is (runners["curriculum/reverse/pointer_moves"] > 0)
         env_states = algo.env_runner.env.unwrapped.call("curriculum_state")
         for state in env_states:
             assert state["reverse"]["start_pointers"] == list(callback.reverse.start_pointers)

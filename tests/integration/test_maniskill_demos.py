@@ -99,6 +99,47 @@ def test_reset_to_demo_state_reproduces_the_demo_observation(pickcube_demos: Pat
         env.close()
 
 
+def test_demo_features_are_the_phi_of_restored_states(pickcube_demos: Path) -> None:
+    demo = load_demos(pickcube_demos).trajectories[0]
+    env = ManiSkillEnv("PickCube-v1")
+    try:
+        ks = [0, demo.length // 2, demo.length]
+        features = env.demo_features(demo.seed, [demo.env_state(k) for k in ks])
+        assert features.shape == (3, 6)  # tcp_pos + obj_pos
+        for row, k in zip(features, ks, strict=True):
+            _, info = env.reset_to_state(demo.seed, demo.env_state(k))
+            np.testing.assert_allclose(row, info["position"], atol=1e-6)
+    finally:
+        env.close()
+
+
+def test_ppo_kl_target_fits_the_maniskill_demos_in_the_policys_spaces(
+    pickcube_demos: Path,
+) -> None:
+    """ppo_kl works from the same dataset on ManiSkill: state observations, training actions."""
+    import torch
+
+    from bidirpen_ray.algorithms.bidir_ppo.target_policy import demo_pairs, fit_target_policy
+
+    env = ManiSkillEnv("PickCube-v1")
+    try:
+        demos = load_demos(pickcube_demos, env_id="PickCube-v1")
+        obs, actions = demo_pairs(demos, 3, env.observation_space, env.action_space)
+        assert obs.shape == (sum(t.length for t in demos.trajectories[:3]), 42)
+        assert actions.shape == (len(obs), 8)
+        policy = fit_target_policy(
+            obs, actions, env.action_space, hidden=[64, 64], epochs=300, lr=3e-3, seed=0
+        )
+        with torch.no_grad():
+            mean = policy(torch.as_tensor(obs))[:, :8].numpy()
+        # BC beats the constant (mean-action) predictor by far on its own data.
+        fit_error = float(np.mean((mean - actions) ** 2))
+        constant_error = float(np.mean((actions - actions.mean(0)) ** 2))
+        assert fit_error < 0.5 * constant_error
+    finally:
+        env.close()
+
+
 def test_failed_plans_are_skipped_and_reported(tmp_path: Path) -> None:
     # PegInsertionSide's solution fails on some seeds; those must not be stored.
     report = generate_demos("PegInsertionSide-v1", 1, tmp_path, max_attempts=8)

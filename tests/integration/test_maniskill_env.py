@@ -1,7 +1,8 @@
 """ManiSkill3 adapter: spaces, seeding, the info contract, the feature table (CPU sim).
 
-Needs ManiSkill with a working Vulkan device (lavapipe on machines without a GPU; see
-scripts/setup.sh). Every env here is PickCube-v1 on the CPU backend; the first build takes ~5 s.
+Needs ManiSkill with a working Vulkan device (lavapipe on machines without a GPU:
+`bash scripts/setup.sh --maniskill`). Every env here is PickCube-v1 on the CPU backend; the first
+build takes ~5 s.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from gymnasium.utils.env_checker import check_env
 
 pytest.importorskip("mani_skill")
 
-from bidirpen_ray.envs import info_keys
+from bidirpen_ray import info_keys
 from bidirpen_ray.envs.maniskill import (
     DEFAULT_DEVIATION_FEATURES,
     DEVIATION_FEATURES,

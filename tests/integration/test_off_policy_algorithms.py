@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from grid_evaluation import assert_grid_evaluation
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
@@ -23,10 +24,11 @@ from ray.rllib.core.rl_module.rl_module import RLModule
 from bidirpen_ray import metrics, training
 from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
 from bidirpen_ray.config import VARIANTS, ExperimentConfig, load_config
-from bidirpen_ray.config.bridge import build_algorithm_config, env_config_for
-from bidirpen_ray.connectors.add_direction_to_batch import IS_REVERSE
+from bidirpen_ray.config.demos import prepare_demos
+from bidirpen_ray.connectors.add_info_column_to_batch import IS_REVERSE
 from bidirpen_ray.connectors.add_transition_penalty_to_batch import OPTIMAL_ACTIONS, STEP_PENALTY
-from bidirpen_ray.envs.factory import make_training_env
+from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
+from bidirpen_ray.runtime.env_factory import make_training_env
 
 BATCH = 32
 DEMO_FRACTION = 0.25  # not RLPD's 0.5, so a sampler that ignores the setting is caught
@@ -52,8 +54,9 @@ LOSS_KEYS = ("qf_loss", "policy_loss", "alpha_loss", "total_loss")
 
 
 def tiny_experiment(algorithm: str, variant: str, *extra: str) -> ExperimentConfig:
+    """The experiment, with its demos (reverse starts, RLPD's offline half) prepared."""
     penalty_on, bidirectional_on = VARIANTS[variant]
-    return load_config(
+    exp = load_config(
         None,
         [
             *TINY,
@@ -63,6 +66,8 @@ def tiny_experiment(algorithm: str, variant: str, *extra: str) -> ExperimentConf
             *extra,
         ],
     )
+    prepare_demos(exp)
+    return exp
 
 
 def learner_metric(name: str) -> str:
@@ -78,8 +83,7 @@ def test_every_variant_trains_and_evaluates(ray_local: None, algorithm: str, var
 
     assert result.history[-1].env_steps >= exp.stop.env_steps
     assert result.evaluation.episodes == 5
-    assert 0.0 <= result.evaluation.success_rate <= 1.0
-    assert math.isfinite(result.evaluation.episode_length_mean)
+    assert_grid_evaluation(result.evaluation, exp)
 
     # EnvRunner side (callback): the penalty is in the env's rewards only when it is on.
     last = result.history[-1].metrics
@@ -97,8 +101,12 @@ def test_every_variant_trains_and_evaluates(ray_local: None, algorithm: str, var
     for name in LOSS_KEYS:
         assert math.isfinite(stats[learner_metric(name)]), (name, stats[learner_metric(name)])
     reverse_batch_share = stats[learner_metric(metrics.SAC_BATCH_REVERSE_FRACTION)]
-    assert 0.0 <= reverse_batch_share <= 1.0
-    if not bidirectional_on:
+    if bidirectional_on:
+        # The replay holds forward and reverse episodes (and RLPD's demos are forward), so a
+        # replayed batch mixes both directions.
+        assert 0.0 < reverse_batch_share < 1.0
+        assert math.isfinite(stats[learner_metric(metrics.SAC_QF_MEAN_REVERSE)])
+    else:
         assert reverse_batch_share == 0.0
         assert learner_metric(metrics.SAC_QF_MEAN_REVERSE) not in stats
     for name in (metrics.SAC_BATCH_STEP_PENALTY, metrics.SAC_POLICY_PENALTY):

@@ -10,6 +10,7 @@ from typing import Any
 import numpy as np
 import pytest
 import torch
+from grid_evaluation import assert_grid_evaluation
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
@@ -17,10 +18,11 @@ from ray.rllib.evaluation.postprocessing import Postprocessing
 
 from bidirpen_ray import metrics
 from bidirpen_ray.config import VARIANTS, load_config
-from bidirpen_ray.config.bridge import build_algorithm_config, env_config_for
+from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors import RAW_REWARDS, episode_penalties
-from bidirpen_ray.envs.factory import make_training_env
 from bidirpen_ray.envs.grid_maze import ACTION_INDEX
+from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
+from bidirpen_ray.runtime.env_factory import make_training_env
 from bidirpen_ray.training import train
 
 TINY = [
@@ -55,14 +57,19 @@ def test_each_configuration_trains(ray_local: None, algorithm: str, variant: str
     assert metrics.result_key(metrics.SUCCESS_RATE) in last
     penalty_key = metrics.learner_key(metrics.PENALTY_TOTAL)
     if exp.penalty.enabled:
-        assert last[penalty_key] >= 0.0
+        # A policy trained for 500 steps leaves the reference: P_total is strictly positive.
+        assert last[penalty_key] > 0.0
     else:
         assert penalty_key not in last
     if algorithm == "ppo_kl":
-        assert last[metrics.learner_key(metrics.KL_TARGET, module)] >= 0.0
+        # π_θ after two updates is not the behaviour-cloned π_target: the KL is positive.
+        assert last[metrics.learner_key(metrics.KL_TARGET, module)] > 0.0
     if algorithm == "ppo_lagrangian" and exp.penalty.enabled:
-        assert last[metrics.learner_key(metrics.LAGRANGE_MULTIPLIER, module)] >= 0.0
-    assert 0.0 <= result.evaluation.success_rate <= 1.0
+        # λ_L starts at 0 and grows by η (Ĵ_c − d) with cost limit d = 0 < Ĵ_c each update.
+        assert exp.algorithm.lagrangian.initial_multiplier == 0.0
+        assert exp.algorithm.lagrangian.cost_limit == 0.0
+        assert last[metrics.learner_key(metrics.LAGRANGE_MULTIPLIER, module)] > 0.0
+    assert_grid_evaluation(result.evaluation, exp)
 
 
 def hand_made_episode(env_config: dict[str, Any], names: list[str]) -> SingleAgentEpisode:
@@ -101,7 +108,7 @@ def test_penalty_reaches_gae_exactly(ray_local: None) -> None:
         episode = hand_made_episode(env_config_for(exp), names)
         episode.to_numpy()
         raw = np.array(episode.get_rewards(), dtype=np.float64, copy=True)
-        p_t, _ = episode_penalties([episode], exp.penalty.model_dump())
+        p_t, _ = episode_penalties([episode], exp.penalty.spec())
         adjusted = raw - 0.5 * p_t[0, : len(raw)]
         assert p_t.sum() > 0  # the detour is penalised
         assert episode.is_terminated  # it ends on the goal
@@ -145,6 +152,7 @@ def test_checkpoint_restore_gives_identical_actions(
     exp = load_config(
         None, [*TINY, f"algorithm.name={algorithm}", *variant_overrides("penalty_bidirectional")]
     )
+    prepare_demos(exp)  # the run loop's first step; built directly here
     algo = build_algorithm_config(exp).build_algo()
     try:
         algo.train()

@@ -31,8 +31,9 @@ from ray.rllib.utils.postprocessing.value_predictions import compute_value_targe
 
 from bidirpen_ray import metrics
 from bidirpen_ray.config import VARIANTS, ExperimentConfig, load_config
-from bidirpen_ray.config.bridge import build_algorithm_config
+from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors.cost_advantage_estimation import COST_VALUE_TARGETS
+from bidirpen_ray.runtime.bridge import build_algorithm_config
 from bidirpen_ray.training import evaluate_module
 
 RHO = 0.5  # large, so that r − ρ·p_t and r differ by far more than float error
@@ -119,6 +120,7 @@ def recomputed_rewards(
 
 def run_with_probe(exp: ExperimentConfig) -> tuple[list[dict[str, Any]], Any]:
     """Train until the learner recorded an update (≤ MAX_STEPS env steps); evaluate the policy."""
+    prepare_demos(exp)  # the run loop's first step; built directly here
     algo = build_algorithm_config(exp).build_algo()
     try:
         group = algo.learner_group

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import math
+import re
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from grid_evaluation import assert_grid_evaluation, assert_grid_evaluation_metrics
 from mlflow.tracking import MlflowClient
 
 from bidirpen_ray import metrics
@@ -40,8 +41,7 @@ def test_every_variant_trains_and_evaluates(ray_local: None, variant: str) -> No
     assert result.history[-1].env_steps >= 500
     assert [r.iteration for r in result.history] == list(range(1, len(result.history) + 1))
     assert result.evaluation.episodes == 10
-    assert 0.0 <= result.evaluation.success_rate <= 1.0
-    assert math.isfinite(result.evaluation.episode_length_mean)
+    assert_grid_evaluation(result.evaluation, exp)
 
     last = result.history[-1].metrics
     assert metrics.result_key(metrics.SUCCESS_RATE) in last
@@ -49,11 +49,12 @@ def test_every_variant_trains_and_evaluates(ray_local: None, variant: str) -> No
     # PPO computes the penalty on the learner, from whole episodes.
     penalty_key = metrics.learner_key(metrics.PENALTY_TOTAL)
     if penalty_on:
-        assert last[penalty_key] >= 0.0
-        if metrics.learner_key(metrics.ADJUSTED_RETURN_MEAN) in last:
-            # Shaped rewards: the adjusted return can only be lower than the raw one.
-            adjusted = last[metrics.learner_key(metrics.ADJUSTED_RETURN_MEAN)]
-            assert adjusted <= last[metrics.learner_key(metrics.RAW_RETURN_MEAN)] + 1e-9
+        # A policy trained for 500 steps leaves the reference: P_total is strictly positive.
+        assert last[penalty_key] > 0.0
+        # Every 256-step batch holds whole episodes (time limit 40), so the learner logged their
+        # returns; shaped by ρ · p_t > 0, the adjusted return is strictly below the raw one.
+        adjusted = last[metrics.learner_key(metrics.ADJUSTED_RETURN_MEAN)]
+        assert adjusted < last[metrics.learner_key(metrics.RAW_RETURN_MEAN)]
     else:
         assert penalty_key not in last
     reverse_share = last[metrics.result_key(metrics.REVERSE_EPISODE_FRACTION)]
@@ -84,8 +85,8 @@ def test_cli_train_records_the_run_in_mlflow(tmp_path: Path) -> None:
         cwd=tmp_path,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert "success rate" in proc.stdout
-    assert "over 10 evaluation episodes" in proc.stdout
+    printed = re.search(r"success rate (\d\.\d{4}) over 10 evaluation episodes", proc.stdout)
+    assert printed is not None, proc.stdout[-2000:]
 
     client = MlflowClient(tracking_uri=uri)
     experiment = client.get_experiment_by_name("bidirpen")
@@ -95,6 +96,8 @@ def test_cli_train_records_the_run_in_mlflow(tmp_path: Path) -> None:
     run = runs[0]
     assert run.data.params["penalty.enabled"] == "True"
     assert run.data.tags["variant"] == "penalty_bidirectional"
-    assert 0.0 <= run.data.metrics[metrics.EVAL_SUCCESS_RATE] <= 1.0
+    # MLflow holds the very evaluation the CLI printed, and its numbers agree with the grid.
+    assert round(run.data.metrics[metrics.EVAL_SUCCESS_RATE], 4) == float(printed.group(1))
+    assert_grid_evaluation_metrics(run.data.metrics, episodes=10)
     history = client.get_metric_history(run.info.run_id, metrics.result_key(metrics.SUCCESS_RATE))
     assert len(history) >= 1

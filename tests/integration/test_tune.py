@@ -13,8 +13,9 @@ import time
 from pathlib import Path
 
 import pytest
+from grid_evaluation import assert_grid_evaluation_metrics
 from mlflow.tracking import MlflowClient
-from support import bidirpen, finish, job_runs, parent_name, write_experiment
+from support import TINY, bidirpen, finish, job_runs, parent_name, write_experiment
 
 from bidirpen_ray.config import load_config
 from bidirpen_ray.tracking.tune_runs import TAG_TRIAL_ID
@@ -74,7 +75,7 @@ def test_two_trial_tune_is_recorded_in_the_server(mlflow_server: str, tmp_path: 
         assert 0.001 <= rho <= 0.05
         assert child.data.params["sampled.penalty.rho"] == child.data.params["penalty.rho"]
         sampled.add(rho)
-        assert 0.0 <= child.data.metrics["evaluation/success_rate"] <= 1.0
+        assert_grid_evaluation_metrics(child.data.metrics, episodes=TINY["evaluation"]["episodes"])
         curve = client.get_metric_history(child.info.run_id, "env_runners/success_rate")
         assert len(curve) >= 2
         assert [a.path for a in client.list_artifacts(child.info.run_id)] == ["config.yaml"]

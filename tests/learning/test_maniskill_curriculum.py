@@ -58,9 +58,11 @@ def test_train_on_pickcube_moves_the_reverse_frontier(tmp_path: Path) -> None:
     experiment = client.get_experiment_by_name("bidirpen")
     assert experiment is not None
     (run,) = client.search_runs([experiment.experiment_id])
-    history = [m.value for m in client.get_metric_history(run.info.run_id, POINTER)]
+    logged = client.get_metric_history(run.info.run_id, POINTER)
+    history = [m.value for m in sorted(logged, key=lambda m: (m.step, m.timestamp))]
     assert len(history) >= 4
-    assert all(0.0 <= v <= 1.0 for v in history)
+    # RFCL start pointers only move back (t_i ← max(t_i − δ, 0)): mean t_i/T_i never rises.
+    assert history == sorted(history, reverse=True), history
     # At least one start pointer moved back from its demo's end: mean t_i / T_i fell below 1.
     assert min(history) < 1.0, history
     reverse_success = client.get_metric_history(run.info.run_id, "env_runners/success_rate_reverse")

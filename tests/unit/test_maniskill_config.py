@@ -7,8 +7,9 @@ from pathlib import Path
 import pytest
 
 from bidirpen_ray.config import ConfigError, load_config
-from bidirpen_ray.config.bridge import env_config_for
-from bidirpen_ray.demos.cache import demo_path_for
+from bidirpen_ray.config.demos import demo_path_for, needs_demos
+from bidirpen_ray.runtime.bridge import env_config_for
+from bidirpen_ray.specs import CurriculumSpec
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -24,11 +25,13 @@ def test_pickcube_config_routes_maniskill_settings() -> None:
         "deviation_features": None,
     }
     curriculum = cfg["curriculum"]
-    assert curriculum["bidirectional"] is True
-    assert curriculum["forward_fraction"] == 0.5
-    assert curriculum["reverse"]["success_streak"] == 3
-    assert curriculum["forward"]["temperature"] == 0.1
-    assert curriculum["demos"].endswith(
+    assert isinstance(curriculum, CurriculumSpec)
+    assert curriculum.bidirectional is True
+    assert curriculum.forward_fraction == 0.5
+    assert curriculum.reverse.success_streak == 3
+    assert curriculum.reverse.start_weights == (0.5, 0.25, 0.125, 0.0625, 0.0625)
+    assert curriculum.forward.temperature == 0.1
+    assert curriculum.demos.endswith(
         ".bidirpen/demos/PickCube-v1/motionplanning/trajectory.state.pd_joint_delta_pos.physx_cpu.h5"
     )
     # Evaluation: ordinary starts, no curriculum, no penalty.
@@ -50,12 +53,39 @@ def test_demo_path_follows_control_mode_and_explicit_file(tmp_path: Path) -> Non
     assert demo_path_for(exp) == own
 
 
-def test_grid_maze_keeps_its_own_kwargs() -> None:
-    exp = load_config(None, ["curriculum.bidirectional=true"])
+def test_grid_maze_gets_reverse_starts_from_the_curriculum_wrapper() -> None:
+    exp = load_config(None, ["curriculum.bidirectional=true", "curriculum.forward_fraction=0.75"])
     cfg = env_config_for(exp)
-    assert cfg["curriculum"] is None
-    assert cfg["env_kwargs"]["reverse_probability"] == 0.5
-    assert "control_mode" not in cfg["env_kwargs"]
+    # λ reaches the env only through the wrapper's spec, never as an env kwarg.
+    assert cfg["curriculum"].forward_fraction == 0.75
+    assert cfg["curriculum"].demos.endswith(
+        ".bidirpen/demos/GridMaze-8x8-v0/bfs/trajectory.onehot.random4.h5"
+    )
+    assert cfg["env_kwargs"] == {
+        "random_start": True,
+        "min_start_distance": 4,
+        "observation": "onehot",
+    }
+    assert env_config_for(exp, evaluation=True)["curriculum"] is None
+
+
+def test_forward_only_grid_runs_need_no_demos_and_no_wrapper() -> None:
+    for variant in (["penalty.enabled=true"], []):
+        exp = load_config(None, variant)
+        assert env_config_for(exp)["curriculum"] is None
+        assert not needs_demos(exp)
+    assert needs_demos(load_config(None, ["algorithm.name=ppo_kl"]))
+    assert needs_demos(load_config(None, ["algorithm.name=rlpd"]))
+    assert not needs_demos(
+        load_config(None, ["algorithm.name=rlpd", "algorithm.rlpd.demo_fraction=0"])
+    )
+
+
+def test_rlpd_on_maniskill_is_refused_with_what_works() -> None:
+    with pytest.raises(ConfigError, match="use sac, ppo or ppo_kl"):
+        load_config(None, ["env.name=PickCube-v1", "algorithm.name=rlpd"])
+    exp = load_config(None, ["env.name=PickCube-v1", "algorithm.name=ppo_kl"])
+    assert needs_demos(exp)
 
 
 @pytest.mark.parametrize(

@@ -13,7 +13,11 @@ from bidirpen_ray.algorithms.bidir_rlpd.builder import bidir_rlpd_config
 from bidirpen_ray.algorithms.bidir_sac import BidirSACConfig
 from bidirpen_ray.algorithms.bidir_sac.builder import bidir_sac_config
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.bridge import env_config_for, penalty_settings
+from bidirpen_ray.config.learner import LEARNER_SPEC_KEY, learner_config_dict, learner_spec
+from bidirpen_ray.runtime.bridge import env_config_for
+
+#: A LearnerSpec for the bare configs below (validation reads it).
+RLPD_LEARNER = learner_config_dict(load_config(None, ["algorithm.name=rlpd"]))
 
 
 def test_prioritized_replay_is_rejected_because_it_drops_infos() -> None:
@@ -32,9 +36,11 @@ def test_learner_and_env_penalties_must_agree() -> None:
         config.validate()
 
 
-def test_incomplete_learner_penalty_is_rejected() -> None:
+def test_learner_settings_without_a_learner_spec_are_rejected() -> None:
     config = BidirSACConfig().learners(learner_config_dict={"penalty": {"rho": 0.1}})
-    with pytest.raises(ValueError, match="lacks"):
+    with pytest.raises(
+        ValueError, match=f"{LEARNER_SPEC_KEY}.*must be a LearnerSpec, got NoneType"
+    ):
         config.validate()
 
 
@@ -50,13 +56,17 @@ def test_incomplete_learner_penalty_is_rejected() -> None:
 )
 def test_rlpd_rejects_bad_settings(settings: dict[str, Any], message: str) -> None:
     with pytest.raises(ValueError, match=message):
-        BidirRLPDConfig().training(**settings).validate()
+        BidirRLPDConfig().learners(learner_config_dict=RLPD_LEARNER).training(**settings).validate()
 
 
 def test_rlpd_rejects_continuous_actions_by_name() -> None:
-    config = BidirRLPDConfig().environment(
-        observation_space=gym.spaces.Box(0.0, 1.0, (3,)),
-        action_space=gym.spaces.Box(-1.0, 1.0, (2,)),
+    config = (
+        BidirRLPDConfig()
+        .learners(learner_config_dict=RLPD_LEARNER)
+        .environment(
+            observation_space=gym.spaces.Box(0.0, 1.0, (3,)),
+            action_space=gym.spaces.Box(-1.0, 1.0, (2,)),
+        )
     )
     with pytest.raises(ValueError, match=r"Discrete action spaces only.*Box"):
         config.validate()
@@ -81,7 +91,7 @@ def test_builders_carry_the_experiment() -> None:
     assert rlpd.model_config["critic_ensemble_size"] == 4
     assert rlpd.train_batch_size_per_learner == 48
     assert rlpd.policy_penalty is False
-    assert rlpd.learner_config_dict["penalty"] == penalty_settings(exp)
+    assert learner_spec(rlpd.learner_config_dict).penalty == exp.penalty.spec()
     assert rlpd.replay_buffer_config["type"] == "EpisodeReplayBuffer"
     assert rlpd.fast_transition_sampling
     sac = bidir_sac_config(load_config(None, ["algorithm.name=sac"]))
@@ -89,4 +99,4 @@ def test_builders_carry_the_experiment() -> None:
     assert not isinstance(sac, BidirRLPDConfig)
     assert sac.twin_q
     assert sac.policy_penalty
-    assert sac.learner_config_dict["penalty"] is None
+    assert learner_spec(sac.learner_config_dict).penalty is None

@@ -849,3 +849,28 @@ def test_step_penalty_equals_batched(
 def test_step_weights_reject_negative_values() -> None:
     with pytest.raises(ValueError, match="omega_r must be a finite number >= 0"):
         penalties.StepPenaltyWeights(omega_dev=1, omega_unused=1, omega_f=1, omega_r=-1)
+
+
+@PROPERTY
+@given(
+    action=st.lists(QUARTERS, min_size=2, max_size=2),
+    reference=st.lists(QUARTERS, min_size=2, max_size=2),
+    tol=st.sampled_from([0.0, 0.25, 0.5, 1.0]),
+    c_unused=st.floats(0, 5),
+)
+def test_step_continuous_off_reference_equals_batched(
+    action: list[float], reference: list[float], tol: float, c_unused: float
+) -> None:
+    a, a_ref = np.array(action), np.array(reference)
+    batched = unused_action_off_reference_continuous(
+        a[None, None], a_ref[None, None], c_unused=c_unused, tol=tol
+    )
+    got = penalties.step_unused_off_reference_continuous(a, a_ref, c_unused=c_unused, tol=tol)
+    assert got == float(batched[0, 0])
+
+
+@PROPERTY
+@given(reward=st.floats(-10, 10), penalty=st.floats(0, 50), rho=st.floats(0, 2))
+def test_step_adjusted_reward_equals_batched(reward: float, penalty: float, rho: float) -> None:
+    batched = adjusted_rewards(np.array([[reward]]), np.array([[penalty]]), rho=rho)
+    assert penalties.step_adjusted_reward(reward, penalty, rho=rho) == float(batched[0, 0])

@@ -8,11 +8,11 @@ import pytest
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.bridge import env_config_for
 from bidirpen_ray.connectors import RAW_REWARDS, PenaltyRewardShaping, episode_penalties
 from bidirpen_ray.connectors.penalty_reward_shaping import give_writable_rewards
-from bidirpen_ray.envs.factory import make_training_env
 from bidirpen_ray.envs.grid_maze import ACTION_INDEX
+from bidirpen_ray.runtime.bridge import env_config_for
+from bidirpen_ray.runtime.env_factory import make_training_env
 
 RHO = 0.5
 DETOUR = ["down", "down_right", "down_right", "right", "down", "right"]  # §III.D's detour
@@ -40,7 +40,7 @@ def freeze(episode: SingleAgentEpisode) -> None:
 
 def connector() -> PenaltyRewardShaping:
     exp = load_config(None, ["penalty.enabled=true", f"penalty.rho={RHO}"])
-    return PenaltyRewardShaping(penalty=exp.penalty.model_dump())
+    return PenaltyRewardShaping(penalty=exp.penalty.spec())
 
 
 @pytest.mark.filterwarnings("ignore:.*Casting input x to numpy array")
@@ -48,7 +48,7 @@ def test_read_only_episode_is_shaped_and_only_its_rewards_are_copied() -> None:
     episode = detour_episode()
     raw = np.array(episode.get_rewards(), dtype=np.float64)
     penalty = load_config(None, ["penalty.enabled=true", f"penalty.rho={RHO}"]).penalty
-    p_t, _ = episode_penalties([episode], penalty.model_dump())
+    p_t, _ = episode_penalties([episode], penalty.spec())
     freeze(episode)
     observations, actions, rewards = (
         episode.observations.data,

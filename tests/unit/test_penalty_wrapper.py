@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import numpy as np
@@ -9,26 +10,26 @@ import pytest
 
 from bidirpen_ray import penalties
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.bridge import env_config_for
-from bidirpen_ray.envs.factory import make_training_env
 from bidirpen_ray.envs.grid_maze import ACTION_INDEX
 from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
 from bidirpen_ray.envs.registry import make_env
+from bidirpen_ray.runtime.bridge import env_config_for
+from bidirpen_ray.runtime.env_factory import make_training_env
+from bidirpen_ray.specs import PenaltySpec
 
-PENALTY = {
-    "enabled": True,
-    "rho": 0.5,
-    "omega_f": 0.6,
-    "omega_r": 0.4,
-    "omega_dev": 0.7,
-    "omega_unused": 0.3,
-    "c_unused": 5.0,
-    "norm": "squared",
-    "threshold": None,
-    "reduce": "sum",
-    "unused_mode": "off_reference",
-    "beta": 0.0,
-}
+PENALTY = PenaltySpec(
+    rho=0.5,
+    omega_f=0.6,
+    omega_r=0.4,
+    omega_dev=0.7,
+    omega_unused=0.3,
+    c_unused=5.0,
+    norm="squared",
+    threshold=None,
+    reduce="sum",
+    unused_mode="off_reference",
+    action_tolerance=0.1,
+)
 
 
 def rollout(
@@ -46,7 +47,9 @@ def rollout(
 
 
 def shaped_open5(**overrides: Any) -> PenaltyRewardWrapper:
-    return PenaltyRewardWrapper(make_env("GridMaze-5x5-v0"), {**PENALTY, **overrides})
+    return PenaltyRewardWrapper(
+        make_env("GridMaze-5x5-v0"), dataclasses.replace(PENALTY, **overrides)
+    )
 
 
 def test_optimal_episode_costs_nothing() -> None:
@@ -70,7 +73,7 @@ def test_paper_example_path_matches_offline_penalty_functions() -> None:
     dev = penalties.deviation_per_step(positions[None], aligned[None])
     optimal = np.array([info["optimal_actions"] for info in infos[:-1]])
     unused = penalties.unused_action_off_reference_discrete(
-        np.array([actions[: len(steps)]]), optimal[None], c_unused=PENALTY["c_unused"]
+        np.array([actions[: len(steps)]]), optimal[None], c_unused=PENALTY.c_unused
     )
     expected = penalties.per_step_shares(
         dev,
@@ -88,7 +91,7 @@ def test_paper_example_path_matches_offline_penalty_functions() -> None:
     # The detour's three off-diagonal cells are one cell away each: P_dev = 3 (paper §III.D).
     assert sum(info["penalty_dev"] for info in steps[:3]) == pytest.approx(3.0)
     raw = np.array([info["raw_reward"] for info in steps])
-    np.testing.assert_allclose(rewards, raw - PENALTY["rho"] * got)
+    np.testing.assert_allclose(rewards, raw - PENALTY.rho * got)
 
 
 def test_reverse_episodes_use_omega_r() -> None:
@@ -151,6 +154,9 @@ def test_evaluation_env_is_forward_and_unshaped() -> None:
     assert env_config_for(exp)["penalty"] is not None
     env_config = env_config_for(exp, evaluation=True)
     assert env_config["penalty"] is None
-    assert env_config["env_kwargs"]["reverse_probability"] == 0.0
+    # Reverse starts come from the curriculum wrapper (λ = forward_fraction), never in evaluation.
+    assert env_config["curriculum"] is None
+    assert "reverse_probability" not in env_config["env_kwargs"]
     train_config = env_config_for(exp)
-    assert train_config["env_kwargs"]["reverse_probability"] == pytest.approx(0.5)
+    assert train_config["curriculum"].forward_fraction == pytest.approx(0.5)
+    assert "reverse_probability" not in train_config["env_kwargs"]

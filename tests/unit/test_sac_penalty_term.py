@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -11,16 +13,21 @@ from bidirpen_ray.algorithms.bidir_sac.policy_penalty import (
     policy_penalty_is_active,
     sac_policy_penalty,
 )
+from bidirpen_ray.specs import PenaltySpec
 
-PENALTY = {
-    "rho": 0.1,
-    "omega_f": 0.8,
-    "omega_r": 0.4,
-    "omega_dev": 0.7,
-    "omega_unused": 0.3,
-    "c_unused": 2.0,
-    "unused_mode": "off_reference",
-}
+PENALTY = PenaltySpec(
+    rho=0.1,
+    omega_f=0.8,
+    omega_r=0.4,
+    omega_dev=0.7,
+    omega_unused=0.3,
+    c_unused=2.0,
+    norm="l2",
+    threshold=None,
+    reduce="sum",
+    unused_mode="off_reference",
+    action_tolerance=0.1,
+)
 
 
 def test_policy_term_equals_hand_computation() -> None:
@@ -57,7 +64,7 @@ def test_policy_term_is_zero_on_optimal_policies_and_the_deviation_weight_is_irr
     out = sac_policy_penalty(probs, a_star, torch.tensor([1.0]), PENALTY)
     assert out.item() == 0.0
     # ω_dev does not enter (the deviation share is constant in π, §VI.E docstring).
-    heavy_dev = {**PENALTY, "omega_dev": 100.0}
+    heavy_dev = dataclasses.replace(PENALTY, omega_dev=100.0)
     probs2 = torch.tensor([[0.5, 0.25, 0.25]])
     assert sac_policy_penalty(probs2, a_star, torch.tensor([1.0]), heavy_dev).item() == (
         pytest.approx(sac_policy_penalty(probs2, a_star, torch.tensor([1.0]), PENALTY).item())
@@ -69,13 +76,13 @@ def test_policy_term_is_zero_on_optimal_policies_and_the_deviation_weight_is_irr
     [
         (None, True, False),  # penalty off: no term
         (PENALTY, False, False),  # algorithm.sac.policy_penalty: false
-        ({**PENALTY, "unused_mode": "coverage"}, True, False),  # no per-state unused term
-        ({**PENALTY, "unused_mode": "none"}, True, False),
+        (dataclasses.replace(PENALTY, unused_mode="coverage"), True, False),  # no per-state term
+        (dataclasses.replace(PENALTY, unused_mode="none"), True, False),
         (PENALTY, True, True),
     ],
 )
 def test_policy_term_is_active_only_with_the_penalty_and_the_switch(
-    penalty: dict[str, object] | None, enabled: bool, active: bool
+    penalty: PenaltySpec | None, enabled: bool, active: bool
 ) -> None:
     assert policy_penalty_is_active(penalty, enabled) is active
 
@@ -83,7 +90,7 @@ def test_policy_term_is_active_only_with_the_penalty_and_the_switch(
 def test_rho_zero_gives_zero() -> None:
     probs = torch.full((4, 8), 1 / 8)
     a_star = torch.zeros((4, 8), dtype=torch.bool)
-    out = sac_policy_penalty(probs, a_star, torch.zeros(4), {**PENALTY, "rho": 0.0})
+    out = sac_policy_penalty(probs, a_star, torch.zeros(4), dataclasses.replace(PENALTY, rho=0.0))
     assert torch.equal(out, torch.zeros(4))
 
 

@@ -68,4 +68,5 @@ def test_sequences_fall_back_to_rllib(buffer: TransitionReplayBuffer) -> None:
         num_items=4, n_step=1, batch_length_T=2, gamma=GAMMA, sample_episodes=True, lookback=0
     )
     assert sampled
-    assert all(len(item) >= 1 for item in sampled)
+    # RLlib's sequences: batch_length_T = 2 steps, 1 where a sequence hits its episode's end.
+    assert all(1 <= len(item) <= 2 for item in sampled), [len(item) for item in sampled]

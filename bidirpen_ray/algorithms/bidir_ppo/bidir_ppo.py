@@ -1,8 +1,10 @@
 """Bidirectional-penalty PPO (§VI.A): RLlib's PPO with our learner and dual-value RL module.
 
-The four configurations of Table I come from two switches carried in ``learner_config_dict``:
-the penalty (``penalty`` present → rewards shaped before GAE) and bidirectional learning
-(reverse starts from the env, V_F/V_R heads combined as V_C = α V_F + (1 − α) V_R).
+The four configurations of Table I come from two switches of the run's
+:class:`~bidirpen_ray.specs.LearnerSpec` (``learner_config_dict``; see
+:mod:`bidirpen_ray.config.learner`): the penalty (``penalty`` set → rewards shaped before GAE)
+and bidirectional learning (reverse starts from the env, V_F/V_R heads combined as
+V_C = α V_F + (1 − α) V_R).
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ from ray.rllib.utils.annotations import override
 from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module import (
     DualValuePPOTorchRLModule,
 )
+from bidirpen_ray.config.learner import learner_spec
 
 
 class BidirPPOConfig(PPOConfig):
@@ -34,19 +37,16 @@ class BidirPPOConfig(PPOConfig):
 
     @override(PPOConfig)
     def get_default_rl_module_spec(self) -> RLModuleSpec:
-        if self.learner_config_dict.get("bidirectional"):
+        if learner_spec(self.learner_config_dict).bidirectional:
             return RLModuleSpec(module_class=DualValuePPOTorchRLModule)
         return super().get_default_rl_module_spec()
 
     @override(PPOConfig)
     def validate(self) -> None:
+        """PPO's checks, and a :class:`~bidirpen_ray.specs.LearnerSpec` to build the learner
+        from (its values were range-checked by the schema)."""
         super().validate()
-        settings = self.learner_config_dict
-        alpha = settings.get("alpha", 0.5)
-        if not 0.0 <= alpha <= 1.0:
-            raise ValueError(f"learner_config_dict['alpha'] = {alpha} must lie in [0, 1]")
-        if settings.get("beta", 0.0) < 0:
-            raise ValueError(f"learner_config_dict['beta'] = {settings['beta']} must be >= 0")
+        learner_spec(self.learner_config_dict)
 
 
 class BidirPPO(PPO):

@@ -1,4 +1,4 @@
-"""``ExperimentConfig`` → :class:`BidirPPOConfig` (registered in ``config/bridge.py``)."""
+"""``ExperimentConfig`` → :class:`BidirPPOConfig` (registered in ``algorithms/registry.py``)."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module impo
     ALPHA_KEY,
     INITIAL_LOG_STD_KEY,
 )
+from bidirpen_ray.config.learner import learner_config_dict
 from bidirpen_ray.config.schema import CONTINUOUS_INITIAL_LOG_STD, ExperimentConfig
 from bidirpen_ray.envs.registry import get_entry, is_known_env
 
@@ -43,9 +44,7 @@ def model_config_for(exp: ExperimentConfig) -> dict[str, Any]:
 
 
 def ppo_training(config: BidirPPOConfig, exp: ExperimentConfig) -> BidirPPOConfig:
-    """Apply the PPO hyper-parameters of ``exp`` and its learner settings to ``config``."""
-    from bidirpen_ray.config.bridge import learner_settings
-
+    """Apply the PPO hyper-parameters of ``exp`` and its learner's spec to ``config``."""
     algo = exp.algorithm
     config.training(
         lr=algo.lr,
@@ -58,7 +57,7 @@ def ppo_training(config: BidirPPOConfig, exp: ExperimentConfig) -> BidirPPOConfi
         clip_param=algo.clip_param,
         vf_loss_coeff=algo.vf_loss_coeff,
         vf_clip_param=algo.vf_clip_param,
-        learner_config_dict=learner_settings(exp),
+        learner_config_dict=learner_config_dict(exp),
     )
     config.rl_module(model_config=model_config_for(exp))
     return config

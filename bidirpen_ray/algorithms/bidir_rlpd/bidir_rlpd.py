@@ -14,10 +14,11 @@ One training step, top to bottom (:meth:`BidirRLPD.training_step`):
    policy penalty) and the temperature α.
 3. Sync the actor's weights to the EnvRunners.
 
-The demonstrations are BFS-optimal grid-maze paths (forward starts), generated at setup from the
-training ``env_config`` so they carry the same penalty shaping, and kept in a second uniform
-replay buffer. UTD per env step is ``utd_ratio / (rollout_fragment_length × num_envs ×
-max(num_env_runners, 1))``.
+The demonstrations are the experiment's demo dataset (``demos``, a
+:class:`~bidirpen_ray.specs.DemoSpec`: the grid maze's BFS paths in ManiSkill's trajectory
+format, prepared on the driver before the algorithm is built; README "Method"), shaped by the
+same penalty path as the online episodes and kept in a second uniform replay buffer. UTD per env
+step is ``utd_ratio / (rollout_fragment_length × num_envs × max(num_env_runners, 1))``.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from typing import Any
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
 from ray.rllib.algorithms.dqn.dqn import calculate_rr_weights
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
+from ray.rllib.env import INPUT_ENV_SINGLE_SPACES
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 from ray.rllib.execution.rollout_ops import synchronous_parallel_sample
 from ray.rllib.utils.annotations import override
@@ -53,11 +55,14 @@ from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_rl_module import 
 )
 from bidirpen_ray.algorithms.bidir_sac.bidir_sac import BidirSAC, BidirSACConfig
 from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
+from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.demos.maniskill_format import load_demos
 from bidirpen_ray.envs.registry import get_entry
+from bidirpen_ray.specs import DemoSpec
 
 logger = logging.getLogger(__name__)
 
-#: Env families for which RLPD can generate its demonstrations.
+#: Env families whose demo datasets RLPD can replay (discrete actions, BFS demos).
 DEMO_ENV_FAMILIES: frozenset[str] = frozenset({"grid_maze"})
 
 
@@ -69,8 +74,9 @@ class BidirRLPDConfig(BidirSACConfig):
         critic_subset_size: M, target = min over a random M-subset of the target nets (RLPD: 2).
         critic_layer_norm: LayerNorm after every hidden layer of each Q-net (RLPD: on).
         demo_fraction: Share of each train batch drawn from the demonstrations (RLPD: 0.5).
-        num_demos: Demonstrations generated at setup (reset seeds ``demo_seed …``).
-        demo_seed: First reset seed of the demonstrations.
+        demos: The demo dataset (:class:`~bidirpen_ray.specs.DemoSpec`); None is allowed only
+            with ``demo_fraction = 0``.
+        num_demos: The first ``num_demos`` demos of it fill the offline buffer.
         utd_ratio: Critic updates per training step (the actor updates once per step).
     """
 
@@ -80,8 +86,8 @@ class BidirRLPDConfig(BidirSACConfig):
         self.critic_subset_size = 2
         self.critic_layer_norm = True
         self.demo_fraction = 0.5
+        self.demos: DemoSpec | None = None
         self.num_demos = 20
-        self.demo_seed = 0
         self.utd_ratio = 10
         # RLPD's ensemble replaces SAC's twin Q.
         self.twin_q = False
@@ -94,8 +100,8 @@ class BidirRLPDConfig(BidirSACConfig):
         critic_subset_size: int | Any = NotProvided,
         critic_layer_norm: bool | Any = NotProvided,
         demo_fraction: float | Any = NotProvided,
+        demos: DemoSpec | Any | None = NotProvided,
         num_demos: int | Any = NotProvided,
-        demo_seed: int | Any = NotProvided,
         utd_ratio: int | Any = NotProvided,
         **kwargs: Any,
     ) -> Any:
@@ -106,8 +112,8 @@ class BidirRLPDConfig(BidirSACConfig):
             "critic_subset_size": critic_subset_size,
             "critic_layer_norm": critic_layer_norm,
             "demo_fraction": demo_fraction,
+            "demos": demos,
             "num_demos": num_demos,
-            "demo_seed": demo_seed,
             "utd_ratio": utd_ratio,
         }
         for name, value in settings.items():
@@ -160,19 +166,23 @@ class BidirRLPDConfig(BidirSACConfig):
             raise ValueError("BidirRLPD uses its critic ensemble; twin_q must be False")
         if self.action_space is not None and type(self.action_space).__name__ != "Discrete":
             raise ValueError(
-                "BidirRLPD supports Discrete action spaces only (demos come from the grid "
-                f"maze); got {type(self.action_space).__name__}. Continuous (Box) actions are "
-                "not implemented."
+                "BidirRLPD supports Discrete action spaces only (its demos are the grid maze's); "
+                f"got {type(self.action_space).__name__}; on continuous-action tasks use sac, "
+                "ppo or ppo_kl"
             )
         env_name = (self.env_config or {}).get("name")
         if env_name is not None:
             family = get_entry(str(env_name)).family
             if family not in DEMO_ENV_FAMILIES:
                 raise ValueError(
-                    f"BidirRLPD generates its demonstrations for env families "
+                    f"BidirRLPD's demonstrations are of env families "
                     f"{sorted(DEMO_ENV_FAMILIES)} only; env {env_name!r} is {family!r} "
-                    "(continuous-action ManiSkill tasks are not supported yet)"
+                    "(continuous-action ManiSkill tasks: use sac, ppo or ppo_kl)"
                 )
+        if self.demo_fraction > 0 and self.demos is None:
+            raise ValueError(
+                "demo_fraction > 0 needs demos (the DemoSpec of the experiment's demo file)"
+            )
 
 
 class BidirRLPD(BidirSAC):
@@ -190,15 +200,22 @@ class BidirRLPD(BidirSAC):
     def setup(self, config: AlgorithmConfig) -> None:
         super().setup(config)
         self.demo_buffer = None
-        if self.config.demo_fraction > 0:
+        if self.config.demo_fraction > 0 and self.config.demos is not None:
             from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_replay_buffer
 
-            self.demo_buffer, demos = demo_replay_buffer(
-                dict(self.config.env_config), self.config.num_demos, seed=self.config.demo_seed
+            spec = self.config.demos
+            obs_space, action_space = self.env_runner_group.get_spaces()[INPUT_ENV_SINGLE_SPACES]
+            self.demo_buffer = demo_replay_buffer(
+                load_demos(spec.path, env_id=spec.env_id),
+                self.config.num_demos,
+                learner_spec(self.config.learner_config_dict).penalty,
+                obs_space,
+                action_space,
             )
             logger.info(
-                "RLPD: %d demos, %d transitions in the offline buffer",
-                len(demos),
+                "RLPD: %d demos of %s, %d transitions in the offline buffer",
+                self.config.num_demos,
+                spec.path,
                 self.demo_buffer.get_num_timesteps(),
             )
 

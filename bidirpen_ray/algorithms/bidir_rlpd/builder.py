@@ -1,4 +1,4 @@
-"""``ExperimentConfig`` → :class:`BidirRLPDConfig` (registered in ``config/bridge.py``)."""
+"""``ExperimentConfig`` → :class:`BidirRLPDConfig` (registered in ``algorithms/registry.py``)."""
 
 from __future__ import annotations
 
@@ -6,6 +6,7 @@ from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 
 from bidirpen_ray.algorithms.bidir_rlpd.bidir_rlpd import BidirRLPDConfig
 from bidirpen_ray.algorithms.bidir_sac.builder import sac_training
+from bidirpen_ray.config.demos import rlpd_demo_spec
 from bidirpen_ray.config.schema import ExperimentConfig
 
 
@@ -18,8 +19,8 @@ def bidir_rlpd_config(exp: ExperimentConfig) -> AlgorithmConfig:
         critic_subset_size=rlpd.critic_subset_size,
         critic_layer_norm=rlpd.layer_norm,
         demo_fraction=rlpd.demo_fraction,
+        demos=rlpd_demo_spec(exp),
         num_demos=rlpd.num_demos,
-        demo_seed=exp.seed,
         utd_ratio=rlpd.utd_ratio,
     )
     return config

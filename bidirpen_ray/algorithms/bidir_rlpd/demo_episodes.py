@@ -1,58 +1,159 @@
-"""Demonstrations as RLlib episodes, the offline half of RLPD's batches (Ball et al. 2023).
+"""Demonstrations as RLlib episodes, the offline half of RLPD's batches (Ball et al. 2023, §VI.B).
 
-:func:`~bidirpen_ray.demos.grid_demos.generate_grid_demos` replays BFS-optimal paths through the
-training env itself, penalty wrapper included, so a demo's rewards are shaped exactly like the
-online ones (an optimal path has zero deviation and only optimal actions: r' = r). Every info
-is tagged with :data:`~bidirpen_ray.connectors.add_demo_flag_to_batch.DEMO_INFO_KEY` so the
-learner can count the demo transitions it trains on.
+RLPD reads the experiment's one demo dataset (:class:`~bidirpen_ray.demos.maniskill_format.
+DemoDataset`, prepared on the driver before the algorithm is built; README "Method"): the grid
+maze's BFS demos, whose observations, move indices and rewards were recorded from the env. Each
+demo becomes one finished episode whose infos follow the env's info contract
+(:mod:`bidirpen_ray.info_keys`: φ(s) = the recorded cell, τ* = the demo itself, elapsed
+steps, A* masks, actions taken, forward direction), so the one penalty path
+(:func:`~bidirpen_ray.connectors.penalty_reward_shaping.episode_penalties`) shapes its rewards
+exactly as the env wrapper shapes online ones: an optimal path that is its own reference costs
+nothing under ``off_reference`` (r' = r), while ``coverage`` still charges the moves it never
+used. Every info is tagged with :data:`~bidirpen_ray.info_keys.IS_DEMO` so the learner can
+count the demo transitions it trains on. Nothing here builds or steps an env.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 
+from bidirpen_ray import info_keys, penalties
 from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
-from bidirpen_ray.connectors.add_demo_flag_to_batch import DEMO_INFO_KEY
-from bidirpen_ray.demos.grid_demos import Demo, generate_grid_demos
+from bidirpen_ray.connectors.penalty_reward_shaping import episode_penalties
+from bidirpen_ray.demos.maniskill_format import DemoDataset, DemoFileError, DemoTrajectory
+from bidirpen_ray.envs.grid_maze import AGENT_CELL
+from bidirpen_ray.specs import PenaltySpec
+
+#: Info keys of the penalty wrapper's per-step output, mirrored on demo steps.
+RAW_REWARD_INFO_KEY = "raw_reward"
+PENALTY_INFO_KEY = "penalty"
+
+
+def demo_infos(traj: DemoTrajectory, num_actions: int) -> list[dict[str, Any]]:
+    """The T + 1 infos of a grid demo in the env's info contract (reset info first)."""
+    where = f"trajectory {traj.episode_id}"
+    if AGENT_CELL not in traj.env_states:
+        raise DemoFileError(f"{where}: env_states/{AGENT_CELL} is missing (not a grid demo)")
+    if traj.optimal_actions is None or traj.optimal_actions.shape[1] != num_actions:
+        raise DemoFileError(f"{where}: optimal_actions [T + 1, {num_actions}] is missing")
+    cells = np.asarray(traj.env_states[AGENT_CELL], dtype=np.int64)
+    reference = tuple(map(tuple, cells.tolist()))
+    actions = discrete_actions(traj)
+    taken = np.zeros(num_actions, dtype=bool)
+    infos = []
+    for k in range(traj.length + 1):
+        if k > 0:
+            taken = taken.copy()
+            taken[actions[k - 1]] = True
+        infos.append(
+            {
+                info_keys.POSITION: cells[k],
+                info_keys.REFERENCE: reference,
+                info_keys.ELAPSED_STEPS: k,
+                info_keys.OPTIMAL_ACTIONS: traj.optimal_actions[k],
+                info_keys.ACTIONS_TAKEN: taken,
+                info_keys.IS_REVERSE: False,
+                info_keys.SUCCESS: bool(k == traj.length and traj.succeeded),
+                info_keys.IS_DEMO: True,
+            }
+        )
+    return infos
+
+
+def discrete_actions(traj: DemoTrajectory) -> np.ndarray:
+    """The demo's move indices, ``int64[T]`` (stored as ``[T, 1]``)."""
+    if traj.actions.shape[1] != 1:
+        raise DemoFileError(
+            f"trajectory {traj.episode_id}: discrete actions must be [T, 1], got "
+            f"{traj.actions.shape}"
+        )
+    return traj.actions[:, 0].astype(np.int64)
 
 
 def demo_to_episode(
-    demo: Demo,
-    observation_space: gym.Space[Any] | None = None,
-    action_space: gym.Space[Any] | None = None,
+    traj: DemoTrajectory,
+    penalty: PenaltySpec | None,
+    observation_space: gym.Space[Any],
+    action_space: gym.spaces.Discrete,
 ) -> SingleAgentEpisode:
-    """One finished :class:`SingleAgentEpisode` holding ``demo`` (T steps, T + 1 observations)."""
-    infos = [{**info, DEMO_INFO_KEY: True} for info in demo.infos]
+    """One finished :class:`SingleAgentEpisode` holding ``traj`` (T steps, T + 1 observations).
+
+    Rewards are the recorded env rewards shaped by ``penalty`` (None: left as recorded), and
+    each step's info gets ``raw_reward`` and ``penalty`` (p_t) as from the env wrapper.
+    """
+    if traj.obs is None or traj.rewards is None:
+        raise DemoFileError(f"trajectory {traj.episode_id}: RLPD needs its 'obs' and 'rewards'")
+    if traj.obs.shape[1:] != tuple(observation_space.shape or ()):
+        raise DemoFileError(
+            f"trajectory {traj.episode_id}: observations of shape {traj.obs.shape[1:]}, the "
+            f"env's are {observation_space.shape}"
+        )
+    infos = demo_infos(traj, int(action_space.n))
+    actions = [int(a) for a in discrete_actions(traj)]
+    raw = np.asarray(traj.rewards, dtype=np.float64)
+    rewards = raw
+    if penalty is not None:
+        probe = _episode(traj, infos, actions, raw, observation_space, action_space)
+        p_t = np.asarray(episode_penalties([probe], penalty)[0][0], dtype=np.float64)
+        rewards = np.asarray(penalties.adjusted_rewards(raw, p_t, rho=penalty.rho))
+        for t in range(traj.length):
+            infos[t + 1] = {
+                **infos[t + 1],
+                RAW_REWARD_INFO_KEY: float(raw[t]),
+                PENALTY_INFO_KEY: float(p_t[t]),
+            }
+    return _episode(traj, infos, actions, rewards, observation_space, action_space)
+
+
+def _episode(
+    traj: DemoTrajectory,
+    infos: list[dict[str, Any]],
+    actions: list[int],
+    rewards: np.ndarray,
+    observation_space: gym.Space[Any],
+    action_space: gym.Space[Any],
+) -> SingleAgentEpisode:
+    assert traj.obs is not None
     episode = SingleAgentEpisode(
-        observations=list(demo.obs),
+        observations=list(traj.obs),
         observation_space=observation_space,
         infos=infos,
-        actions=[int(a) for a in demo.actions],
+        actions=actions,
         action_space=action_space,
-        rewards=[float(r) for r in demo.rewards],
-        terminated=demo.terminated,
+        rewards=[float(r) for r in rewards],
+        terminated=bool(traj.terminated[-1]) if traj.terminated is not None else traj.succeeded,
         len_lookback_buffer=0,
     )
     return episode.to_numpy()
 
 
 def demo_replay_buffer(
-    env_config: dict[str, Any],
+    demos: DemoDataset,
     num_demos: int,
-    *,
-    seed: int = 0,
-    observation_space: gym.Space[Any] | None = None,
-    action_space: gym.Space[Any] | None = None,
-) -> tuple[TransitionReplayBuffer, Sequence[Demo]]:
-    """A uniform replay buffer filled with ``num_demos`` grid demos made from ``env_config``.
+    penalty: PenaltySpec | None,
+    observation_space: gym.Space[Any],
+    action_space: gym.Space[Any],
+) -> TransitionReplayBuffer:
+    """A uniform replay buffer holding the first ``num_demos`` demos of ``demos``.
 
     Its capacity equals the demos' total length, so nothing is ever evicted.
+
+    Raises:
+        DemoFileError: Fewer demos than asked for, or demos that are not grid demos of this env
+            (RLPD needs a discrete action set).
     """
-    demos = generate_grid_demos(env_config, num_demos, seed=seed)
-    buffer = TransitionReplayBuffer(capacity=sum(len(d) for d in demos))
-    buffer.add([demo_to_episode(d, observation_space, action_space) for d in demos])
-    return buffer, demos
+    if not isinstance(action_space, gym.spaces.Discrete):
+        raise DemoFileError(f"RLPD's demos need a discrete action set, got {action_space}")
+    if not 1 <= num_demos <= len(demos.trajectories):
+        raise DemoFileError(
+            f"{demos.h5_path}: RLPD needs {num_demos} demos (algorithm.rlpd.num_demos), the file "
+            f"holds {len(demos.trajectories)}"
+        )
+    trajectories = demos.trajectories[:num_demos]
+    buffer = TransitionReplayBuffer(capacity=sum(t.length for t in trajectories))
+    buffer.add([demo_to_episode(t, penalty, observation_space, action_space) for t in trajectories])
+    return buffer

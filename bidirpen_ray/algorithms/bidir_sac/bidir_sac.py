@@ -3,14 +3,14 @@
 The four configurations of Table I come from two switches:
 
 * penalty: the EnvRunner-side :class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper`
-  stores r' = r − ρ·p_t with every transition (``env_config["penalty"]``), so the critic target
+  stores r' = r − ρ·p_t with every transition (``env_config[PENALTY_KEY]``), so the critic target
   ``y_t = r'_t + γ E[Q − α log π]`` of §VI.E is shaped; with ``policy_penalty`` the learner also
   adds the expected unused-action share of P_total to the policy loss
   (:mod:`~bidirpen_ray.algorithms.bidir_sac.policy_penalty`). The learner reads the weights from
-  ``learner_config_dict["penalty"]``.
-* bidirectional: a share 1 − λ of the episodes starts in reverse (the env's
-  ``reverse_probability``). SAC keeps one critic -- its Q(s, a) conditions on the observation,
-  which carries the direction and target -- and logs Q and the batch share per direction.
+  the run's :class:`~bidirpen_ray.specs.LearnerSpec` (:mod:`bidirpen_ray.config.learner`).
+* bidirectional: a share 1 − λ of the episodes starts in reverse (the curriculum reset wrapper's
+  demo-state starts, tagged ``is_reverse``). SAC keeps one critic -- the task is the same in
+  both directions, only the start differs -- and logs Q and the batch share per direction.
 
 Replay: uniform (as in Haarnoja et al. 2018), :class:`~bidirpen_ray.algorithms.bidir_sac.
 transition_replay_buffer.TransitionReplayBuffer` (an ``EpisodeReplayBuffer`` with a fast
@@ -30,22 +30,13 @@ from ray.rllib.utils.annotations import override
 
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import POLICY_TERM_UNUSED_MODE
 from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
+from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY
 
 logger = logging.getLogger(__name__)
 
 #: RLlib's name of the uniform episode buffer (keeps the infos of sampled transitions).
 EPISODE_REPLAY_BUFFER = "EpisodeReplayBuffer"
-
-#: Keys the learner reads from ``learner_config_dict["penalty"]``.
-PENALTY_KEYS: tuple[str, ...] = (
-    "rho",
-    "omega_f",
-    "omega_r",
-    "omega_dev",
-    "omega_unused",
-    "c_unused",
-    "unused_mode",
-)
 
 
 def keeps_infos(buffer_type: object) -> bool:
@@ -61,8 +52,8 @@ class BidirSACConfig(SACConfig):
     """``SACConfig`` plus the §VI.E policy-penalty switch; learner :class:`BidirSACTorchLearner`.
 
     Attributes:
-        policy_penalty: Add ρ · E_π[P_total] to the policy loss (§VI.E); only acts when
-            ``learner_config_dict["penalty"]`` is set and its ``unused_mode`` is
+        policy_penalty: Add ρ · E_π[P_total] to the policy loss (§VI.E); only acts when the
+            :class:`~bidirpen_ray.specs.LearnerSpec` has a penalty whose ``unused_mode`` is
             ``off_reference``.
         fast_transition_sampling: With replay type ``"EpisodeReplayBuffer"``, build the buffer
             as :class:`TransitionReplayBuffer` (same contents and transitions, ~3x faster
@@ -116,34 +107,24 @@ class BidirSACConfig(SACConfig):
                 "in EpisodeReplayBuffer, not in PrioritizedEpisodeReplayBuffer; use "
                 "{'type': 'EpisodeReplayBuffer'} (the default)"
             )
-        settings = self.learner_config_dict
-        penalty = settings.get("penalty")
-        if penalty is not None:
-            missing = [key for key in PENALTY_KEYS if key not in penalty]
-            if missing:
-                raise ValueError(
-                    f"learner_config_dict['penalty'] lacks {missing}; build it with "
-                    "bidirpen_ray.config.bridge.learner_settings"
-                )
-            if float(penalty["rho"]) < 0:
-                raise ValueError(f"penalty rho = {penalty['rho']} must be >= 0")
-        env_penalty = self.env_config.get("penalty") if self.env_config else None
+        penalty = learner_spec(self.learner_config_dict).penalty
+        env_penalty = self.env_config.get(PENALTY_KEY) if self.env_config else None
         if self.env_config and "name" in self.env_config and env_penalty != penalty:
             # The reward term (env side) and the policy term (learner side) must use one penalty.
             raise ValueError(
-                "the penalty in env_config (reward shaping on the EnvRunner) differs from "
-                "learner_config_dict['penalty'] (the §VI.E policy term): "
+                "the penalty in env_config (reward shaping on the EnvRunner) differs from the "
+                "LearnerSpec's (the §VI.E policy term): "
                 f"{env_penalty!r} vs {penalty!r}"
             )
         if (
             self.policy_penalty
             and penalty is not None
-            and penalty["unused_mode"] != POLICY_TERM_UNUSED_MODE
+            and penalty.unused_mode != POLICY_TERM_UNUSED_MODE
         ):
             logger.warning(
                 "policy_penalty is on but penalty.unused_mode=%r has no per-state unused term; "
                 "the §VI.E policy term is 0 (the reward term stays)",
-                penalty["unused_mode"],
+                penalty.unused_mode,
             )
 
 

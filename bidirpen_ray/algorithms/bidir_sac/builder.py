@@ -1,4 +1,4 @@
-"""``ExperimentConfig`` → :class:`BidirSACConfig` (registered in ``config/bridge.py``)."""
+"""``ExperimentConfig`` → :class:`BidirSACConfig` (registered in ``algorithms/registry.py``)."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
 from bidirpen_ray.algorithms.bidir_sac.bidir_sac import EPISODE_REPLAY_BUFFER, BidirSACConfig
+from bidirpen_ray.config.learner import learner_config_dict
 from bidirpen_ray.config.schema import ExperimentConfig
 
 ConfigT = TypeVar("ConfigT", bound=BidirSACConfig)
@@ -25,9 +26,7 @@ def sac_model_config(exp: ExperimentConfig) -> dict[str, Any]:
 
 
 def sac_training(config: ConfigT, exp: ExperimentConfig) -> ConfigT:
-    """Apply ``exp.algorithm.sac`` (§VI.E; paper defaults §V) and the learner settings."""
-    from bidirpen_ray.config.bridge import learner_settings
-
+    """Apply ``exp.algorithm.sac`` (§VI.E; paper defaults §V) and the learner's spec."""
     sac = exp.algorithm.sac
     config.training(
         gamma=exp.algorithm.gamma,
@@ -45,7 +44,7 @@ def sac_training(config: ConfigT, exp: ExperimentConfig) -> ConfigT:
         policy_penalty=sac.policy_penalty,
     )
     config.rl_module(model_config=sac_model_config(exp))
-    config.learners(learner_config_dict=learner_settings(exp))
+    config.learners(learner_config_dict=learner_config_dict(exp))
     return config
 
 

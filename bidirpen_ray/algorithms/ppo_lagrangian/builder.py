@@ -1,4 +1,4 @@
-"""``ExperimentConfig`` → :class:`PPOLagrangianConfig` (registered in ``config/bridge.py``)."""
+"""``ExperimentConfig`` → :class:`PPOLagrangianConfig` (see ``algorithms/registry.py``)."""
 
 from __future__ import annotations
 

@@ -4,7 +4,7 @@ Per update, top to bottom:
 
 1. (learner connector, prepended in :meth:`build`) ``PenaltyRewardShaping`` turns every sampled
    episode's rewards into r'_t = r_t − ρ · p_t (§III.B); then PPO's own pieces pad the episodes,
-   and ``AddDirectionToBatch`` tags each row with its episode's direction.
+   and ``add_direction_column()`` tags each row with its episode's direction.
 2. GAE with the combined critic V_C = α V_F + (1 − α) V_R gives the modified advantages A'_t.
 3. The loss below: the clipped surrogate on A'_t, each value head regressed on its own direction's
    value targets, entropy bonus, PPO's adaptive KL to the old policy, and β · KL(π_θ ‖ π_target).
@@ -35,14 +35,21 @@ from ray.rllib.utils.torch_utils import explained_variance
 from ray.rllib.utils.typing import ModuleID
 
 from bidirpen_ray import metrics
-from bidirpen_ray.algorithms.bidir_ppo.target_policy import TargetPolicy, fit_target_policy
+from bidirpen_ray.algorithms.bidir_ppo.target_policy import (
+    TargetPolicy,
+    demo_pairs,
+    fit_target_policy,
+)
 from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module import (
     FORWARD_HEAD,
     REVERSE_HEAD,
     DualValuePPOTorchRLModule,
 )
 from bidirpen_ray.algorithms.local_learner import limit_local_torch_threads
-from bidirpen_ray.connectors import IS_REVERSE, AddDirectionToBatch, PenaltyRewardShaping
+from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.connectors import IS_REVERSE, PenaltyRewardShaping, add_direction_column
+from bidirpen_ray.demos.maniskill_format import load_demos
+from bidirpen_ray.specs import KLTargetSpec, PenaltySpec
 
 logger = logging.getLogger(__name__)
 
@@ -50,8 +57,10 @@ logger = logging.getLogger(__name__)
 class BidirPPOTorchLearner(PPOTorchLearner):
     """PPO learner with in-pipeline penalty shaping, direction-wise critics and β·KL.
 
-    Everything it reads comes from ``config.learner_config_dict`` (``bridge.learner_settings``):
-    ``penalty`` (dict or None), ``bidirectional``, ``alpha``, ``beta``, ``algorithm``.
+    Everything it reads comes from the run's :class:`~bidirpen_ray.specs.LearnerSpec`
+    (``learner_config_dict``, :mod:`bidirpen_ray.config.learner`): ``penalty`` (None: off),
+    ``beta`` and ``kl_target`` (π_target is fit to the demo file prepared on the driver; the
+    learner builds no env).
     """
 
     #: Whether the penalty connector writes shaped rewards (False: PPO-Lagrangian's cost mode).
@@ -61,36 +70,41 @@ class BidirPPOTorchLearner(PPOTorchLearner):
     def build(self) -> None:
         super().build()
         limit_local_torch_threads(self.config)
-        settings = self.config.learner_config_dict
-        self.penalty: dict[str, Any] | None = settings.get("penalty")
-        self.beta = float(settings.get("beta", 0.0))
+        spec = learner_spec(self.config.learner_config_dict)
+        self.learner_spec = spec
+        self.penalty: PenaltySpec | None = spec.penalty
+        self.beta = spec.beta
         if self._learner_connector is not None:
             if self.penalty is not None:
                 # First in the pipeline: sees the episodes before PPO pads them with the
-                # bootstrap step (MACHINE.md: a piece after it would see one extra step).
+                # bootstrap step (AddOneTsToEpisodesAndTruncate: a later piece sees one extra step).
                 self._learner_connector.prepend(
                     PenaltyRewardShaping(penalty=self.penalty, shape_rewards=self.shape_rewards)
                 )
-            self._learner_connector.insert_before(BatchIndividualItems, AddDirectionToBatch())
+            self._learner_connector.insert_before(BatchIndividualItems, add_direction_column())
         self.target_policy: TargetPolicy | None = None
         if self.beta > 0:
-            self.target_policy = self._fit_target_policy(settings)
+            if spec.kl_target is None:
+                raise ValueError(
+                    f"β = {self.beta} > 0 but the LearnerSpec has no kl_target to fit π_target "
+                    "with; build the config with bidirpen_ray.runtime.bridge.build_algorithm_config"
+                )
+            self.target_policy = self._fit_target_policy(spec.kl_target)
 
-    def _fit_target_policy(self, settings: dict[str, Any]) -> TargetPolicy:
-        from bidirpen_ray.demos.grid_demos import generate_grid_demos
-
-        algo = settings["algorithm"]
-        kl_target = algo["kl_target"]
-        demos = generate_grid_demos(
-            dict(self.config.env_config), kl_target["num_demos"], seed=self.config.seed or 0
-        )
+    def _fit_target_policy(self, spec: KLTargetSpec) -> TargetPolicy:
+        """π_target by behaviour cloning on the experiment's demo file (made on the driver)."""
         module = next(iter(self.module.values()))
+        demos = load_demos(spec.demos.path, env_id=spec.demos.env_id, require_env_states=False)
+        observations, actions = demo_pairs(
+            demos, spec.num_demos, module.observation_space, module.action_space
+        )
         policy = fit_target_policy(
-            demos,
+            observations,
+            actions,
             module.action_space,
-            hidden=algo["hidden_sizes"],
-            epochs=kl_target["bc_epochs"],
-            lr=kl_target["bc_lr"],
+            hidden=spec.hidden_sizes,
+            epochs=spec.bc_epochs,
+            lr=spec.bc_lr,
             seed=self.config.seed or 0,
         )
         return policy.to(self._device)

@@ -50,7 +50,7 @@ from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_rl_module import 
     QF_ENSEMBLE_TARGET_NEXT,
 )
 from bidirpen_ray.algorithms.bidir_sac.torch.bidir_sac_torch_learner import BidirSACTorchLearner
-from bidirpen_ray.connectors.add_demo_flag_to_batch import IS_DEMO, AddDemoFlagToBatch
+from bidirpen_ray.connectors.add_info_column_to_batch import IS_DEMO, add_demo_flag_column
 
 #: ``timesteps`` key of ``Learner.update``: whether this critic step also updates the actor.
 UPDATE_ACTOR_KEY = "rlpd_update_actor"
@@ -65,7 +65,7 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         super().build()
         self._update_actor = True
         if self._learner_connector is not None:
-            self._learner_connector.insert_before(BatchIndividualItems, AddDemoFlagToBatch())
+            self._learner_connector.insert_before(BatchIndividualItems, add_demo_flag_column())
 
     @override(BidirSACTorchLearner)
     def configure_optimizers_for_module(self, module_id: ModuleID, config: Any = None) -> None:

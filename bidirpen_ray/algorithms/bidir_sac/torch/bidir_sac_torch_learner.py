@@ -2,7 +2,7 @@
 
 Per update, top to bottom:
 
-1. (learner connector, inserted in :meth:`build`) ``AddDirectionToBatch`` tags each replayed
+1. (learner connector, inserted in :meth:`build`) ``add_direction_column()`` tags each replayed
    transition with its episode's direction and ``AddTransitionPenaltyToBatch`` adds its stored
    per-step penalty p and the optimal-action mask A*_s of its start state (both from the infos
    the ``EpisodeReplayBuffer`` keeps).
@@ -37,12 +37,14 @@ from bidirpen_ray.algorithms.bidir_sac.policy_penalty import (
     sac_policy_penalty,
 )
 from bidirpen_ray.algorithms.local_learner import limit_local_torch_threads
-from bidirpen_ray.connectors.add_direction_to_batch import IS_REVERSE, AddDirectionToBatch
+from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.connectors.add_info_column_to_batch import IS_REVERSE, add_direction_column
 from bidirpen_ray.connectors.add_transition_penalty_to_batch import (
     OPTIMAL_ACTIONS,
     STEP_PENALTY,
     AddTransitionPenaltyToBatch,
 )
+from bidirpen_ray.specs import PenaltySpec
 
 logger = logging.getLogger(__name__)
 
@@ -50,15 +52,15 @@ logger = logging.getLogger(__name__)
 class BidirSACTorchLearner(SACTorchLearner):
     """SAC learner with the §VI.E policy penalty and per-direction diagnostics.
 
-    Reads ``config.learner_config_dict["penalty"]`` (dict or None, ``bridge.learner_settings``)
-    and ``config.policy_penalty`` (:class:`~bidirpen_ray.algorithms.bidir_sac.BidirSACConfig`).
+    Reads the penalty of the run's :class:`~bidirpen_ray.specs.LearnerSpec` (None: off) and
+    ``config.policy_penalty`` (:class:`~bidirpen_ray.algorithms.bidir_sac.BidirSACConfig`).
     """
 
     @override(SACTorchLearner)
     def build(self) -> None:
         super().build()
         limit_local_torch_threads(self.config)
-        self.penalty: dict[str, Any] | None = self.config.learner_config_dict.get("penalty")
+        self.penalty: PenaltySpec | None = learner_spec(self.config.learner_config_dict).penalty
         self.policy_penalty_active = policy_penalty_is_active(
             self.penalty, bool(getattr(self.config, "policy_penalty", False))
         )
@@ -67,7 +69,7 @@ class BidirSACTorchLearner(SACTorchLearner):
         num_actions = int(action_space.n) if discrete and self.policy_penalty_active else None
         if self._learner_connector is not None:
             for piece in (
-                AddDirectionToBatch(),
+                add_direction_column(),
                 AddTransitionPenaltyToBatch(num_actions=num_actions),
             ):
                 self._learner_connector.insert_before(BatchIndividualItems, piece)

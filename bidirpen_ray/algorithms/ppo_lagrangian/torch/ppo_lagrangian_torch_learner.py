@@ -33,8 +33,7 @@ class PPOLagrangianTorchLearner(BidirPPOTorchLearner):
     @override(BidirPPOTorchLearner)
     def build(self) -> None:
         super().build()
-        algo = self.config.learner_config_dict["algorithm"]
-        self.lagrangian = dict(algo["lagrangian"])
+        self.lagrangian = self.learner_spec.lagrangian
         if self._learner_connector is not None and self.penalty is not None:
             self._learner_connector.insert_after(
                 GeneralAdvantageEstimation,
@@ -88,6 +87,6 @@ class PPOLagrangianTorchLearner(BidirPPOTorchLearner):
         episode_cost = float(self.metrics.peek(key))
         for module_id in self.module.keys():  # noqa: SIM118 -- MultiRLModule is not a dict
             lam = self._multiplier(module_id)
-            step = self.lagrangian["multiplier_lr"] * (episode_cost - self.lagrangian["cost_limit"])
-            lam.copy_(torch.clamp(lam + step, 0.0, self.lagrangian["multiplier_max"]))
+            step = self.lagrangian.multiplier_lr * (episode_cost - self.lagrangian.cost_limit)
+            lam.copy_(torch.clamp(lam + step, 0.0, self.lagrangian.multiplier_max))
             self.metrics.log_value((module_id, metrics.LAGRANGE_MULTIPLIER), float(lam), window=1)

@@ -1,10 +1,11 @@
 """Build the env of a trial from its ``env_config`` (the RLlib env creator).
 
-``env_config`` is the plain dict made by :func:`bidirpen_ray.config.bridge.env_config_for`:
-``{"name": str, "env_kwargs": dict, "penalty": dict | None, "curriculum": dict | None}``; plain
-data, so Tune can search it and remote EnvRunners rebuild the same env. Wrapping order: the task,
-then the curriculum's reset wrapper (ManiSkill: demo-state resets, references, direction tags),
-then the penalty shaping (off-policy algorithms), which reads those tags.
+``env_config`` is the dict made by :func:`bidirpen_ray.runtime.bridge.env_config_for`:
+``{"name": str, "env_kwargs": dict, "penalty": PenaltySpec | None, "curriculum": CurriculumSpec |
+None}`` (:mod:`bidirpen_ray.specs`: frozen, pickled by value), so remote EnvRunners rebuild the
+same env. Wrapping order: the task, then the curriculum's reset wrapper (ManiSkill: demo-state
+resets, references, direction tags), then the penalty shaping (off-policy algorithms), which
+reads those tags.
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from typing import Any
 
 import gymnasium as gym
 
-from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
+from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY, PenaltyRewardWrapper
 from bidirpen_ray.envs.registry import make_env
 
 
@@ -26,7 +27,7 @@ def make_training_env(env_config: Mapping[str, Any]) -> gym.Env[Any, Any]:
         from bidirpen_ray.curriculum.reset_wrapper import CurriculumResetWrapper
 
         env = CurriculumResetWrapper(env, curriculum)
-    penalty = env_config.get("penalty")
+    penalty = env_config.get(PENALTY_KEY)
     if penalty:
         env = PenaltyRewardWrapper(env, penalty)
     return env

@@ -14,7 +14,7 @@ POSITION: Final = "position"
 #: not an array, so vector envs of references of different lengths pass it through).
 REFERENCE: Final = "reference"
 #: Steps taken so far in the episode; s*_k = REFERENCE[min(k, T*)] is aligned to the state after
-#: step k (DESIGN.md: time-aligned reference).
+#: step k (README "Method": time-aligned reference).
 ELAPSED_STEPS: Final = "elapsed_steps"
 #: A*_t: bool mask of the optimal actions at the current state (discrete action sets).
 OPTIMAL_ACTIONS: Final = "optimal_actions"
@@ -33,3 +33,30 @@ DEMO_ID: Final = "demo_id"
 START_INDEX: Final = "start_index"
 #: Reset seed of the episode's initial scene.
 RESET_SEED: Final = "reset_seed"
+#: True on every step of a demonstration episode (RLPD's offline half, §VI.B); absent online.
+IS_DEMO: Final = "is_demo"
+
+# Reported by the grid maze only (bidirpen_ray.envs.grid_maze), for tests and inspection.
+#: ``"forward"`` or ``"reverse"``: the episode's dynamics (§III.C ``reverse_step``).
+DIRECTION: Final = "direction"
+#: The cell the episode must reach, ``int64[2]``.
+TARGET: Final = "target"
+#: The cell the episode started in, ``int64[2]``.
+EPISODE_START: Final = "episode_start"
+#: BFS distance from the current cell to the target.
+DISTANCE_TO_TARGET: Final = "distance_to_target"
+
+# Read from ManiSkill's own info by the adapter (bidirpen_ray.envs.maniskill).
+#: ManiSkill's success flag of the current state (a tensor there; :data:`SUCCESS` is its bool).
+MANISKILL_SUCCESS: Final = "success"
+
+# Written by the penalty wrapper (bidirpen_ray.envs.penalty_wrapper) into every step's info, read
+# by the episode callback and, for replayed transitions, by the SAC-family learner connector.
+#: r_t, the env's own reward before r'_t = r_t − ρ · p_t.
+RAW_REWARD: Final = "raw_reward"
+#: d_t, the step's deviation term (with ``reduce: mean``: 0, and the episode mean on the last step).
+PENALTY_DEV: Final = "penalty_dev"
+#: u_t, the step's unused-action term (``coverage``: the episode's count, on its last step).
+PENALTY_UNUSED: Final = "penalty_unused"
+#: p_t = ω_D · (ω_dev · d_t + ω_unused · u_t), the step's penalty before ρ.
+STEP_PENALTY: Final = "penalty"
