@@ -1,9 +1,9 @@
 """Whether the ``[maniskill]`` extra (ManiSkill3 and SAPIEN) is installed; the error when it is not.
 
 The paper's benchmark tasks (§V) run on ManiSkill3, which pulls in SAPIEN, a motion planner,
-OpenCV and ffmpeg (about 0.8 GB). The grid maze (§III.A, README command 1) needs none of it, so
-the default set-up leaves it out: ``bash scripts/setup.sh --maniskill`` installs the
-``[maniskill]`` extra together with software Vulkan (README "ManiSkill3 tasks").
+OpenCV and ffmpeg (41 packages, about 0.8 GiB). The grid maze (§III.A, README command 1) needs
+none of it, so the default set-up leaves it out: ``bash scripts/setup.sh --maniskill`` installs
+the ``[maniskill]`` extra together with software Vulkan (README "ManiSkill3 tasks").
 
 Every place that imports ``mani_skill`` first calls :func:`require_maniskill`, so a missing extra
 is one :class:`ManiSkillNotInstalledError` naming that command, never a bare

@@ -28,10 +28,6 @@ from bidirpen_ray.demos.maniskill_format import DemoDataset, DemoFileError, Demo
 from bidirpen_ray.envs.grid_maze import AGENT_CELL
 from bidirpen_ray.specs import PenaltySpec
 
-#: Info keys of the penalty wrapper's per-step output, mirrored on demo steps.
-RAW_REWARD_INFO_KEY = "raw_reward"
-PENALTY_INFO_KEY = "penalty"
-
 
 def demo_infos(traj: DemoTrajectory, num_actions: int) -> list[dict[str, Any]]:
     """The T + 1 infos of a grid demo in the env's info contract (reset info first)."""
@@ -103,8 +99,8 @@ def demo_to_episode(
         for t in range(traj.length):
             infos[t + 1] = {
                 **infos[t + 1],
-                RAW_REWARD_INFO_KEY: float(raw[t]),
-                PENALTY_INFO_KEY: float(p_t[t]),
+                info_keys.RAW_REWARD: float(raw[t]),
+                info_keys.STEP_PENALTY: float(p_t[t]),
             }
     return _episode(traj, infos, actions, rewards, observation_space, action_space)
 

@@ -30,10 +30,13 @@ class DualValuePPOTorchRLModule(DefaultPPOTorchRLModule):
     @override(DefaultPPOTorchRLModule)
     def setup(self) -> None:
         super().setup()
-        alpha = float(self.model_config.get(ALPHA_KEY, 0.5))
-        if not 0.0 <= alpha <= 1.0:
-            raise ValueError(f"model_config[{ALPHA_KEY!r}] = {alpha} must lie in [0, 1]")
-        self.alpha = alpha
+        if ALPHA_KEY not in self.model_config:
+            # α's default and range live in the schema (curriculum.alpha) only.
+            raise ValueError(
+                f"model_config lacks {ALPHA_KEY!r} (α of V_C, §III.C); build the config with "
+                "bidirpen_ray.runtime.bridge.build_algorithm_config"
+            )
+        self.alpha = float(self.model_config[ALPHA_KEY])
         # V_F is the stock head (so inherited code that touches `self.vf` stays correct);
         # V_R is a second head of the same architecture. Both registered in a ModuleList.
         self.value_heads = nn.ModuleList(
