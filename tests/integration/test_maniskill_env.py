@@ -7,6 +7,7 @@ build takes ~5 s.
 
 from __future__ import annotations
 
+import re
 import warnings
 from collections.abc import Iterator
 
@@ -24,6 +25,7 @@ from bidirpen_ray.envs.maniskill import (
     feature_table,
     resolve_features,
 )
+from bidirpen_ray.envs.vulkan import INSTALL_COMMAND, VulkanUnavailableError
 
 TASK = "PickCube-v1"
 FEATURES = ["tcp_pos", "obj_pos", "goal_pos"]
@@ -126,8 +128,9 @@ def test_vulkan_failure_says_what_to_install(monkeypatch: pytest.MonkeyPatch) ->
         raise RuntimeError("vk::createInstanceUnique: ErrorIncompatibleDriver")
 
     monkeypatch.setattr(REGISTERED_ENVS[TASK], "make", fail)
-    with pytest.raises(RuntimeError, match=r"apt-get install -t \S+-backports mesa-vulkan-drivers"):
+    with pytest.raises(VulkanUnavailableError, match=re.escape(INSTALL_COMMAND)) as raised:
         ManiSkillEnv(TASK)
+    assert "ErrorIncompatibleDriver" in str(raised.value)
 
 
 def test_truncation_and_dense_reward() -> None:
