@@ -25,14 +25,15 @@ import numpy as np
 import torch
 
 from bidirpen_ray import penalties
+from bidirpen_ray.config.schema import PenaltyConfig
 from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
 from bidirpen_ray.envs.registry import make_env
-from bidirpen_ray.specs import PenaltySpec
 
 logger = logging.getLogger("bench_penalties")
 
 WEIGHTS = {"omega_dev": 0.7, "omega_unused": 0.3, "omega_f": 0.5, "omega_r": 0.5}
-PENALTY = PenaltySpec(
+# Built by the schema, which holds every default and range check.
+PENALTY = PenaltyConfig(
     rho=0.01,
     c_unused=1.0,
     norm="l2",
@@ -41,7 +42,7 @@ PENALTY = PenaltySpec(
     unused_mode="off_reference",
     action_tolerance=0.1,
     **WEIGHTS,
-)
+).spec()
 
 
 def batched_shares(states: Any, reference: Any, actions: Any, optimal: Any, is_rev: Any) -> Any:

@@ -24,7 +24,8 @@ from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
 from bidirpen_ray.envs.registry import make_env
 from bidirpen_ray.specs import LagrangianSpec, PenaltySpec
 
-SPEC = PenaltySpec(
+# Built by the schema, which holds every default and range check.
+SPEC = PenaltyConfig(
     rho=0.5,
     omega_f=0.6,
     omega_r=0.4,
@@ -36,7 +37,7 @@ SPEC = PenaltySpec(
     reduce="sum",
     unused_mode="off_reference",
     action_tolerance=0.25,
-)
+).spec()
 
 Episode = tuple[list[dict[str, Any]], list[int], bool]
 

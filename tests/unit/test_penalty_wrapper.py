@@ -10,14 +10,15 @@ import pytest
 
 from bidirpen_ray import penalties
 from bidirpen_ray.config import load_config
+from bidirpen_ray.config.schema import PenaltyConfig
 from bidirpen_ray.envs.grid_maze import ACTION_INDEX
 from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
 from bidirpen_ray.envs.registry import make_env
 from bidirpen_ray.runtime.bridge import env_config_for
 from bidirpen_ray.runtime.env_factory import make_training_env
-from bidirpen_ray.specs import PenaltySpec
 
-PENALTY = PenaltySpec(
+# Built by the schema, which holds every default and range check.
+PENALTY = PenaltyConfig(
     rho=0.5,
     omega_f=0.6,
     omega_r=0.4,
@@ -29,7 +30,7 @@ PENALTY = PenaltySpec(
     reduce="sum",
     unused_mode="off_reference",
     action_tolerance=0.1,
-)
+).spec()
 
 
 def rollout(

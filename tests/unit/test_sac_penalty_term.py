@@ -13,9 +13,11 @@ from bidirpen_ray.algorithms.bidir_sac.policy_penalty import (
     policy_penalty_is_active,
     sac_policy_penalty,
 )
+from bidirpen_ray.config.schema import PenaltyConfig
 from bidirpen_ray.specs import PenaltySpec
 
-PENALTY = PenaltySpec(
+# Built by the schema, which holds every default and range check.
+PENALTY = PenaltyConfig(
     rho=0.1,
     omega_f=0.8,
     omega_r=0.4,
@@ -27,7 +29,7 @@ PENALTY = PenaltySpec(
     reduce="sum",
     unused_mode="off_reference",
     action_tolerance=0.1,
-)
+).spec()
 
 
 def test_policy_term_equals_hand_computation() -> None:
