@@ -24,6 +24,7 @@ ALGORITHM_BUILDERS: dict[str, str] = {
     "ppo_lagrangian": "bidirpen_ray.algorithms.ppo_lagrangian.builder:ppo_lagrangian_config",
     "sac": "bidirpen_ray.algorithms.bidir_sac.builder:bidir_sac_config",
     "rlpd": "bidirpen_ray.algorithms.bidir_rlpd.builder:bidir_rlpd_config",
+    "rllib_sac": "bidirpen_ray.algorithms.rllib_sac.builder:rllib_sac_config",
 }
 
 

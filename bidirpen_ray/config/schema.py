@@ -25,7 +25,7 @@ from pydantic import (
 )
 
 from bidirpen_ray import metrics
-from bidirpen_ray.envs.registry import get_entry, is_known_env, unknown_env_message
+from bidirpen_ray.envs.registry import is_known_env, unknown_env_message
 from bidirpen_ray.specs import LagrangianSpec, PenaltySpec
 
 NonNegative = Annotated[float, Field(ge=0.0)]
@@ -33,11 +33,20 @@ UnitInterval = Annotated[float, Field(ge=0.0, le=1.0)]
 PositiveInt = Annotated[int, Field(gt=0)]
 
 #: Algorithms the `train` command can build (builders: ``algorithms/registry.py``).
-ALGORITHM_NAMES: tuple[str, ...] = ("ppo", "sac", "rlpd", "ppo_lagrangian", "ppo_kl")
+ALGORITHM_NAMES: tuple[str, ...] = (
+    "ppo",
+    "sac",
+    "rlpd",
+    "ppo_lagrangian",
+    "ppo_kl",
+    "rllib_sac",
+)
 #: Algorithms whose penalty is computed on the EnvRunner side and stored with each transition
 #: (README "Method": replayed n-step samples must carry it); the others compute it on the
 #: learner from whole episodes.
-OFF_POLICY_ALGORITHMS: frozenset[str] = frozenset({"sac", "rlpd"})
+OFF_POLICY_ALGORITHMS: frozenset[str] = frozenset({"sac", "rlpd", "rllib_sac"})
+#: RLlib's stock algorithms, kept as reference rows: no penalty, no curriculum.
+STOCK_ALGORITHMS: frozenset[str] = frozenset({"rllib_sac"})
 
 #: PPO's initial log σ on continuous-action (ManiSkill) tasks under ``initial_log_std: auto``:
 #: σ ≈ 0.2 on the [-1, 1] action box (README "Method").
@@ -146,9 +155,22 @@ class RLPDConfig(_Section):
 
     critic_ensemble_size: Annotated[int, Field(ge=2)] = 10
     critic_subset_size: PositiveInt = Field(2, description="Q targets: min over a random subset.")
+    critic_hidden_sizes: list[PositiveInt] | None = Field(
+        None, description="The critics' hidden widths; None: algorithm.hidden_sizes."
+    )
     demo_fraction: UnitInterval = Field(0.5, description="Share of each batch from demos.")
     num_demos: PositiveInt = 20
-    utd_ratio: PositiveInt = Field(10, description="Critic updates per sampled batch.")
+    utd_ratio: Annotated[float, Field(gt=0.0)] = Field(
+        1.0,
+        description="Gradient (critic) steps per sampled env step; fractional ratios carry over "
+        "(0.5: one step per two env steps).",
+    )
+    actor_update_every: PositiveInt = Field(
+        1, description="The actor and the temperature update on every k-th critic step."
+    )
+    backup_entropy: bool = Field(
+        False, description="Subtract α log π(a'|s') in the critic target (RFCL: off)."
+    )
     layer_norm: bool = True
 
     @model_validator(mode="after")
@@ -502,13 +524,19 @@ class ExperimentConfig(_Section):
     def _algorithm_needs(self) -> ExperimentConfig:
         if self.algorithm.name == "ppo_kl" and self.penalty.beta == 0:
             raise ValueError("algorithm 'ppo_kl' needs penalty.beta > 0 (the KL weight β)")
-        if self.algorithm.name == "rlpd" and get_entry(self.env.name).family != "grid_maze":
-            # RLPD's offline half replays discrete BFS demos; the ManiSkill demo dataset holds
-            # continuous actions, which BidirRLPD (discrete SAC) cannot train on.
+        if self.algorithm.name in STOCK_ALGORITHMS and (
+            self.penalty.enabled or self.curriculum.bidirectional
+        ):
             raise ValueError(
-                f"algorithm 'rlpd' needs a discrete action set (the grid maze tasks); "
-                f"{self.env.name!r} has continuous actions: use sac, ppo or ppo_kl (ppo_kl fits "
-                "π_target to the same demos)"
+                f"algorithm {self.algorithm.name!r} is RLlib's own algorithm, the stock reference "
+                "row: it takes no penalty and no curriculum (set penalty.enabled: false and "
+                "curriculum.bidirectional: false, i.e. --variant baseline; use sac or rlpd for "
+                "the other configurations)"
+            )
+        if self.algorithm.name == "rlpd" and self.algorithm.sac.n_step != 1:
+            raise ValueError(
+                f"algorithm 'rlpd' replays one-step transitions: algorithm.sac.n_step must be 1, "
+                f"got {self.algorithm.sac.n_step}"
             )
         return self
 

@@ -31,6 +31,8 @@ from bidirpen_ray import info_keys
 
 #: Batch column: A*_{s_t} of each transition's start state, ``bool [B, A]`` (named as its info).
 OPTIMAL_ACTIONS = info_keys.OPTIMAL_ACTIONS
+#: Batch column: a*_t of each transition's start state (continuous actions), ``float32 [B, D]``.
+REFERENCE_ACTION = info_keys.REFERENCE_ACTION
 #: Batch column: the stored per-step penalty p of each transition (before ρ), ``float32 [B]``,
 #: from the info :data:`~bidirpen_ray.info_keys.STEP_PENALTY` that
 #: :class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper` writes.
@@ -45,6 +47,8 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
         input_action_space: Passed to ``ConnectorV2``.
         num_actions: |A| of the discrete action set; ``None`` (continuous actions, or no policy
             penalty) skips the ``OPTIMAL_ACTIONS`` column.
+        action_dim: D of a continuous action space whose policy term is on: also write
+            ``REFERENCE_ACTION`` (a*_t of the start info); ``None`` skips it.
 
     Raises:
         ValueError: at call time, when ``num_actions`` is set and a start info lacks
@@ -58,10 +62,12 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
         input_action_space: Any = None,
         *,
         num_actions: int | None = None,
+        action_dim: int | None = None,
         **kwargs: Any,
     ) -> None:
         super().__init__(input_observation_space, input_action_space, **kwargs)
         self.num_actions = num_actions
+        self.action_dim = action_dim
 
     @override(ConnectorV2)
     def __call__(
@@ -97,7 +103,34 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
                     num_items=n,
                     single_agent_episode=episode,
                 )
+            if self.action_dim is not None:
+                self.add_n_batch_items(
+                    batch,
+                    REFERENCE_ACTION,
+                    items_to_add=self._reference_actions(start_infos),
+                    num_items=n,
+                    single_agent_episode=episode,
+                )
         return batch
+
+    def _reference_actions(self, infos: list[dict[str, Any]]) -> np.ndarray:
+        out = np.zeros((len(infos), int(self.action_dim or 0)), dtype=np.float32)
+        for i, info in enumerate(infos):
+            if info_keys.REFERENCE_ACTION not in info:
+                raise ValueError(
+                    f"a replayed transition's start info has no {info_keys.REFERENCE_ACTION!r} "
+                    f"(keys: {sorted(info)}); the continuous SAC policy penalty (§VI.E) needs "
+                    "a*_t from the demos (penalty on, a demo file). Set "
+                    "algorithm.sac.policy_penalty: false to keep the reward term only"
+                )
+            value = np.asarray(info[info_keys.REFERENCE_ACTION], dtype=np.float32)
+            if value.shape != (self.action_dim,):
+                raise ValueError(
+                    f"{info_keys.REFERENCE_ACTION!r} must have shape ({self.action_dim},), "
+                    f"got {value.shape}"
+                )
+            out[i] = value
+        return out
 
     def _optimal_masks(self, infos: list[dict[str, Any]]) -> np.ndarray:
         masks = np.zeros((len(infos), int(self.num_actions or 0)), dtype=bool)

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from bidirpen_ray.config import ConfigError, load_config
-from bidirpen_ray.config.demos import demo_path_for, needs_demos
+from bidirpen_ray.config.demos import demo_path_for, needs_demos, rlpd_demo_spec
 from bidirpen_ray.runtime.bridge import env_config_for
 from bidirpen_ray.specs import CurriculumSpec
 
@@ -81,11 +81,45 @@ def test_forward_only_grid_runs_need_no_demos_and_no_wrapper() -> None:
     )
 
 
-def test_rlpd_on_maniskill_is_refused_with_what_works() -> None:
-    with pytest.raises(ConfigError, match="use sac, ppo or ppo_kl"):
-        load_config(None, ["env.name=PickCube-v1", "algorithm.name=rlpd"])
-    exp = load_config(None, ["env.name=PickCube-v1", "algorithm.name=ppo_kl"])
+def test_rlpd_on_maniskill_reads_the_demo_file() -> None:
+    exp = load_config(None, ["env.name=PickCube-v1", "algorithm.name=rlpd"])
     assert needs_demos(exp)
+    spec = rlpd_demo_spec(exp)
+    assert spec is not None
+    assert spec.env_id == "PickCube-v1"
+    assert spec.env_kwargs == {"control_mode": "pd_joint_delta_pos"}
+    # No offline half, no demo file needed for it.
+    off = load_config(
+        None, ["env.name=PickCube-v1", "algorithm.name=rlpd", "algorithm.rlpd.demo_fraction=0"]
+    )
+    assert rlpd_demo_spec(off) is None
+
+
+@pytest.mark.parametrize(
+    ("override", "fragment"),
+    [
+        ("algorithm.rlpd.demo_fraction=1.5", "less than or equal to 1"),
+        ("algorithm.rlpd.demo_fraction=-0.1", "greater than or equal to 0"),
+        ("algorithm.rlpd.utd_ratio=0", "greater than 0"),
+        ("algorithm.rlpd.utd_ratio=-1", "greater than 0"),
+        ("algorithm.rlpd.actor_update_every=0", "greater than 0"),
+        ("algorithm.sac.n_step=3", "one-step transitions"),
+    ],
+)
+def test_bad_rlpd_values_are_refused(override: str, fragment: str) -> None:
+    with pytest.raises(ConfigError, match=fragment):
+        load_config(None, ["env.name=PickCube-v1", "algorithm.name=rlpd", override])
+
+
+def test_stock_sac_takes_no_penalty_and_no_curriculum() -> None:
+    exp = load_config(
+        None,
+        ["env.name=PickCube-v1", "algorithm.name=rllib_sac", "penalty.enabled=false"],
+    )
+    assert exp.variant == "baseline"
+    for switch in ("penalty.enabled=true", "curriculum.bidirectional=true"):
+        with pytest.raises(ConfigError, match="stock reference row"):
+            load_config(None, ["env.name=PickCube-v1", "algorithm.name=rllib_sac", switch])
 
 
 @pytest.mark.parametrize(

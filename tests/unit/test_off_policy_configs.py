@@ -51,6 +51,9 @@ def test_learner_settings_without_a_learner_spec_are_rejected() -> None:
         ({"critic_ensemble_size": 1}, "critic_ensemble_size"),
         ({"demo_fraction": 1.5}, "demo_fraction"),
         ({"utd_ratio": 0}, "utd_ratio"),
+        ({"utd_ratio": -0.5}, "utd_ratio"),
+        ({"actor_update_every": 0}, "actor_update_every"),
+        ({"n_step": 3}, "n_step must be 1"),
         ({"twin_q": True}, "twin_q"),
     ],
 )
@@ -59,17 +62,19 @@ def test_rlpd_rejects_bad_settings(settings: dict[str, Any], message: str) -> No
         BidirRLPDConfig().learners(learner_config_dict=RLPD_LEARNER).training(**settings).validate()
 
 
-def test_rlpd_rejects_continuous_actions_by_name() -> None:
-    config = (
-        BidirRLPDConfig()
-        .learners(learner_config_dict=RLPD_LEARNER)
-        .environment(
-            observation_space=gym.spaces.Box(0.0, 1.0, (3,)),
-            action_space=gym.spaces.Box(-1.0, 1.0, (2,)),
+def test_rlpd_takes_box_actions_and_refuses_other_spaces() -> None:
+    def with_actions(space: gym.Space) -> BidirRLPDConfig:
+        return (
+            BidirRLPDConfig()
+            .learners(learner_config_dict=RLPD_LEARNER)
+            .training(demo_fraction=0.0)
+            .environment(observation_space=gym.spaces.Box(0.0, 1.0, (3,)), action_space=space)
         )
-    )
-    with pytest.raises(ValueError, match=r"Discrete action spaces only.*Box"):
-        config.validate()
+
+    with_actions(gym.spaces.Box(-1.0, 1.0, (2,))).validate()
+    with_actions(gym.spaces.Discrete(4)).validate()
+    with pytest.raises(ValueError, match=r"Discrete or Box action spaces, got MultiDiscrete"):
+        with_actions(gym.spaces.MultiDiscrete([2, 2])).validate()
 
 
 def test_builders_carry_the_experiment() -> None:

@@ -1,24 +1,28 @@
 """RLPD with bidirectional penalties (§VI.B; Ball et al. 2023 "Efficient Online RL with Offline
-Data"): SAC plus symmetric demo/online sampling, a LayerNorm critic ensemble and a high UTD ratio.
+Data"): SAC plus symmetric demo/online sampling, a LayerNorm critic ensemble and a high UTD ratio,
+on discrete (grid maze) and continuous (ManiSkill) actions -- the RFCL recipe's learner.
 
 One training step, top to bottom (:meth:`BidirRLPD.training_step`):
 
-1. Sample ``rollout_fragment_length × num_envs`` env steps with the current policy and store
-   them in the online replay buffer (rewards already shaped r' = r − ρ·p by the env wrapper;
-   reverse starts from the env when bidirectional is on).
-2. ``utd_ratio`` times: draw a batch of ``round(demo_fraction · B)`` demonstration transitions
-   and ``B − round(demo_fraction · B)`` online ones (symmetric sampling: 50 % by default), and
-   take one critic step on it (ensemble of ``critic_ensemble_size`` LayerNorm Q-nets, target =
-   min over a random subset of ``critic_subset_size`` target nets, Polyak-averaged targets).
-   Only the last of these steps also updates the actor (on the ensemble-mean Q, with §VI.E's
-   policy penalty) and the temperature α.
+1. Sample ``rollout_fragment_length × num_envs`` env steps with the current policy and append
+   their transitions to the online table (rewards already shaped r' = r − ρ·p by the env wrapper;
+   reverse starts from the curriculum wrapper when bidirectional is on).
+2. Owe ``utd_ratio`` gradient steps per sampled env step (fractional ratios carry over: 0.5 is
+   one step every two env steps) and take the ``n`` steps due in one ``LearnerGroup.update`` call:
+   ``n`` batches of B transitions back to back, each exactly ``round(demo_fraction · B)``
+   demonstration rows and the rest online rows (symmetric sampling), one critic step per batch
+   (ensemble of ``critic_ensemble_size`` LayerNorm Q-nets, target = min over a random subset of
+   ``critic_subset_size`` target nets, Polyak-averaged targets after every step); every
+   ``actor_update_every``-th step also updates the actor (with §VI.E's policy penalty) and α.
 3. Sync the actor's weights to the EnvRunners.
 
 The demonstrations are the experiment's demo dataset (``demos``, a
-:class:`~bidirpen_ray.specs.DemoSpec`: the grid maze's BFS paths in ManiSkill's trajectory
-format, prepared on the driver before the algorithm is built; README "Method"), shaped by the
-same penalty path as the online episodes and kept in a second uniform replay buffer. UTD per env
-step is ``utd_ratio / (rollout_fragment_length × num_envs × max(num_env_runners, 1))``.
+:class:`~bidirpen_ray.specs.DemoSpec`: the grid maze's BFS paths or ManiSkill's motion-planning
+demos in the training controller, prepared on the driver before the algorithm is built; README
+"Method"), rewards relabelled with the task's sparse reward and shaped by the same penalty path as
+the online episodes, in a second table. Both tables are numpy columns
+(:mod:`~bidirpen_ray.algorithms.bidir_rlpd.transition_table`): a batch goes to the learner without
+RLlib's per-transition episode objects and connector pipeline.
 """
 
 from __future__ import annotations
@@ -26,12 +30,15 @@ from __future__ import annotations
 import logging
 from typing import Any
 
+import gymnasium as gym
+import numpy as np
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig, NotProvided
-from ray.rllib.algorithms.dqn.dqn import calculate_rr_weights
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core.columns import Columns
 from ray.rllib.core.rl_module.rl_module import RLModuleSpec
 from ray.rllib.env import INPUT_ENV_SINGLE_SPACES
-from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 from ray.rllib.execution.rollout_ops import synchronous_parallel_sample
+from ray.rllib.policy.sample_batch import MultiAgentBatch, SampleBatch
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.metrics import (
     ALL_MODULES,
@@ -47,37 +54,41 @@ from ray.rllib.utils.metrics import (
     TIMERS,
 )
 
-from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_learner import UPDATE_ACTOR_KEY
 from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_rl_module import (
+    CRITIC_HIDDENS_KEY,
     ENSEMBLE_SIZE_KEY,
     LAYER_NORM_KEY,
     BidirRLPDTorchRLModule,
 )
+from bidirpen_ray.algorithms.bidir_rlpd.transition_table import (
+    TransitionTable,
+    transition_columns,
+)
 from bidirpen_ray.algorithms.bidir_sac.bidir_sac import BidirSAC, BidirSACConfig
-from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
+from bidirpen_ray.algorithms.bidir_sac.policy_penalty import policy_penalty_is_active
 from bidirpen_ray.config.learner import learner_spec
 from bidirpen_ray.demos.maniskill_format import load_demos
-from bidirpen_ray.envs.registry import get_entry
 from bidirpen_ray.specs import DemoSpec
 
 logger = logging.getLogger(__name__)
 
-#: Env families whose demo datasets RLPD can replay (discrete actions, BFS demos).
-DEMO_ENV_FAMILIES: frozenset[str] = frozenset({"grid_maze"})
-
 
 class BidirRLPDConfig(BidirSACConfig):
-    """``BidirSACConfig`` plus RLPD's settings (Ball et al. 2023; defaults from its paper).
+    """``BidirSACConfig`` plus RLPD's settings (Ball et al. 2023; RFCL's ManiSkill configs).
 
     Attributes:
         critic_ensemble_size: E, number of Q-networks (RLPD: 10).
         critic_subset_size: M, target = min over a random M-subset of the target nets (RLPD: 2).
         critic_layer_norm: LayerNorm after every hidden layer of each Q-net (RLPD: on).
+        critic_hiddens: The critic's hidden widths; None: the actor's ``fcnet_hiddens``.
         demo_fraction: Share of each train batch drawn from the demonstrations (RLPD: 0.5).
         demos: The demo dataset (:class:`~bidirpen_ray.specs.DemoSpec`); None is allowed only
             with ``demo_fraction = 0``.
-        num_demos: The first ``num_demos`` demos of it fill the offline buffer.
-        utd_ratio: Critic updates per training step (the actor updates once per step).
+        num_demos: The first ``num_demos`` demos of it fill the offline table.
+        utd_ratio: Gradient (critic) steps per sampled env step, > 0; fractional ratios carry
+            over between training steps.
+        actor_update_every: The actor and α update on every k-th critic step.
+        backup_entropy: Subtract α log π(a'|s') in the critic target (SAC); RFCL: off.
     """
 
     def __init__(self, algo_class: type | None = None) -> None:
@@ -85,10 +96,13 @@ class BidirRLPDConfig(BidirSACConfig):
         self.critic_ensemble_size = 10
         self.critic_subset_size = 2
         self.critic_layer_norm = True
+        self.critic_hiddens: list[int] | None = None
         self.demo_fraction = 0.5
         self.demos: DemoSpec | None = None
         self.num_demos = 20
-        self.utd_ratio = 10
+        self.utd_ratio = 1.0
+        self.actor_update_every = 1
+        self.backup_entropy = False
         # RLPD's ensemble replaces SAC's twin Q.
         self.twin_q = False
 
@@ -99,10 +113,13 @@ class BidirRLPDConfig(BidirSACConfig):
         critic_ensemble_size: int | Any = NotProvided,
         critic_subset_size: int | Any = NotProvided,
         critic_layer_norm: bool | Any = NotProvided,
+        critic_hiddens: list[int] | Any | None = NotProvided,
         demo_fraction: float | Any = NotProvided,
         demos: DemoSpec | Any | None = NotProvided,
         num_demos: int | Any = NotProvided,
-        utd_ratio: int | Any = NotProvided,
+        utd_ratio: float | Any = NotProvided,
+        actor_update_every: int | Any = NotProvided,
+        backup_entropy: bool | Any = NotProvided,
         **kwargs: Any,
     ) -> Any:
         """BidirSAC's ``training()`` plus RLPD's settings (see the class attributes)."""
@@ -111,10 +128,13 @@ class BidirRLPDConfig(BidirSACConfig):
             "critic_ensemble_size": critic_ensemble_size,
             "critic_subset_size": critic_subset_size,
             "critic_layer_norm": critic_layer_norm,
+            "critic_hiddens": critic_hiddens,
             "demo_fraction": demo_fraction,
             "demos": demos,
             "num_demos": num_demos,
             "utd_ratio": utd_ratio,
+            "actor_update_every": actor_update_every,
+            "backup_entropy": backup_entropy,
         }
         for name, value in settings.items():
             if value is not NotProvided:
@@ -143,6 +163,7 @@ class BidirRLPDConfig(BidirSACConfig):
         return super()._model_config_auto_includes | {
             ENSEMBLE_SIZE_KEY: self.critic_ensemble_size,
             LAYER_NORM_KEY: self.critic_layer_norm,
+            CRITIC_HIDDENS_KEY: self.critic_hiddens,
         }
 
     @override(BidirSACConfig)
@@ -160,25 +181,25 @@ class BidirRLPDConfig(BidirSACConfig):
             raise ValueError(f"demo_fraction must lie in [0, 1], got {self.demo_fraction}")
         if self.num_demos < 1:
             raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
-        if self.utd_ratio < 1:
-            raise ValueError(f"utd_ratio must be >= 1, got {self.utd_ratio}")
+        if not self.utd_ratio > 0:
+            raise ValueError(
+                f"utd_ratio must be > 0 (gradient steps per env step), got {self.utd_ratio}"
+            )
+        if self.actor_update_every < 1:
+            raise ValueError(f"actor_update_every must be >= 1, got {self.actor_update_every}")
+        if self.n_step != 1:
+            raise ValueError(
+                f"BidirRLPD replays one-step transitions; n_step must be 1, got {self.n_step}"
+            )
         if self.twin_q:
             raise ValueError("BidirRLPD uses its critic ensemble; twin_q must be False")
-        if self.action_space is not None and type(self.action_space).__name__ != "Discrete":
+        if self.action_space is not None and not isinstance(
+            self.action_space, gym.spaces.Discrete | gym.spaces.Box
+        ):
             raise ValueError(
-                "BidirRLPD supports Discrete action spaces only (its demos are the grid maze's); "
-                f"got {type(self.action_space).__name__}; on continuous-action tasks use sac, "
-                "ppo or ppo_kl"
+                "BidirRLPD supports Discrete or Box action spaces, got "
+                f"{type(self.action_space).__name__}"
             )
-        env_name = (self.env_config or {}).get("name")
-        if env_name is not None:
-            family = get_entry(str(env_name)).family
-            if family not in DEMO_ENV_FAMILIES:
-                raise ValueError(
-                    f"BidirRLPD's demonstrations are of env families "
-                    f"{sorted(DEMO_ENV_FAMILIES)} only; env {env_name!r} is {family!r} "
-                    "(continuous-action ManiSkill tasks: use sac, ppo or ppo_kl)"
-                )
         if self.demo_fraction > 0 and self.demos is None:
             raise ValueError(
                 "demo_fraction > 0 needs demos (the DemoSpec of the experiment's demo file)"
@@ -189,7 +210,8 @@ class BidirRLPD(BidirSAC):
     """RLPD with bidirectional penalties; see the module docstring and :class:`BidirRLPDConfig`."""
 
     config: BidirRLPDConfig
-    demo_buffer: TransitionReplayBuffer | None
+    online_table: TransitionTable
+    demo_table: TransitionTable | None
 
     @classmethod
     @override(BidirSAC)
@@ -197,96 +219,127 @@ class BidirRLPD(BidirSAC):
         return BidirRLPDConfig()
 
     @override(BidirSAC)
+    def _create_local_replay_buffer_if_necessary(self, config: Any) -> None:
+        # RLPD replays from its own transition tables (setup), not from an episode buffer.
+        return None
+
+    @override(BidirSAC)
     def setup(self, config: AlgorithmConfig) -> None:
         super().setup(config)
-        self.demo_buffer = None
+        obs_space, action_space = self.env_runner_group.get_spaces()[INPUT_ENV_SINGLE_SPACES]
+        self.policy_columns = policy_term_columns(
+            action_space,
+            learner_spec(self.config.learner_config_dict).penalty,
+            self.config.policy_penalty,
+        )
+        self.online_table = TransitionTable(
+            int(str(self.config.replay_buffer_config.get("capacity", 100_000))),
+            seed=self.config.seed,
+        )
+        self.demo_table = None
+        self._update_credit = 0.0
         if self.config.demo_fraction > 0 and self.config.demos is not None:
-            from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_replay_buffer
+            from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_episodes_for
 
             spec = self.config.demos
-            obs_space, action_space = self.env_runner_group.get_spaces()[INPUT_ENV_SINGLE_SPACES]
-            self.demo_buffer = demo_replay_buffer(
+            episodes = demo_episodes_for(
                 load_demos(spec.path, env_id=spec.env_id),
                 self.config.num_demos,
                 learner_spec(self.config.learner_config_dict).penalty,
                 obs_space,
                 action_space,
+                self.config.env_config,
             )
+            columns = transition_columns(episodes, **self.policy_columns)
+            seed = None if self.config.seed is None else self.config.seed + 1
+            self.demo_table = TransitionTable(len(columns[Columns.REWARDS]), seed=seed)
+            self.demo_table.add(columns)
             logger.info(
-                "RLPD: %d demos of %s, %d transitions in the offline buffer",
+                "RLPD: %d demos of %s, %d transitions in the offline table",
                 self.config.num_demos,
                 spec.path,
-                self.demo_buffer.get_num_timesteps(),
+                len(self.demo_table),
             )
 
     def demo_batch_size(self) -> int:
         """Demonstration transitions per train batch: round(demo_fraction · B)."""
-        if self.demo_buffer is None:
+        if self.demo_table is None:
             return 0
         return round(self.config.demo_fraction * self.config.total_train_batch_size)
 
-    def sample_symmetric_batch(self) -> list[SingleAgentEpisode]:
-        """One train batch: demo and online one-transition episodes (RLPD's symmetric sampling)."""
+    def symmetric_batch(self, num_updates: int) -> dict[str, np.ndarray]:
+        """``num_updates`` train batches back to back (rows ``[k·B, (k+1)·B)`` are batch k),
+        each with exactly ``demo_batch_size()`` demo rows first, then online rows (RLPD's
+        symmetric sampling)."""
+        size = self.config.total_train_batch_size
         n_demo = self.demo_batch_size()
-        n_online = self.config.total_train_batch_size - n_demo
-        kwargs: dict[str, Any] = {
-            "n_step": self.config.n_step,
-            "gamma": self.config.gamma,
-            "sample_episodes": True,
-            "batch_length_T": 0,
-            "lookback": 0,
-        }
-        episodes: list[SingleAgentEpisode] = []
-        if n_online > 0:
-            episodes += self.local_replay_buffer.sample(num_items=n_online, **kwargs)
-        if n_demo > 0 and self.demo_buffer is not None:
-            episodes += self.demo_buffer.sample(num_items=n_demo, **kwargs)
-        return episodes
+        n_online = size - n_demo
+        parts = []
+        online = self.online_table.sample(num_updates * n_online) if n_online else None
+        demo = (
+            self.demo_table.sample(num_updates * n_demo)
+            if n_demo and self.demo_table is not None
+            else None
+        )
+        for k in range(num_updates):
+            if demo is not None:
+                parts.append({c: v[k * n_demo : (k + 1) * n_demo] for c, v in demo.items()})
+            if online is not None:
+                parts.append({c: v[k * n_online : (k + 1) * n_online] for c, v in online.items()})
+        return {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
+
+    def updates_due(self, env_steps: int) -> int:
+        """Gradient steps owed after ``env_steps`` more sampled steps: ``utd_ratio`` per env
+        step, the fractional remainder carried to the next training step (UTD 0.5: one step
+        per two env steps)."""
+        self._update_credit += self.config.utd_ratio * env_steps
+        due = int(self._update_credit)
+        self._update_credit -= due
+        return due
 
     @override(BidirSAC)
     def training_step(self) -> None:
         if not self.config.enable_env_runner_and_connector_v2:
             raise ValueError("BidirRLPD runs on RLlib's new API stack only")
-        store_weight, train_weight = calculate_rr_weights(self.config)
-        for _ in range(store_weight):
-            with self.metrics.log_time((TIMERS, ENV_RUNNER_SAMPLING_TIMER)):
-                episodes, env_runner_results = synchronous_parallel_sample(
-                    worker_set=self.env_runner_group,
-                    concat=True,
-                    sample_timeout_s=self.config.sample_timeout_s,
-                    _uses_new_env_runners=True,
-                    _return_metrics=True,
-                )
-            self.metrics.aggregate(env_runner_results, key=ENV_RUNNER_RESULTS)
-            with self.metrics.log_time((TIMERS, REPLAY_BUFFER_ADD_DATA_TIMER)):
-                self.local_replay_buffer.add(episodes)
-
+        with self.metrics.log_time((TIMERS, ENV_RUNNER_SAMPLING_TIMER)):
+            episodes, env_runner_results = synchronous_parallel_sample(
+                worker_set=self.env_runner_group,
+                concat=True,
+                sample_timeout_s=self.config.sample_timeout_s,
+                _uses_new_env_runners=True,
+                _return_metrics=True,
+            )
+        self.metrics.aggregate(env_runner_results, key=ENV_RUNNER_RESULTS)
+        with self.metrics.log_time((TIMERS, REPLAY_BUFFER_ADD_DATA_TIMER)):
+            added = self.online_table.add(transition_columns(episodes, **self.policy_columns))
         env_steps = self.metrics.peek(
             (ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME), default=0
         )
         if env_steps < self.config.num_steps_sampled_before_learning_starts:
             return
+        num_updates = self.updates_due(added)
+        if num_updates == 0:
+            return
+        with self.metrics.log_time((TIMERS, REPLAY_BUFFER_SAMPLE_TIMER)):
+            columns = self.symmetric_batch(num_updates)
+        batch = MultiAgentBatch(
+            {DEFAULT_MODULE_ID: SampleBatch(columns)}, env_steps=len(columns[Columns.REWARDS])
+        )
         timesteps = {
             NUM_ENV_STEPS_SAMPLED_LIFETIME: env_steps,
             NUM_AGENT_STEPS_SAMPLED_LIFETIME: self.metrics.peek(
                 (ENV_RUNNER_RESULTS, NUM_AGENT_STEPS_SAMPLED_LIFETIME), default={}
             ),
         }
-        learner_results: list[Any] = []
-        for _ in range(train_weight):
-            for update in range(self.config.utd_ratio):
-                with self.metrics.log_time((TIMERS, REPLAY_BUFFER_SAMPLE_TIMER)):
-                    batch = self.sample_symmetric_batch()
-                with self.metrics.log_time((TIMERS, LEARNER_UPDATE_TIMER)):
-                    learner_results = self.learner_group.update(
-                        episodes=batch,
-                        timesteps={
-                            **timesteps,
-                            UPDATE_ACTOR_KEY: update == self.config.utd_ratio - 1,
-                        },
-                    )
-                self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
-
+        with self.metrics.log_time((TIMERS, LEARNER_UPDATE_TIMER)):
+            learner_results = self.learner_group.update(
+                batch=batch,
+                timesteps=timesteps,
+                minibatch_size=self.config.total_train_batch_size,
+                num_epochs=1,
+                shuffle_batch_per_epoch=False,
+            )
+        self.metrics.aggregate(learner_results, key=LEARNER_RESULTS)
         with self.metrics.log_time((TIMERS, SYNCH_WORKER_WEIGHTS_TIMER)):
             self.env_runner_group.sync_weights(
                 from_worker_or_learner_group=self.learner_group,
@@ -294,3 +347,15 @@ class BidirRLPD(BidirSAC):
                 global_vars=None,
                 inference_only=True,
             )
+
+
+def policy_term_columns(
+    action_space: gym.Space, penalty: Any, policy_penalty: bool
+) -> dict[str, int | None]:
+    """Which §VI.E inputs the transition tables must carry: A* masks (discrete) or a*
+    (continuous) when the policy term is active, nothing otherwise."""
+    if not policy_penalty_is_active(penalty, policy_penalty):
+        return {"optimal_actions": None, "reference_action": None}
+    if isinstance(action_space, gym.spaces.Discrete):
+        return {"optimal_actions": int(action_space.n), "reference_action": None}
+    return {"optimal_actions": None, "reference_action": int(np.prod(action_space.shape or ()))}

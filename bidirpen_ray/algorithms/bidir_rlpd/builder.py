@@ -22,5 +22,8 @@ def bidir_rlpd_config(exp: ExperimentConfig) -> AlgorithmConfig:
         demos=rlpd_demo_spec(exp),
         num_demos=rlpd.num_demos,
         utd_ratio=rlpd.utd_ratio,
+        actor_update_every=rlpd.actor_update_every,
+        backup_entropy=rlpd.backup_entropy,
+        critic_hiddens=None if rlpd.critic_hidden_sizes is None else list(rlpd.critic_hidden_sizes),
     )
     return config

@@ -11,10 +11,16 @@ exactly as the env wrapper shapes online ones: an optimal path that is its own r
 nothing under ``off_reference`` (r' = r), while ``coverage`` still charges the moves it never
 used. Every info is tagged with :data:`~bidirpen_ray.info_keys.IS_DEMO` so the learner can
 count the demo transitions it trains on. Nothing here builds or steps an env.
+
+ManiSkill's motion-planning demos (continuous actions) are converted for the training env by
+:mod:`bidirpen_ray.algorithms.bidir_rlpd.maniskill_demo_episodes` (sparse reward relabelled,
+φ(s) read from the restored sim states); :func:`demo_replay_buffer` serves both families, and
+:func:`shaped_episode` is the shaping step they share.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -26,6 +32,7 @@ from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import Transitio
 from bidirpen_ray.connectors.penalty_reward_shaping import episode_penalties
 from bidirpen_ray.demos.maniskill_format import DemoDataset, DemoFileError, DemoTrajectory
 from bidirpen_ray.envs.grid_maze import AGENT_CELL
+from bidirpen_ray.envs.registry import ENV_REGISTRY
 from bidirpen_ray.specs import PenaltySpec
 
 
@@ -88,43 +95,137 @@ def demo_to_episode(
             f"trajectory {traj.episode_id}: observations of shape {traj.obs.shape[1:]}, the "
             f"env's are {observation_space.shape}"
         )
-    infos = demo_infos(traj, int(action_space.n))
-    actions = [int(a) for a in discrete_actions(traj)]
-    raw = np.asarray(traj.rewards, dtype=np.float64)
-    rewards = raw
+    return shaped_episode(
+        list(traj.obs),
+        demo_infos(traj, int(action_space.n)),
+        [int(a) for a in discrete_actions(traj)],
+        np.asarray(traj.rewards, dtype=np.float64),
+        penalty,
+        observation_space,
+        action_space,
+        terminated=bool(traj.terminated[-1]) if traj.terminated is not None else traj.succeeded,
+    )
+
+
+def shaped_episode(
+    observations: list[Any],
+    infos: list[dict[str, Any]],
+    actions: list[Any],
+    raw_rewards: np.ndarray,
+    penalty: PenaltySpec | None,
+    observation_space: gym.Space[Any],
+    action_space: gym.Space[Any],
+    *,
+    terminated: bool,
+    truncated: bool = False,
+) -> SingleAgentEpisode:
+    """A finished demo episode whose rewards are ``raw_rewards`` shaped by ``penalty``.
+
+    The one shaping path of both task families: p_t comes from
+    :func:`~bidirpen_ray.connectors.penalty_reward_shaping.episode_penalties` on the episode
+    itself (the infos carry φ(s), τ*, a*_t / A*_t as the env reports them), and
+    r'_t = r_t − ρ · p_t (§III.B); step t's info (index t + 1) then gets ``raw_reward`` and
+    ``penalty`` as from the env wrapper. ``penalty`` None leaves the rewards as given.
+    """
+    rewards = raw_rewards
     if penalty is not None:
-        probe = _episode(traj, infos, actions, raw, observation_space, action_space)
+        probe = _episode(
+            observations,
+            infos,
+            actions,
+            raw_rewards,
+            observation_space,
+            action_space,
+            terminated=terminated,
+            truncated=truncated,
+        )
         p_t = np.asarray(episode_penalties([probe], penalty)[0][0], dtype=np.float64)
-        rewards = np.asarray(penalties.adjusted_rewards(raw, p_t, rho=penalty.rho))
-        for t in range(traj.length):
+        rewards = np.asarray(penalties.adjusted_rewards(raw_rewards, p_t, rho=penalty.rho))
+        infos = list(infos)
+        for t in range(len(actions)):
             infos[t + 1] = {
                 **infos[t + 1],
-                info_keys.RAW_REWARD: float(raw[t]),
+                info_keys.RAW_REWARD: float(raw_rewards[t]),
                 info_keys.STEP_PENALTY: float(p_t[t]),
             }
-    return _episode(traj, infos, actions, rewards, observation_space, action_space)
+    return _episode(
+        observations,
+        infos,
+        actions,
+        rewards,
+        observation_space,
+        action_space,
+        terminated=terminated,
+        truncated=truncated,
+    )
 
 
 def _episode(
-    traj: DemoTrajectory,
+    observations: list[Any],
     infos: list[dict[str, Any]],
-    actions: list[int],
+    actions: list[Any],
     rewards: np.ndarray,
     observation_space: gym.Space[Any],
     action_space: gym.Space[Any],
+    *,
+    terminated: bool,
+    truncated: bool,
 ) -> SingleAgentEpisode:
-    assert traj.obs is not None
     episode = SingleAgentEpisode(
-        observations=list(traj.obs),
+        observations=observations,
         observation_space=observation_space,
         infos=infos,
         actions=actions,
         action_space=action_space,
         rewards=[float(r) for r in rewards],
-        terminated=bool(traj.terminated[-1]) if traj.terminated is not None else traj.succeeded,
+        terminated=terminated,
+        truncated=truncated,
         len_lookback_buffer=0,
     )
     return episode.to_numpy()
+
+
+def demo_episodes_for(
+    demos: DemoDataset,
+    num_demos: int,
+    penalty: PenaltySpec | None,
+    observation_space: gym.Space[Any],
+    action_space: gym.Space[Any],
+    env_config: Mapping[str, Any] | None = None,
+) -> list[SingleAgentEpisode]:
+    """The first ``num_demos`` demos of ``demos`` as finished episodes, rewards shaped.
+
+    Grid demos are read as recorded (:func:`demo_to_episode`); ManiSkill demos are converted
+    for the training env by :func:`~bidirpen_ray.algorithms.bidir_rlpd.
+    maniskill_demo_episodes.maniskill_episodes_for`, which needs its ``env_config`` (the
+    RLlib ``{"name", "env_kwargs", ...}`` dict the env runners build their env from; the grid
+    ignores it).
+
+    Raises:
+        DemoFileError: Fewer demos than asked for, grid demos without a discrete action set,
+            or ManiSkill demos that do not fit the training env (see the ManiSkill function).
+        ValueError: ManiSkill demos without ``env_config``.
+    """
+    entry = ENV_REGISTRY.get(demos.env_id)
+    if entry is None or entry.family != "grid_maze":
+        if env_config is None:
+            raise ValueError(
+                f"{demos.h5_path}: RLPD's {demos.env_id} demos are converted for the training "
+                "env, so they need its env_config ({'name', 'env_kwargs'})"
+            )
+        from bidirpen_ray.algorithms.bidir_rlpd.maniskill_demo_episodes import (
+            maniskill_episodes_for,
+        )
+
+        return maniskill_episodes_for(
+            demos, num_demos, penalty, observation_space, action_space, env_config=env_config
+        )
+    if not isinstance(action_space, gym.spaces.Discrete):
+        raise DemoFileError(f"RLPD's demos need a discrete action set, got {action_space}")
+    return [
+        demo_to_episode(t, penalty, observation_space, action_space)
+        for t in first_demos(demos, num_demos)
+    ]
 
 
 def demo_replay_buffer(
@@ -133,23 +234,33 @@ def demo_replay_buffer(
     penalty: PenaltySpec | None,
     observation_space: gym.Space[Any],
     action_space: gym.Space[Any],
+    *,
+    env_config: Mapping[str, Any] | None = None,
 ) -> TransitionReplayBuffer:
-    """A uniform replay buffer holding the first ``num_demos`` demos of ``demos``.
+    """A uniform replay buffer holding :func:`demo_episodes_for` of the same arguments.
 
-    Its capacity equals the demos' total length, so nothing is ever evicted.
+    Its capacity equals the episodes' total length, so nothing is ever evicted.
 
     Raises:
-        DemoFileError: Fewer demos than asked for, or demos that are not grid demos of this env
-            (RLPD needs a discrete action set).
+        DemoFileError / ValueError: As :func:`demo_episodes_for`.
     """
-    if not isinstance(action_space, gym.spaces.Discrete):
-        raise DemoFileError(f"RLPD's demos need a discrete action set, got {action_space}")
+    episodes = demo_episodes_for(
+        demos, num_demos, penalty, observation_space, action_space, env_config
+    )
+    buffer = TransitionReplayBuffer(capacity=sum(len(e) for e in episodes))
+    buffer.add(episodes)
+    return buffer
+
+
+def first_demos(demos: DemoDataset, num_demos: int) -> tuple[DemoTrajectory, ...]:
+    """The first ``num_demos`` trajectories of ``demos``.
+
+    Raises:
+        DemoFileError: ``num_demos`` < 1 or more than the file holds.
+    """
     if not 1 <= num_demos <= len(demos.trajectories):
         raise DemoFileError(
             f"{demos.h5_path}: RLPD needs {num_demos} demos (algorithm.rlpd.num_demos), the file "
             f"holds {len(demos.trajectories)}"
         )
-    trajectories = demos.trajectories[:num_demos]
-    buffer = TransitionReplayBuffer(capacity=sum(t.length for t in trajectories))
-    buffer.add([demo_to_episode(t, penalty, observation_space, action_space) for t in trajectories])
-    return buffer
+    return demos.trajectories[:num_demos]

@@ -1,4 +1,4 @@
-"""The P_total term of SAC's policy objective (§VI.E), for discrete actions. Ray-free.
+"""The P_total term of SAC's policy objective (§VI.E), discrete and continuous actions. Ray-free.
 
 §VI.E minimises ``J_π(φ) = E_{s∼D} E_{a∼π_φ}[α log π_φ(a|s) − Q_θ(s, a) + P_total]``. Of the
 per-step penalty ``p = ω_D · (ω_dev · d + ω_unused · u)`` (README "Method", penalty per step):
@@ -15,7 +15,18 @@ So the term added per state is ``ρ · ω_D · ω_unused · C_unused · Σ_a π(
 D the transition's direction. ρ scales it as it scales the penalty in the reward, so the term
 and Q are in the same units. The same cost also reaches π through Q (the reward r' holds
 −ρ·p_t); the paper adds it to both places, and ``algorithm.sac.policy_penalty: false`` keeps only
-the reward term. With ``unused_mode`` ``coverage`` (an episode-level count, not a function of
+the reward term.
+
+Continuous actions (tanh-squashed Gaussian π, ManiSkill): "a ∉ A*_s" is ``‖a − a*‖_∞ > tol``
+(README "Method"), and the term uses its exact probability under π rather than a Monte-Carlo
+surrogate: tanh is monotone per dimension, so the tol-box around a* maps to a box
+``[u_lo, u_hi]`` before squashing, and for the diagonal Gaussian ``N(μ, σ²)``
+``P_π(‖a − a*‖_∞ ≤ tol) = Π_d [Φ((u_hi,d − μ_d)/σ_d) − Φ((u_lo,d − μ_d)/σ_d)]``, smooth in μ and σ
+(:func:`squashed_gaussian_off_box_probability`). The term per state is then
+``ρ · ω_D · ω_unused · C_unused · (1 − P_in)``. A box edge on the action bound counts as open
+(the squash clips samples onto the bound).
+
+With ``unused_mode`` ``coverage`` (an episode-level count, not a function of
 π(·|s)) or ``none`` there is no state-wise unused term and the policy term is 0.
 """
 
@@ -69,6 +80,90 @@ def sac_policy_penalty(
         action_probs, optimal_mask, c_unused=penalty.c_unused
     )
     # P_D = ω_dev · 0 + ω_unused · E_π[u]: the deviation share is constant in π (module docstring).
+    p_direction = penalties.direction_penalty(
+        torch.zeros_like(unused),
+        unused,
+        omega_dev=penalty.omega_dev,
+        omega_unused=penalty.omega_unused,
+    )
+    p_total = penalties.bidirectional_total(
+        p_direction,
+        is_reverse.to(device=unused.device).bool(),
+        omega_f=penalty.omega_f,
+        omega_r=penalty.omega_r,
+    )
+    return penalty.rho * p_total
+
+
+#: RLlib's clip of the squashed Gaussian's log σ (``MIN_LOG_NN_OUTPUT``, ``MAX_LOG_NN_OUTPUT`` in
+#: ``ray.rllib.utils.numpy``), repeated so this module stays Ray-free.
+LOG_STD_RANGE = (-5.0, 2.0)
+#: atanh's argument is kept inside (−1, 1) by this margin (finite box edges, finite gradients).
+_EDGE = 1e-6
+
+
+def squashed_gaussian_off_box_probability(
+    dist_inputs: torch.Tensor,
+    reference_action: torch.Tensor,
+    tol: float,
+    low: float | torch.Tensor = -1.0,
+    high: float | torch.Tensor = 1.0,
+) -> torch.Tensor:
+    r"""P_π(‖a − a*‖_∞ > tol) for π = tanh-squashed diagonal Gaussian (RLlib's
+    ``TorchSquashedGaussian``), exact (module docstring).
+
+    Args:
+        dist_inputs: ``[B, 2D]``: μ ‖ log σ before squashing (log σ clipped as RLlib clips it).
+        reference_action: a*, ``[B, D]``, in the squashed space ``[low, high]``.
+        tol: half-width of the box, ≥ 0.
+        low / high: the squashed space's bounds (scalars or ``[D]``).
+
+    Returns:
+        ``[B]`` probabilities; differentiable in ``dist_inputs``.
+
+    Example:
+        >>> import torch
+        >>> out = squashed_gaussian_off_box_probability(
+        ...     torch.tensor([[0.0, 0.0]]), torch.tensor([[0.0]]), tol=0.5)
+        >>> round(out.item(), 4)  # P(|tanh(z)| > 0.5), z ~ N(0, 1): P(|z| > atanh 0.5)
+        0.5839
+    """
+    if tol < 0:
+        raise ValueError(f"tol must be >= 0, got {tol}")
+    loc, log_std = dist_inputs.chunk(2, dim=-1)
+    std = log_std.clamp(*LOG_STD_RANGE).exp()
+    low_t = torch.as_tensor(low, dtype=loc.dtype, device=loc.device)
+    high_t = torch.as_tensor(high, dtype=loc.dtype, device=loc.device)
+    a_star = reference_action.to(loc.dtype)
+    lo, hi = torch.maximum(a_star - tol, low_t), torch.minimum(a_star + tol, high_t)
+
+    def pre_squash(x: torch.Tensor) -> torch.Tensor:
+        unit = (x - low_t) / (high_t - low_t) * 2.0 - 1.0
+        return torch.atanh(unit.clamp(-1.0 + _EDGE, 1.0 - _EDGE))
+
+    cdf_hi = torch.special.ndtr((pre_squash(hi) - loc) / std)
+    cdf_lo = torch.special.ndtr((pre_squash(lo) - loc) / std)
+    cdf_hi = torch.where(hi >= high_t, torch.ones_like(cdf_hi), cdf_hi)
+    cdf_lo = torch.where(lo <= low_t, torch.zeros_like(cdf_lo), cdf_lo)
+    inside = (cdf_hi - cdf_lo).clamp_min(0.0).prod(dim=-1)
+    return 1.0 - inside
+
+
+def continuous_sac_policy_penalty(
+    dist_inputs: torch.Tensor,
+    reference_action: torch.Tensor,
+    is_reverse: torch.Tensor,
+    penalty: PenaltySpec,
+    low: float | torch.Tensor = -1.0,
+    high: float | torch.Tensor = 1.0,
+) -> torch.Tensor:
+    r"""ρ · ω_D · ω_unused · C_unused · P_π(‖a − a*‖_∞ > tol) per state (§VI.E, §VI.D);
+    ``tol`` is ``penalty.action_tolerance``. Shapes as in
+    :func:`squashed_gaussian_off_box_probability`; returns ``[B]``."""
+    off = squashed_gaussian_off_box_probability(
+        dist_inputs, reference_action, penalty.action_tolerance, low, high
+    )
+    unused = penalty.c_unused * off
     p_direction = penalties.direction_penalty(
         torch.zeros_like(unused),
         unused,

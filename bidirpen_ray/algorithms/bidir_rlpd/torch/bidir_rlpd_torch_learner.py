@@ -1,18 +1,25 @@
 """Learner of RLPD (Ball et al. 2023 "Efficient Online RL with Offline Data"; §VI.B).
 
-One ``update()`` call is one critic step; :class:`~bidirpen_ray.algorithms.bidir_rlpd.BidirRLPD`
-makes ``utd_ratio`` of them per training step and flags only the last one for the actor
-(``UPDATE_ACTOR_KEY`` in ``timesteps``), as RLPD's reference implementation does. Per call:
+One gradient step per minibatch; :class:`~bidirpen_ray.algorithms.bidir_rlpd.BidirRLPD` hands
+the learner ``n`` minibatches at once (``utd_ratio`` updates per env step, fractional allowed), so
+one ``update()`` call takes ``n`` steps. Per step:
 
-1. Critic (every call), discrete SAC with a REDQ-style target: a random subset 𝒵 of
-   ``critic_subset_size`` target members,
-   ``y = r' + γ^n (1 − d) Σ_a' π(a'|s') (min_{i∈𝒵} Q'_i(s', a') − α log π(a'|s'))``,
-   and every member regresses on y with the mean squared error. r' is the stored, penalty-shaped
-   reward (demos were shaped by the same penalty, so both halves of the batch agree).
-2. Actor and temperature (flagged calls only):
-   ``J_π = E_s Σ_a π(a|s) (α log π(a|s) − mean_i Q_i(s, a)) + ρ · E_π[P_total]`` -- the ensemble
-   mean, and §VI.E's policy penalty as in BidirSAC; α is tuned towards the target entropy.
-3. Polyak update of every target member (``DQNLearner.after_gradient_based_update``).
+1. Critic (every step), SAC with a REDQ-style target: a random subset 𝒵 of ``critic_subset_size``
+   target members, ``Q̂'(s', a') = min_{i∈𝒵} Q'_i(s', a')`` and
+
+   * continuous: ``y = r' + γ^n (1 − d) (Q̂'(s', a') − [α log π(a'|s')])``, a' ∼ π(·|s'),
+   * discrete: ``y = r' + γ^n (1 − d) Σ_a' π(a'|s') (Q̂'(s', a') − [α log π(a'|s')])``,
+
+   the bracket only with ``backup_entropy`` (RFCL's ManiSkill configs leave it out). Every member
+   regresses on y with the mean squared error. r' is the stored, penalty-shaped reward (demos were
+   shaped by the same penalty, so both halves of the batch agree).
+2. Actor and temperature, every ``actor_update_every``-th step:
+   ``J_π = E_s E_{ã∼π} [α log π(ã|s) − mean_i Q_i(s, ã)] + ρ · E_π[P_total]`` -- the ensemble
+   mean (critic parameters detached, so only ã carries the gradient), plus §VI.E's policy penalty
+   (:mod:`~bidirpen_ray.algorithms.bidir_sac.policy_penalty`); α is tuned towards the target
+   entropy (−|A|/2 for continuous actions under ``target_entropy: auto``).
+3. Polyak update of every target member after the step's optimizer steps (τ), so ``n`` steps in
+   one call also make ``n`` target updates.
 
 The paper's distillation objective ``KL(π_teacher ‖ π_θ) − λ P_total`` (§VI.B) is read as RLPD's
 RL objective on demonstration + online data: the demos play the teacher, entering through the
@@ -23,7 +30,6 @@ from __future__ import annotations
 
 from typing import Any
 
-import gymnasium as gym
 import torch
 from ray.rllib.algorithms.sac.sac_learner import (
     ACTION_LOG_PROBS,
@@ -37,41 +43,49 @@ from ray.rllib.algorithms.sac.sac_learner import (
     QF_MIN_KEY,
     TD_ERROR_MEAN_KEY,
 )
-from ray.rllib.connectors.learner import BatchIndividualItems
 from ray.rllib.core.columns import Columns
-from ray.rllib.core.learner.learner import POLICY_LOSS_KEY
+from ray.rllib.core.learner.learner import POLICY_LOSS_KEY, Learner
+from ray.rllib.core.learner.utils import update_target_network
 from ray.rllib.utils.annotations import override
-from ray.rllib.utils.metrics import ALL_MODULES
+from ray.rllib.utils.metrics import ALL_MODULES, NUM_TARGET_UPDATES
 from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
 
 from bidirpen_ray import metrics
 from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_rl_module import (
+    LOGP_NEXT,
     QF_ENSEMBLE_PREDS,
     QF_ENSEMBLE_TARGET_NEXT,
 )
 from bidirpen_ray.algorithms.bidir_sac.torch.bidir_sac_torch_learner import BidirSACTorchLearner
-from bidirpen_ray.connectors.add_info_column_to_batch import IS_DEMO, add_demo_flag_column
+from bidirpen_ray.connectors.add_info_column_to_batch import IS_DEMO
 
-#: ``timesteps`` key of ``Learner.update``: whether this critic step also updates the actor.
-UPDATE_ACTOR_KEY = "rlpd_update_actor"
 ALPHA_LOSS_KEY = "alpha_loss"
 
 
+def subset_min_target(
+    target_all: torch.Tensor, subset_size: int, generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """``min_{i∈𝒵} Q'_i``: the minimum over a uniformly random subset 𝒵 of the members (axis 0)
+    of size ``subset_size`` (REDQ, Chen et al. 2021; RLPD's M = 2)."""
+    subset = torch.randperm(target_all.shape[0], generator=generator, device=target_all.device)
+    return target_all[subset[:subset_size]].min(dim=0).values
+
+
 class BidirRLPDTorchLearner(BidirSACTorchLearner):
-    """RLPD's ensemble critic and UTD schedule on top of the BidirSAC learner's penalty parts."""
+    """RLPD's ensemble critic, UTD and actor schedule on top of the BidirSAC learner's penalty
+    parts; discrete and continuous (Box) actions."""
 
     @override(BidirSACTorchLearner)
     def build(self) -> None:
         super().build()
+        self.gradient_steps = 0
         self._update_actor = True
-        if self._learner_connector is not None:
-            self._learner_connector.insert_before(BatchIndividualItems, add_demo_flag_column())
 
     @override(BidirSACTorchLearner)
     def configure_optimizers_for_module(self, module_id: ModuleID, config: Any = None) -> None:
         module = self._module[module_id]
-        # One Adam over all members: each member's loss term touches only its own parameters,
-        # so this equals one optimizer per member (Adam is per-parameter).
+        # One Adam over all members: each member's loss term touches only its own slice of the
+        # stacked weights, and Adam is per-element, so this equals one optimizer per member.
         params_critic = self.get_parameters(module.qf_ensemble)
         self.register_optimizer(
             module_id=module_id,
@@ -97,11 +111,6 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
             lr_or_lr_schedule=config.alpha_lr,
         )
 
-    @override(BidirSACTorchLearner)
-    def before_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
-        super().before_gradient_based_update(timesteps=timesteps)
-        self._update_actor = bool(timesteps.get(UPDATE_ACTOR_KEY, True))
-
     def rlpd_loss(
         self,
         *,
@@ -110,58 +119,71 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         batch: dict[str, Any],
         fwd_out: dict[str, TensorType],
     ) -> TensorType:
-        """Critic loss, plus actor and α losses on flagged steps (module docstring)."""
-        if not isinstance(self._module[module_id].action_space, gym.spaces.Discrete):
-            raise ValueError("BidirRLPD supports Discrete action spaces only")
+        """Critic loss, plus actor and α losses on actor steps (module docstring)."""
+        module = self._module[module_id].unwrapped()
+        self.gradient_steps += 1
+        self._update_actor = self.gradient_steps % int(config.actor_update_every) == 0
         alpha = torch.exp(self.curr_log_alpha[module_id])
         log = self.metrics.log_dict
 
         # 1. Critic: REDQ target from a random subset of the target ensemble.
-        q_all = fwd_out[QF_ENSEMBLE_PREDS]  # [E, B, A]
-        target_all = fwd_out[QF_ENSEMBLE_TARGET_NEXT]  # [E, B, A]
-        subset = torch.randperm(target_all.shape[0], device=target_all.device)[
-            : config.critic_subset_size
-        ]
-        next_q = target_all[subset].min(dim=0).values
-        probs_next, log_probs_next = fwd_out[ACTION_PROBS_NEXT], fwd_out[ACTION_LOG_PROBS_NEXT]
-        next_v = (probs_next * (next_q - alpha.detach() * log_probs_next)).sum(-1)
+        q_all = fwd_out[QF_ENSEMBLE_PREDS]  # [E, B, A] discrete, [E, B] continuous
+        next_q = subset_min_target(fwd_out[QF_ENSEMBLE_TARGET_NEXT], config.critic_subset_size)
+        if module.discrete:
+            probs_next = fwd_out[ACTION_PROBS_NEXT]
+            soft = next_q
+            if config.backup_entropy:
+                soft = next_q - alpha.detach() * fwd_out[ACTION_LOG_PROBS_NEXT]
+            next_v = (probs_next * soft).sum(-1)
+            actions = batch[Columns.ACTIONS].to(dtype=torch.int64)
+            index = actions.view(1, -1, 1).expand(q_all.shape[0], -1, 1)
+            q_taken = q_all.gather(-1, index).squeeze(-1)  # [E, B]
+        else:
+            next_v = next_q
+            if config.backup_entropy:
+                next_v = next_q - alpha.detach() * fwd_out[LOGP_NEXT]
+            q_taken = q_all
         not_done = 1.0 - batch[Columns.TERMINATEDS].float()
-        target = batch[Columns.REWARDS] + config.gamma ** batch["n_step"] * not_done * next_v
-        target = target.detach()
-        actions = batch[Columns.ACTIONS].to(dtype=torch.int64)
-        index = actions.view(1, -1, 1).expand(q_all.shape[0], -1, 1)
-        q_taken = q_all.gather(-1, index).squeeze(-1)  # [E, B]
-        weights = batch["weights"].to(q_taken.dtype)
-        critic_loss = (weights * (q_taken - target) ** 2).mean()
+        n_step = batch.get("n_step", 1)
+        target = (batch[Columns.REWARDS] + config.gamma**n_step * not_done * next_v).detach()
+        squared = (q_taken - target) ** 2
+        if "weights" in batch:
+            squared = batch["weights"].to(q_taken.dtype) * squared
+        critic_loss = squared.mean()
         self._temp_losses[(module_id, QF_LOSS_KEY)] = critic_loss
-        log(
-            {
-                QF_LOSS_KEY: critic_loss,
-                QF_MEAN_KEY: q_taken.mean(),
-                QF_MAX_KEY: q_taken.max(),
-                QF_MIN_KEY: q_taken.min(),
-                TD_ERROR_MEAN_KEY: (q_taken.mean(0) - target).abs().mean(),
-                metrics.RLPD_BATCH_DEMO_FRACTION: batch[IS_DEMO].float().mean(),
-            },
-            key=module_id,
-            window=1,
-        )
+        critic_stats = {
+            QF_LOSS_KEY: critic_loss,
+            QF_MEAN_KEY: q_taken.mean(),
+            QF_MAX_KEY: q_taken.max(),
+            QF_MIN_KEY: q_taken.min(),
+            TD_ERROR_MEAN_KEY: (q_taken.mean(0) - target).abs().mean(),
+        }
+        if IS_DEMO in batch:
+            critic_stats[metrics.RLPD_BATCH_DEMO_FRACTION] = batch[IS_DEMO].float().mean()
+        log(critic_stats, key=module_id, window=1)
         self.metrics.log_value((module_id, metrics.RLPD_CRITIC_UPDATES), 1, reduce="lifetime_sum")
-        total_loss = critic_loss
         if not self._update_actor:
-            return total_loss
+            return critic_loss
 
         # 2. Actor on the ensemble mean, plus §VI.E's policy penalty; then the temperature.
-        probs, log_probs = fwd_out[ACTION_PROBS], fwd_out[ACTION_LOG_PROBS]
-        q_mean = q_all.mean(0).detach()
-        policy_loss = (probs * (alpha.detach() * log_probs - q_mean)).sum(-1).mean()
-        term = self.policy_penalty_term(batch, probs)
+        if module.discrete:
+            probs, log_probs = fwd_out[ACTION_PROBS], fwd_out[ACTION_LOG_PROBS]
+            q_mean = q_all.mean(0).detach()
+            policy_loss = (probs * (alpha.detach() * log_probs - q_mean)).sum(-1).mean()
+            term = self.policy_penalty_term(batch, probs)
+            logp = (probs * log_probs).sum(-1)  # −entropy per state
+        else:
+            logits = fwd_out[Columns.ACTION_DIST_INPUTS]
+            dist = module.get_train_action_dist_cls().from_logits(logits)
+            actions_pi, logp = dist.rsample_and_logp()
+            q_pi = module.q_for_actor(batch[Columns.OBS], actions_pi).mean(0)
+            policy_loss = (alpha.detach() * logp - q_pi).mean()
+            term = self.continuous_policy_penalty_term(batch, logits)
         if term is not None:
             policy_loss = policy_loss + term
             log({metrics.SAC_POLICY_PENALTY: term}, key=module_id, window=1)
-        neg_entropy = (probs * log_probs).sum(-1)
         alpha_loss = -torch.mean(
-            self.curr_log_alpha[module_id] * (neg_entropy.detach() + self.target_entropy[module_id])
+            self.curr_log_alpha[module_id] * (logp.detach() + self.target_entropy[module_id])
         )
         self._temp_losses[(module_id, POLICY_LOSS_KEY)] = policy_loss
         self._temp_losses[(module_id, ALPHA_LOSS_KEY)] = alpha_loss
@@ -171,13 +193,13 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
                 ALPHA_LOSS_KEY: alpha_loss,
                 "alpha_value": alpha[0],
                 "target_entropy": self.target_entropy[module_id],
-                LOGPS_KEY: log_probs.mean(),
+                LOGPS_KEY: logp.mean(),
             },
             key=module_id,
             window=1,
         )
         self.metrics.log_value((module_id, metrics.RLPD_ACTOR_UPDATES), 1, reduce="lifetime_sum")
-        return total_loss + policy_loss + alpha_loss
+        return critic_loss + policy_loss + alpha_loss
 
     @override(BidirSACTorchLearner)
     def compute_loss_for_module(
@@ -196,24 +218,39 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
     def compute_gradients(
         self, loss_per_module: dict[ModuleID, TensorType], **kwargs: Any
     ) -> ParamDict:
-        """Each optimizer's gradients from its own loss; optimizers without one this step
-        (actor and α on critic-only steps) get no gradient, so Adam leaves them untouched."""
-        grads: ParamDict = {}
+        """Each optimizer's gradients from its own loss, in one backward pass.
+
+        The three losses touch disjoint parameters (the actor's Q is read with detached critic
+        parameters, α enters the other two detached), so one ``backward`` of their sum gives
+        each parameter exactly its own loss's gradient. Optimizers without a loss this step
+        (actor and α between actor steps) get no gradient, so Adam leaves them untouched.
+        """
+        for optim in self._optimizer_parameters:
+            optim.zero_grad(set_to_none=True)
+        losses = []
         for module_id in set(loss_per_module) - {ALL_MODULES}:
-            for optim_name, optim in self.get_optimizers_for_module(module_id):
-                optim.zero_grad(set_to_none=True)
+            for optim_name, _ in self.get_optimizers_for_module(module_id):
                 loss = self._temp_losses.pop((module_id, f"{optim_name}_loss"), None)
-                if loss is None:
-                    continue
-                loss.backward(retain_graph=True)
-                grads.update(
-                    {
-                        pid: p.grad
-                        for pid, p in self.filter_param_dict_for_optimizer(
-                            self._params, optim
-                        ).items()
-                        if p.grad is not None
-                    }
-                )
+                if loss is not None:
+                    losses.append(loss)
         self._temp_losses.clear()
-        return grads
+        if not losses:
+            return {}
+        torch.stack(losses).sum().backward()
+        return {pid: p.grad for pid, p in self._params.items() if p.grad is not None}
+
+    @override(BidirSACTorchLearner)
+    def apply_gradients(self, gradients_dict: ParamDict) -> None:
+        """The optimizer steps, then this step's Polyak update of the target ensemble."""
+        super().apply_gradients(gradients_dict)
+        for module_id, module in self.module._rl_modules.items():
+            tau = self.config.get_config_for_module(module_id).tau
+            for main_net, target_net in module.unwrapped().get_target_network_pairs():
+                update_target_network(main_net=main_net, target_net=target_net, tau=tau)
+            self.metrics.log_value((module_id, NUM_TARGET_UPDATES), 1, reduce="lifetime_sum")
+
+    @override(BidirSACTorchLearner)
+    def after_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
+        # Targets moved once per gradient step in apply_gradients; skip DQN's once-per-call
+        # update, keep the base Learner's (schedulers).
+        Learner.after_gradient_based_update(self, timesteps=timesteps)

@@ -1,16 +1,25 @@
-"""RL module of RLPD (Ball et al. 2023, §VI.B): SAC's actor and a LayerNorm critic ensemble.
+"""RL module of RLPD (Ball et al. 2023, §VI.B): SAC's actor and a batched LayerNorm critic ensemble.
 
-Forward passes (discrete actions, ``E`` = ``critic_ensemble_size``)::
+Forward passes (``E`` = ``critic_ensemble_size``, one batched network for all members,
+:class:`~bidirpen_ray.algorithms.bidir_rlpd.torch.batched_ensemble.BatchedEnsembleMLP`)::
 
-    [obs]      -> [pi_encoder] -> [pi]                 -> action logits (inference/exploration)
-    [obs]      -> [qf_ensemble[i]], i = 1..E           -> Q_i(s, ·)        [E, B, A]
-    [next_obs] -> [target_qf_ensemble[i]], i = 1..E    -> Q'_i(s', ·)      [E, B, A] (no grad)
+    discrete actions (grid maze):
+    [obs]        -> [pi_encoder] -> [pi]            -> action logits
+    [obs]        -> [qf_ensemble]                   -> Q_i(s, ·)          [E, B, A]
+    [next_obs]   -> [target_qf_ensemble]            -> Q'_i(s', ·)        [E, B, A] (no grad)
 
-Each Q_i is ``Linear → LayerNorm → activation`` per hidden layer and a linear output with one value
-per action (RLPD's critic: LayerNorm bounds the Q extrapolation on out-of-distribution actions,
-Ball et al. 2023 §3.2). The members are separate ``nn.Module`` s in an ``nn.ModuleList``, so
-their parameters are registered (optimizer, state dict, checkpoints, target sync). The EnvRunner
-copy (``inference_only``) builds the actor only.
+    continuous (Box) actions (ManiSkill):
+    [obs]        -> [pi_encoder] -> [pi]            -> (μ, log σ) of a tanh-squashed Gaussian
+    [obs ‖ a]    -> [qf_ensemble]                   -> Q_i(s, a)          [E, B]
+    [s' ‖ a'∼π]  -> [target_qf_ensemble]            -> Q'_i(s', a')       [E, B] (no grad)
+
+The actor is RLlib's SAC catalog (``fcnet_hiddens``, RLlib's ``TorchSquashedGaussian`` with log σ
+clipped as RLlib clips it). Each Q_i is ``Linear → LayerNorm → activation`` per hidden layer and a
+linear output (RLPD's critic: LayerNorm bounds the Q extrapolation on out-of-distribution
+actions, Ball et al. 2023 §3.2). The actor's Q(s, ã) for the policy loss is
+:meth:`BidirRLPDTorchRLModule.q_for_actor` (critic parameters detached), called by the learner
+only on the steps that update the actor. The EnvRunner copy (``inference_only``) builds the actor
+only.
 """
 
 from __future__ import annotations
@@ -35,51 +44,20 @@ from ray.rllib.core.rl_module.rl_module import RLModule
 from ray.rllib.utils.annotations import override
 from torch import nn
 
+from bidirpen_ray.algorithms.bidir_rlpd.torch.batched_ensemble import BatchedEnsembleMLP
+
 #: ``model_config`` keys (set from :class:`BidirRLPDConfig` via its model-config auto-includes).
 ENSEMBLE_SIZE_KEY = "critic_ensemble_size"
 LAYER_NORM_KEY = "critic_layer_norm"
+#: ``model_config`` key: the critic's hidden widths (None: the actor's ``fcnet_hiddens``).
+CRITIC_HIDDENS_KEY = "critic_hiddens"
 
-#: ``forward_train`` outputs: every member's Q(s, ·) and target Q'(s', ·), ``[E, B, A]``.
+#: ``forward_train`` outputs: every member's Q and target Q' (``[E, B, A]`` discrete,
+#: ``[E, B]`` continuous).
 QF_ENSEMBLE_PREDS = "qf_ensemble_preds"
 QF_ENSEMBLE_TARGET_NEXT = "qf_ensemble_target_next"
-
-#: Activations the critic MLP accepts (``model_config["fcnet_activation"]``).
-ACTIVATIONS: dict[str, type[nn.Module]] = {
-    "relu": nn.ReLU,
-    "tanh": nn.Tanh,
-    "elu": nn.ELU,
-    "silu": nn.SiLU,
-    "swish": nn.SiLU,
-}
-
-
-def critic_mlp(
-    in_dim: int,
-    hidden_sizes: list[int],
-    out_dim: int,
-    *,
-    layer_norm: bool,
-    activation: str = "relu",
-) -> nn.Sequential:
-    """One ensemble member: ``[Linear → LayerNorm? → act] × len(hidden) → Linear(out_dim)``.
-
-    Raises:
-        ValueError: unknown ``activation``.
-    """
-    if activation not in ACTIVATIONS:
-        raise ValueError(
-            f"unknown critic activation {activation!r}; allowed: {', '.join(ACTIVATIONS)}"
-        )
-    layers: list[nn.Module] = []
-    width = in_dim
-    for size in hidden_sizes:
-        layers.append(nn.Linear(width, size))
-        if layer_norm:
-            layers.append(nn.LayerNorm(size))
-        layers.append(ACTIVATIONS[activation]())
-        width = size
-    layers.append(nn.Linear(width, out_dim))
-    return nn.Sequential(*layers)
+#: ``forward_train`` output (continuous): log π(a'|s') of the next action the target used.
+LOGP_NEXT = "logp_next_resampled"
 
 
 def _log_probs(logits: torch.Tensor) -> torch.Tensor:
@@ -87,20 +65,26 @@ def _log_probs(logits: torch.Tensor) -> torch.Tensor:
     return logits - torch.logsumexp(logits, dim=-1, keepdim=True)
 
 
+def _flat(x: torch.Tensor) -> torch.Tensor:
+    return x.reshape(x.shape[0], -1).float()
+
+
 class BidirRLPDTorchRLModule(DefaultSACTorchRLModule):
-    """SAC actor (RLlib's catalog) + ``E`` LayerNorm Q-networks; discrete actions only.
+    """SAC actor (RLlib's catalog) + an ``E``-member batched LayerNorm Q ensemble.
 
     Raises:
-        ValueError: a non-``Discrete`` action space (RLPD's demos exist for the grid maze only),
-            or an ensemble size below 2.
+        ValueError: an action space that is neither ``Discrete`` nor a 1-D ``Box``, a non-flat
+            observation space, or an ensemble size below 2.
     """
 
     @override(DefaultSACTorchRLModule)
     def setup(self) -> None:
-        if not isinstance(self.action_space, gym.spaces.Discrete):
+        self.discrete = isinstance(self.action_space, gym.spaces.Discrete)
+        if not self.discrete and not (
+            isinstance(self.action_space, gym.spaces.Box) and len(self.action_space.shape) == 1
+        ):
             raise ValueError(
-                "BidirRLPD supports Discrete action spaces only (its demonstrations come from "
-                f"the grid maze); got {type(self.action_space).__name__}"
+                f"BidirRLPD supports Discrete or 1-D Box action spaces, got {self.action_space}"
             )
         if not (
             isinstance(self.observation_space, gym.spaces.Box) and self.observation_space.shape
@@ -116,20 +100,22 @@ class BidirRLPDTorchRLModule(DefaultSACTorchRLModule):
         self.pi_encoder = self.catalog.build_encoder(framework=self.framework)
         self.pi = self.catalog.build_pi_head(framework=self.framework)
         if not self.inference_only:
-            hidden = [
+            hidden = self.model_config.get(CRITIC_HIDDENS_KEY) or [
                 *self.model_config.get("fcnet_hiddens", [256, 256]),
                 *self.model_config.get("head_fcnet_hiddens", []),
             ]
             obs_dim = int(torch.tensor(self.observation_space.shape).prod())
-            self.qf_ensemble = nn.ModuleList(
-                critic_mlp(
-                    obs_dim,
-                    hidden,
-                    int(self.action_space.n),
-                    layer_norm=self.critic_layer_norm,
-                    activation=str(self.model_config.get("fcnet_activation", "relu")),
-                )
-                for _ in range(self.ensemble_size)
+            if self.discrete:
+                in_dim, out_dim = obs_dim, int(self.action_space.n)
+            else:
+                in_dim, out_dim = obs_dim + int(self.action_space.shape[0]), 1
+            self.qf_ensemble = BatchedEnsembleMLP(
+                self.ensemble_size,
+                in_dim,
+                list(hidden),
+                out_dim,
+                layer_norm=self.critic_layer_norm,
+                activation=str(self.model_config.get("fcnet_activation", "relu")),
             )
 
     @override(TargetNetworkAPI)
@@ -144,15 +130,36 @@ class BidirRLPDTorchRLModule(DefaultSACTorchRLModule):
     def get_target_network_pairs(self) -> list[tuple[nn.Module, nn.Module]]:
         return [(self.qf_ensemble, self.target_qf_ensemble)]
 
+    def action_logits(self, obs: torch.Tensor) -> torch.Tensor:
+        """The actor's distribution inputs for ``obs``."""
+        return self.pi(self.pi_encoder({Columns.OBS: obs})[ENCODER_OUT])
+
     @override(RLModule)
     def _forward_train(self, batch: dict[str, Any]) -> dict[str, Any]:
         obs, next_obs = batch[Columns.OBS], batch[Columns.NEXT_OBS]
-        logits = self.pi(self.pi_encoder({Columns.OBS: obs})[ENCODER_OUT])
-        logits_next = self.pi(self.pi_encoder({Columns.OBS: next_obs})[ENCODER_OUT])
-        log_probs, log_probs_next = _log_probs(logits), _log_probs(logits_next)
-        q_all = self._ensemble(self.qf_ensemble, obs)
+        logits = self.action_logits(obs)
+        if self.discrete:
+            return self._forward_train_discrete(obs, next_obs, logits)
+        out: dict[str, Any] = {Columns.ACTION_DIST_INPUTS: logits}
+        q_all = self.qf_ensemble(torch.cat([_flat(obs), _flat(batch[Columns.ACTIONS])], -1))
         with torch.no_grad():
-            q_target_next = self._ensemble(self.target_qf_ensemble, next_obs)
+            dist_next = self.get_train_action_dist_cls().from_logits(self.action_logits(next_obs))
+            actions_next, logp_next = dist_next.sample_and_logp()
+            q_target_next = self.target_qf_ensemble(torch.cat([_flat(next_obs), actions_next], -1))
+        out[QF_ENSEMBLE_PREDS] = q_all.squeeze(-1)
+        out[QF_ENSEMBLE_TARGET_NEXT] = q_target_next.squeeze(-1)
+        out[LOGP_NEXT] = logp_next
+        out[QF_PREDS] = out[QF_ENSEMBLE_PREDS].mean(0)
+        return out
+
+    def _forward_train_discrete(
+        self, obs: torch.Tensor, next_obs: torch.Tensor, logits: torch.Tensor
+    ) -> dict[str, Any]:
+        logits_next = self.action_logits(next_obs)
+        log_probs, log_probs_next = _log_probs(logits), _log_probs(logits_next)
+        q_all = self.qf_ensemble(_flat(obs))
+        with torch.no_grad():
+            q_target_next = self.target_qf_ensemble(_flat(next_obs))
         return {
             Columns.ACTION_DIST_INPUTS: logits,
             ACTION_PROBS: log_probs.exp(),
@@ -165,17 +172,25 @@ class BidirRLPDTorchRLModule(DefaultSACTorchRLModule):
             QF_PREDS: q_all.mean(0),
         }
 
+    def q_for_actor(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Q_i(s, ã) of every member with the critic parameters detached, ``[E, B]``: the
+        gradient of the policy loss reaches ã (and so the actor), never the critics."""
+        return self.qf_ensemble(torch.cat([_flat(obs), actions], -1), detach_params=True).squeeze(
+            -1
+        )
+
     @override(TargetNetworkAPI)
     def forward_target(self, batch: dict[str, Any], squeeze: bool = True) -> Any:
-        """Every target member's Q'(s, ·), ``[E, B, A]`` (the learner takes a subset's min)."""
-        return self._ensemble(self.target_qf_ensemble, batch[Columns.OBS])
+        """Every target member's Q' (``[E, B, A]`` discrete, ``[E, B]`` for ``obs ‖ actions``)."""
+        return self._ensemble_on(self.target_qf_ensemble, batch)
 
     @override(QNetAPI)
     def compute_q_values(self, batch: dict[str, Any], squeeze: bool = True) -> Any:
-        """Ensemble-mean Q(s, ·), ``[B, A]``."""
-        return self._ensemble(self.qf_ensemble, batch[Columns.OBS]).mean(0)
+        """Ensemble-mean Q (``[B, A]`` discrete, ``[B]`` continuous)."""
+        return self._ensemble_on(self.qf_ensemble, batch).mean(0)
 
-    @staticmethod
-    def _ensemble(members: nn.ModuleList, obs: torch.Tensor) -> torch.Tensor:
-        flat = obs.reshape(obs.shape[0], -1).float()
-        return torch.stack([member(flat) for member in members])
+    def _ensemble_on(self, members: BatchedEnsembleMLP, batch: dict[str, Any]) -> torch.Tensor:
+        if self.discrete:
+            return members(_flat(batch[Columns.OBS]))
+        x = torch.cat([_flat(batch[Columns.OBS]), _flat(batch[Columns.ACTIONS])], -1)
+        return members(x).squeeze(-1)

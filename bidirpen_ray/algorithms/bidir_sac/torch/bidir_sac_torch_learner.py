@@ -21,6 +21,7 @@ import logging
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 import torch
 from ray.rllib.algorithms.sac.sac_learner import ACTION_PROBS, QF_PREDS
 from ray.rllib.algorithms.sac.torch.sac_torch_learner import SACTorchLearner
@@ -33,6 +34,7 @@ from ray.rllib.utils.typing import ModuleID, TensorType
 
 from bidirpen_ray import metrics
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import (
+    continuous_sac_policy_penalty,
     policy_penalty_is_active,
     sac_policy_penalty,
 )
@@ -41,6 +43,7 @@ from bidirpen_ray.config.learner import learner_spec
 from bidirpen_ray.connectors.add_info_column_to_batch import IS_REVERSE, add_direction_column
 from bidirpen_ray.connectors.add_transition_penalty_to_batch import (
     OPTIMAL_ACTIONS,
+    REFERENCE_ACTION,
     STEP_PENALTY,
     AddTransitionPenaltyToBatch,
 )
@@ -67,10 +70,31 @@ class BidirSACTorchLearner(SACTorchLearner):
         action_space = self.module[DEFAULT_MODULE_ID].action_space
         discrete = isinstance(action_space, gym.spaces.Discrete)
         num_actions = int(action_space.n) if discrete and self.policy_penalty_active else None
+        action_dim = (
+            int(np.prod(action_space.shape))
+            if not discrete and self.policy_penalty_active
+            else None
+        )
+        # a* arrives in env units; the squashed Gaussian lives in [-1, 1] when RLlib normalises
+        # actions (its default), else in the env's own bounds.
+        self._action_bounds: tuple[Any, Any] = (-1.0, 1.0)
+        if not discrete and not getattr(self.config, "normalize_actions", True):
+            self._action_bounds = (
+                torch.as_tensor(action_space.low, dtype=torch.float32),
+                torch.as_tensor(action_space.high, dtype=torch.float32),
+            )
+        self._env_bounds = (
+            None
+            if discrete
+            else (
+                torch.as_tensor(action_space.low, dtype=torch.float32),
+                torch.as_tensor(action_space.high, dtype=torch.float32),
+            )
+        )
         if self._learner_connector is not None:
             for piece in (
                 add_direction_column(),
-                AddTransitionPenaltyToBatch(num_actions=num_actions),
+                AddTransitionPenaltyToBatch(num_actions=num_actions, action_dim=action_dim),
             ):
                 self._learner_connector.insert_before(BatchIndividualItems, piece)
         logger.debug(
@@ -118,6 +142,62 @@ class BidirSACTorchLearner(SACTorchLearner):
             window=1,
         )
         return total_loss + term
+
+    @override(SACTorchLearner)
+    def _compute_loss_for_module_continuous(
+        self,
+        *,
+        module_id: ModuleID,
+        config: Any,
+        batch: dict[str, Any],
+        fwd_out: dict[str, TensorType],
+    ) -> TensorType:
+        total_loss = super()._compute_loss_for_module_continuous(
+            module_id=module_id, config=config, batch=batch, fwd_out=fwd_out
+        )
+        term = self.continuous_policy_penalty_term(batch, fwd_out[Columns.ACTION_DIST_INPUTS])
+        if term is None:
+            return total_loss
+        policy_loss = self._temp_losses[(module_id, POLICY_LOSS_KEY)] + term
+        self._temp_losses[(module_id, POLICY_LOSS_KEY)] = policy_loss
+        self.metrics.log_dict(
+            {POLICY_LOSS_KEY: policy_loss, metrics.SAC_POLICY_PENALTY: term},
+            key=module_id,
+            window=1,
+        )
+        return total_loss + term
+
+    @override(SACTorchLearner)
+    def _get_target_entropy(self, module_id: ModuleID) -> Any:
+        """``target_entropy: auto``: −|A|/2 for continuous actions (RFCL's ManiSkill default),
+        RLlib's own choice otherwise."""
+        target = self.config.get_config_for_module(module_id).target_entropy
+        space = self._module_spec.module_specs[module_id].action_space
+        if (target is None or target == "auto") and isinstance(space, gym.spaces.Box):
+            return -float(np.prod(space.shape)) / 2.0
+        return super()._get_target_entropy(module_id)
+
+    def continuous_policy_penalty_term(
+        self, batch: dict[str, Any], dist_inputs: torch.Tensor
+    ) -> torch.Tensor | None:
+        """Batch mean of ρ · E_π[P_total] for continuous actions (§VI.E), or None where the
+        term is inactive."""
+        if not self.policy_penalty_active or self.penalty is None or self._env_bounds is None:
+            return None
+        reference = batch[REFERENCE_ACTION].to(dist_inputs.dtype)
+        low, high = self._action_bounds
+        tol = self.penalty.action_tolerance
+        if isinstance(low, float):  # normalised actions: a* and tol into [-1, 1]
+            env_low, env_high = self._env_bounds
+            finite = bool(torch.isfinite(env_low).all() and torch.isfinite(env_high).all())
+            if finite and not (bool((env_low == -1).all()) and bool((env_high == 1).all())):
+                span = (env_high - env_low).to(reference)
+                reference = (reference - env_low.to(reference)) / span * 2.0 - 1.0
+                tol = float(tol * 2.0 / span.min())
+        per_state = continuous_sac_policy_penalty(
+            dist_inputs, reference, batch[IS_REVERSE], self.penalty, low, high
+        )
+        return per_state.mean()
 
     def policy_penalty_term(
         self, batch: dict[str, Any], action_probs: torch.Tensor

@@ -1,0 +1,1 @@
+"""RLlib's own SAC, unmodified: the stock reference row of the ManiSkill benchmarks."""

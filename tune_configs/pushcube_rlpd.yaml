@@ -1,0 +1,47 @@
+# The RFCL recipe (Tao et al. 2024) on ManiSkill3 PushCube-v1, CPU simulator: BidirRLPD (SAC +
+# LayerNorm critic ensemble + 50/50 demo/online batches) with sparse reward, penalties and
+# reverse/forward curriculum resets from 5 motion-planning demos (generated on first use).
+# Sizes from RFCL's ManiSkill configs ([256]x3 ReLU, batch 256, lr 3e-4, tau 0.005, no entropy
+# backup); UTD 0.5 and 2 critics are its wall-time setting, measured here in docs/benchmarks.md.
+#   bidirpen train --config tune_configs/pushcube_rlpd.yaml
+#   bidirpen ablate --config tune_configs/pushcube_rlpd.yaml --seeds 0 1 2
+base: base.yaml
+name: pushcube-rlpd
+env:
+  name: PushCube-v1
+  control_mode: pd_joint_delta_pos
+  reward_mode: sparse
+  num_envs_per_env_runner: 4
+  num_demos: 5
+algorithm:
+  name: rlpd
+  gamma: 0.9
+  hidden_sizes: [256, 256, 256]
+  sac:
+    actor_lr: 3.0e-4
+    critic_lr: 3.0e-4
+    alpha_lr: 3.0e-4
+    initial_alpha: 1.0
+    target_entropy: auto      # -|A|/2 on continuous actions
+    tau: 0.005
+    train_batch_size: 256
+    replay_capacity: 1000000
+    learning_starts: 1000
+  rlpd:
+    critic_ensemble_size: 2
+    critic_subset_size: 2
+    demo_fraction: 0.5
+    num_demos: 5
+    utd_ratio: 0.5
+    actor_update_every: 1
+    backup_entropy: false
+penalty:
+  enabled: true
+  unused_mode: off_reference
+curriculum:
+  bidirectional: true
+  forward_fraction: 0.5
+stop:
+  env_steps: 50000
+evaluation:
+  episodes: 100
