@@ -34,6 +34,7 @@ import ray
 import torch
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.core.columns import Columns
+from ray.rllib.core.distribution.torch.torch_distribution import TorchSquashedGaussian
 from ray.rllib.core.rl_module.rl_module import RLModule
 
 from bidirpen_ray import info_keys, metrics
@@ -133,6 +134,10 @@ class TrainingRun:
         self.exp = exp
         #: Iterations done, continued across :meth:`restore`.
         self.iteration = 0
+        #: Wall seconds spent in ``Algorithm.train()`` (evaluations excluded), across restores.
+        self.train_seconds = 0.0
+        #: Env steps at which the next evaluation during training is due.
+        self.next_evaluation = self.exp.evaluation.interval_env_steps or 0
         #: The demo file the run trains with (``None`` when it needs none), once prepared.
         self.demos: Path | None = None
         self._demos_prepared = False
@@ -190,25 +195,43 @@ class TrainingRun:
     def save(self, folder: Path) -> None:
         """Write a checkpoint of the algorithm and the iteration count into ``folder``."""
         self.algorithm.save_to_path(str(folder / ALGORITHM_DIR))
-        (folder / STATE_FILE).write_text(json.dumps({"iteration": self.iteration}))
+        (folder / STATE_FILE).write_text(
+            json.dumps(
+                {
+                    "iteration": self.iteration,
+                    "train_seconds": self.train_seconds,
+                    "next_evaluation": self.next_evaluation,
+                }
+            )
+        )
 
     def restore(self, folder: Path) -> None:
         """Continue from a checkpoint :meth:`save` wrote into ``folder``."""
         state = json.loads((folder / STATE_FILE).read_text())
         self.algorithm.restore_from_path(str(folder / ALGORITHM_DIR))
         self.iteration = int(state["iteration"])
+        self.train_seconds = float(state.get("train_seconds", 0.0))
+        self.next_evaluation = int(state.get("next_evaluation", self.next_evaluation))
         logger.info("%s resumed at iteration %d", self.exp.name, self.iteration)
 
     def iterations(self) -> Iterator[IterationReport]:
-        """``Algorithm.train()`` until ``exp.stop``: one report per call, the last one ``last``."""
+        """``Algorithm.train()`` until ``exp.stop``: one report per call, the last one ``last``.
+
+        With ``evaluation.interval_env_steps`` set, an iteration that crosses the next multiple
+        of it also runs the protocol's evaluation (``evaluation.interval_episodes`` episodes)
+        and carries its result in ``metrics`` (``metrics.PERIODIC_EVAL_*``).
+        """
         algo = self.algorithm
         while True:
             tick = time.perf_counter()
             result = algo.train()
             self.iteration += 1
-            report = iteration_report(self.iteration, result, time.perf_counter() - tick)
+            seconds = time.perf_counter() - tick
+            self.train_seconds += seconds
+            report = iteration_report(self.iteration, result, seconds)
             if stop_reached(self.exp, report.iteration, report.env_steps):
                 report = dataclasses.replace(report, last=True)
+            report.metrics.update(self._periodic_evaluation(report.env_steps))
             logger.info(
                 "iteration %d: %d env steps, return %.3f, success %.2f (%.1fs)",
                 report.iteration,
@@ -220,6 +243,27 @@ class TrainingRun:
             yield report
             if report.last:
                 return
+
+    def _periodic_evaluation(self, env_steps: int) -> dict[str, float]:
+        interval = self.exp.evaluation.interval_env_steps
+        if interval is None or env_steps < self.next_evaluation:
+            return {}
+        self.next_evaluation = (env_steps // interval + 1) * interval
+        module = self.algorithm.get_module()
+        if module is None:
+            raise RuntimeError("the algorithm has no default RLModule to evaluate")
+        result = evaluate_module(module, self.exp, self.exp.evaluation.interval_episodes)
+        logger.info(
+            "evaluation at %d env steps: success %.2f over %d episodes",
+            env_steps,
+            result.success_rate,
+            result.episodes,
+        )
+        return {
+            metrics.PERIODIC_EVAL_SUCCESS_RATE: result.success_rate,
+            metrics.PERIODIC_EVAL_EPISODES: float(result.episodes),
+            metrics.PERIODIC_EVAL_TRAIN_SECONDS: self.train_seconds,
+        }
 
     def evaluate(self) -> EvaluationResult:
         """The protocol's evaluation of the algorithm's current policy (:func:`evaluate_module`)."""
@@ -317,9 +361,9 @@ def evaluate_module(
                 with torch.no_grad():
                     out = module.forward_inference({Columns.OBS: torch.as_tensor(obs[None])})
                 dist = dist_cls.from_logits(out[Columns.ACTION_DIST_INPUTS])
-                if exp.evaluation.deterministic:
-                    dist = dist.to_deterministic()
-                action = np.asarray(torch.as_tensor(dist.sample())[0].cpu())
+                action = np.asarray(
+                    policy_action(dist, exp.evaluation.deterministic)[0].detach().cpu()
+                )
                 obs, reward, terminated, truncated, info = env.step(action)
                 total += float(reward)
                 steps += 1
@@ -335,3 +379,18 @@ def evaluate_module(
         return_mean=float(np.mean(returns)),
         episode_length_mean=float(np.mean(lengths)),
     )
+
+
+def policy_action(dist: Any, deterministic: bool) -> torch.Tensor:
+    """An action of the module's inference distribution: a sample, or its deterministic mode.
+
+    RLlib's ``TorchSquashedGaussian.to_deterministic()`` returns the Gaussian's mean *before*
+    the tanh squash (2.60), which is not the policy's mode in action space; for it the mode is
+    squashed here the way its samples are (``low + (tanh(μ) + 1) / 2 · (high − low)``).
+    """
+    if not deterministic:
+        return torch.as_tensor(dist.sample())
+    if isinstance(dist, TorchSquashedGaussian):
+        low, high = dist.low, dist.high
+        return torch.clamp(((torch.tanh(dist.loc) + 1.0) / 2.0) * (high - low) + low, low, high)
+    return torch.as_tensor(dist.to_deterministic().sample())

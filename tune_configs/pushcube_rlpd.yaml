@@ -45,3 +45,10 @@ stop:
   env_steps: 50000
 evaluation:
   episodes: 100
+  interval_env_steps: 2500   # learning curve: 20 episodes each (steps/minutes to 90 %)
+  interval_episodes: 20
+ablation:
+  algorithms: [rlpd]
+  variants: [penalty_bidirectional, baseline]
+  seeds: [0, 1, 2]
+  max_concurrent_trials: 1

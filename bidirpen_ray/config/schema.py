@@ -503,6 +503,15 @@ class EvaluationConfig(_Section):
     episodes: PositiveInt = 100
     deterministic: bool = True
     seed: Annotated[int, Field(ge=0)] = 10_000
+    interval_env_steps: PositiveInt | None = Field(
+        None,
+        description="Also evaluate during training, each time this many more env steps were "
+        "sampled (the learning curve; steps and minutes to a success target). None: only at "
+        "the end.",
+    )
+    interval_episodes: PositiveInt = Field(
+        20, description="Episodes of each evaluation during training (same protocol)."
+    )
 
 
 class ExperimentConfig(_Section):
