@@ -105,3 +105,36 @@ def install(learner: Any) -> bool:
 def records(learner: Any) -> list[dict[str, Any]]:
     """The complete records so far (one per learner-connector call)."""
     return [r for r in getattr(learner, _ATTRIBUTE, []) if "batch" in r]
+
+
+def install_batch_recorder(learner: Any) -> bool:
+    """Record the module batch of every ``update(batch=...)`` call -- the path of algorithms that
+    build their train batches themselves (BidirRLPD's transition tables): no episodes reach the
+    learner, so the connector recorders above never fire. Records ``{"episodes": [], "batch":
+    {...}}`` with the batch's observations, actions, rewards and demo flags."""
+    sink: list[dict[str, Any]] = getattr(learner, _ATTRIBUTE, None) or []
+    setattr(learner, _ATTRIBUTE, sink)
+    original = learner.update
+
+    def update(*args: Any, **kwargs: Any) -> Any:
+        batch = kwargs.get("batch")
+        data = kwargs.get("training_data")
+        if batch is None and data is not None:
+            data.solve_refs()
+            batch = data.batch
+        if batch is not None:
+            module_batch = batch.policy_batches[DEFAULT_MODULE_ID]
+            sink.append(
+                {
+                    "episodes": [],
+                    "batch": {
+                        column: _numpy(module_batch[column]).copy()
+                        for column in (Columns.OBS, Columns.ACTIONS, Columns.REWARDS, "is_demo")
+                        if column in module_batch
+                    },
+                }
+            )
+        return original(*args, **kwargs)
+
+    learner.update = update
+    return True

@@ -119,7 +119,11 @@ def prepare_demos(exp: ExperimentConfig) -> Path | None:
     path = ensure_demos(demo_spec_for(exp))
     counts = _consumer_counts(exp)
     if counts:
-        available = len(load_demos(path, env_id=exp.env.name).trajectories)
+        # The consumers replay the demos' actions in the training controller (ManiSkill).
+        control_mode = exp.env.control_mode if env_family(exp) == "maniskill" else None
+        available = len(
+            load_demos(path, env_id=exp.env.name, control_mode=control_mode).trajectories
+        )
         for field, wanted in counts.items():
             if wanted > available:
                 raise DemoFileError(

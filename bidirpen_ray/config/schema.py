@@ -25,7 +25,7 @@ from pydantic import (
 )
 
 from bidirpen_ray import metrics
-from bidirpen_ray.envs.registry import is_known_env, unknown_env_message
+from bidirpen_ray.envs.registry import get_entry, is_known_env, unknown_env_message
 from bidirpen_ray.specs import LagrangianSpec, PenaltySpec
 
 NonNegative = Annotated[float, Field(ge=0.0)]
@@ -541,6 +541,17 @@ class ExperimentConfig(_Section):
                 "row: it takes no penalty and no curriculum (set penalty.enabled: false and "
                 "curriculum.bidirectional: false, i.e. --variant baseline; use sac or rlpd for "
                 "the other configurations)"
+            )
+        if (
+            self.algorithm.name == "rlpd"
+            and self.algorithm.rlpd.demo_fraction > 0
+            and self.env.reward_mode != "sparse"
+            and get_entry(self.env.name).family == "maniskill"
+        ):
+            raise ValueError(
+                "algorithm 'rlpd' relabels its ManiSkill demos with the task's sparse reward, so "
+                f"env.reward_mode must be 'sparse' (got {self.env.reward_mode!r}); or set "
+                "algorithm.rlpd.demo_fraction: 0"
             )
         if self.algorithm.name == "rlpd" and self.algorithm.sac.n_step != 1:
             raise ValueError(

@@ -200,3 +200,68 @@ def test_ppo_on_pickcube_samples_both_directions_and_advances_the_curriculum(
             )
     finally:
         algo.stop()
+
+
+def test_rlpd_on_pickcube_trains_on_demo_and_online_rows_of_both_directions(
+    ray_local: None, pickcube_demos: Path
+) -> None:
+    """Continuous BidirRLPD from a motion-planning demo file: the offline table holds the demos
+    (sparse rewards, shaped by the penalty), both directions reach the online table, and one
+    ``train()`` takes ``utd_ratio`` gradient steps per sampled env step on half-demo batches."""
+    from ray.rllib.core.columns import Columns
+
+    from bidirpen_ray.connectors.add_info_column_to_batch import IS_DEMO, IS_REVERSE
+    from bidirpen_ray.runtime.bridge import build_algorithm_config
+
+    exp = load_config(
+        None,
+        [
+            "env.name=PickCube-v1",
+            f"env.demos={pickcube_demos}",
+            "env.num_envs_per_env_runner=2",
+            "penalty.enabled=true",
+            "penalty.unused_mode=off_reference",
+            "curriculum.bidirectional=true",
+            "curriculum.forward_fraction=0.5",
+            "algorithm.name=rlpd",
+            "algorithm.hidden_sizes=[32, 32]",
+            "algorithm.sac.train_batch_size=64",
+            "algorithm.sac.learning_starts=200",
+            "algorithm.rlpd.critic_ensemble_size=3",
+            "algorithm.rlpd.num_demos=2",
+            "algorithm.rlpd.utd_ratio=0.5",
+            "algorithm.rlpd.actor_update_every=2",
+        ],
+    )
+    algo = build_algorithm_config(exp).build_algo()
+    try:
+        demo_table = algo.demo_table
+        assert demo_table is not None
+        demos = list(algo.env_runner.env.unwrapped.call("demos")[0].trajectories[:2])
+        # Every demo step is a row, cut after the first success (the env terminates there).
+        assert 0 < len(demo_table) <= sum(t.length for t in demos)
+        rows = demo_table.sample(2000)
+        assert rows[IS_DEMO].min() == 1.0
+        # Sparse reward relabelled: 1 exactly on the (terminal) success step, else 0, minus
+        # ρ·p from the penalty path (p = 0 for a demo that is its own reference).
+        success_rows = rows[Columns.TERMINATEDS] == 1.0
+        assert success_rows.any()
+        np.testing.assert_allclose(rows[Columns.REWARDS][success_rows], 1.0, atol=1e-6)
+        np.testing.assert_allclose(rows[Columns.REWARDS][~success_rows], 0.0, atol=1e-6)
+
+        steps = 0
+        while steps < 400:
+            result = algo.train()
+            steps = result["env_runners"]["num_env_steps_sampled_lifetime"]
+        learner = result["learners"]["default_policy"]
+        online = algo.online_table.sample(4000)
+        assert set(np.unique(online[IS_REVERSE]).tolist()) == {0.0, 1.0}
+        assert online[IS_DEMO].max() == 0.0
+        critic_steps = learner["rlpd/critic_updates"]
+        # UTD 0.5 from learning_starts on (the remainder carried): ±1 step of rounding.
+        assert abs(critic_steps - 0.5 * (len(algo.online_table) - 200)) <= 2 + 0.5 * 2 * 1
+        assert learner["rlpd/actor_updates"] == critic_steps // 2
+        assert learner["rlpd/batch_demo_fraction"] == pytest.approx(0.5)
+        assert np.isfinite(learner["qf_loss"])
+    finally:
+        algo.stop()

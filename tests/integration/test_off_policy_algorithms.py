@@ -122,8 +122,15 @@ def test_every_variant_trains_and_evaluates(ray_local: None, algorithm: str, var
         shares = [m[learner_metric(metrics.RLPD_BATCH_DEMO_FRACTION)] for m in trained]
         assert shares == pytest.approx([demo_share] * len(trained))
         actor_updates = stats[learner_metric(metrics.RLPD_ACTOR_UPDATES)]
+        critic_updates = stats[learner_metric(metrics.RLPD_CRITIC_UPDATES)]
         assert actor_updates > 0
-        assert stats[learner_metric(metrics.RLPD_CRITIC_UPDATES)] == UTD * actor_updates
+        # actor_update_every = 1: the actor steps with every critic step.
+        assert critic_updates == actor_updates
+        # utd_ratio gradient steps per env step sampled from the training step that crossed
+        # learning_starts on (that step's own samples included).
+        after = result.history[-1].env_steps - exp.algorithm.sac.learning_starts
+        per_step = exp.env.num_envs_per_env_runner
+        assert UTD * (after - per_step) <= critic_updates <= UTD * (after + per_step)
 
 
 def test_replayed_transitions_carry_the_env_side_penalty(ray_local: None) -> None:
@@ -208,9 +215,12 @@ def test_checkpoint_restores_identical_deterministic_actions(
     restored_weights = restored_state["learner"]["rl_module"][DEFAULT_MODULE_ID]
     assert weights.keys() == restored_weights.keys()
     if algorithm == "rlpd":
-        # The critic ensemble is registered: every member and its target are in the state.
-        members = {key.split(".")[1] for key in weights if key.startswith("qf_ensemble.")}
-        assert members == {str(i) for i in range(exp.algorithm.rlpd.critic_ensemble_size)}
-        assert any(key.startswith("target_qf_ensemble.") for key in weights)
+        # The batched critic ensemble is registered: its stacked weights (one slice per
+        # member) and its target's are in the state.
+        size = exp.algorithm.rlpd.critic_ensemble_size
+        stacked = [key for key in weights if key.startswith("qf_ensemble.weights.")]
+        assert stacked
+        assert all(np.asarray(weights[key]).shape[0] == size for key in stacked)
+        assert any(key.startswith("target_qf_ensemble.weights.") for key in weights)
     for key, value in weights.items():
         np.testing.assert_array_equal(np.asarray(restored_weights[key]), np.asarray(value))

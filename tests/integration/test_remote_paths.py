@@ -64,6 +64,9 @@ PLACEMENTS = {
 }
 #: Env steps after which a run stops at the latest (it stops earlier once the learner trained).
 MAX_STEPS = 600
+#: Algorithms that build train batches on the driver from the episodes that arrived there
+#: (BidirRLPD's transition tables): the learner gets a batch, not episodes.
+BATCH_BUILDING = frozenset({"rlpd"})
 
 
 def experiment(algorithm: str, variant: str, placement: str) -> ExperimentConfig:
@@ -125,7 +128,12 @@ def run_with_probe(exp: ExperimentConfig) -> tuple[list[dict[str, Any]], Any]:
     try:
         group = algo.learner_group
         assert group.is_local is (exp.algorithm.num_learners == 0)
-        assert [r.get() for r in group.foreach_learner(learner_probe.install)] == [True]
+        install = (
+            learner_probe.install_batch_recorder
+            if exp.algorithm.name in BATCH_BUILDING
+            else learner_probe.install
+        )
+        assert [r.get() for r in group.foreach_learner(install)] == [True]
         steps = 0
         records: list[dict[str, Any]] = []
         while steps < MAX_STEPS:
@@ -147,13 +155,74 @@ def run_with_probe(exp: ExperimentConfig) -> tuple[list[dict[str, Any]], Any]:
     return records, evaluation
 
 
+def _transition_key(obs: Any, action: Any) -> bytes:
+    return np.asarray(obs, np.float32).tobytes() + np.asarray(action).astype(np.int64).tobytes()
+
+
+def check_batches_built_on_the_driver(
+    records: list[dict[str, Any]], arrived: list[Any], exp: ExperimentConfig
+) -> None:
+    """BidirRLPD: every online row of every learner batch is a transition of an episode that
+    reached the driver, with reward r − ρ·p_t recomputed from that episode's infos alone; each
+    batch holds exactly round(demo_fraction · B) demo rows."""
+    shaped = exp.penalty.enabled
+    allowed: dict[bytes, list[float]] = {}
+    penalties_seen, reverse_seen = [], False
+    for episode in arrived:
+        infos, actions = list(episode.get_infos()), episode.get_actions()
+        observations = episode.get_observations()
+        info = {"infos": infos, "actions": actions}
+        raw, p_t = recomputed_rewards(info, exp)
+        penalties_seen.append(p_t)
+        reverse_seen |= bool(infos[0]["is_reverse"])
+        rewards = raw - RHO * p_t if shaped else raw
+        for t in range(len(actions)):
+            allowed.setdefault(_transition_key(observations[t], actions[t]), []).append(
+                float(rewards[t])
+            )
+    size = exp.algorithm.sac.train_batch_size
+    n_demo = round(exp.algorithm.rlpd.demo_fraction * size)
+    for record in records:
+        batch = record["batch"]
+        demo = batch["is_demo"] > 0.5
+        assert len(demo) % size == 0
+        for k in range(len(demo) // size):
+            assert int(demo[k * size : (k + 1) * size].sum()) == n_demo
+        for obs, action, reward in zip(
+            batch[Columns.OBS][~demo],
+            batch[Columns.ACTIONS][~demo],
+            batch[Columns.REWARDS][~demo],
+            strict=True,
+        ):
+            candidates = allowed.get(_transition_key(obs, action))
+            assert candidates, "a learner row is no transition of an episode that arrived"
+            assert min(abs(c - float(reward)) for c in candidates) < 1e-5, (reward, candidates)
+    assert np.concatenate(penalties_seen).max() > 0.0
+    assert reverse_seen is exp.curriculum.bidirectional
+
+
 @pytest.mark.parametrize("placement", list(PLACEMENTS))
 @pytest.mark.parametrize("variant", list(VARIANTS))
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_learner_trains_on_exactly_the_shaped_rewards(
-    ray_local: None, algorithm: str, variant: str, placement: str
+    ray_local: None, algorithm: str, variant: str, placement: str, monkeypatch: Any
 ) -> None:
     exp = experiment(algorithm, variant, placement)
+    if algorithm in BATCH_BUILDING:
+        from bidirpen_ray.algorithms.bidir_rlpd import bidir_rlpd
+
+        arrived: list[Any] = []
+        original = bidir_rlpd.transition_columns
+
+        def recording(episodes: list[Any], **kwargs: Any) -> Any:
+            arrived.extend(e for e in episodes if not e.get_infos()[0].get("is_demo"))
+            return original(episodes, **kwargs)
+
+        monkeypatch.setattr(bidir_rlpd, "transition_columns", recording)
+        records, evaluation = run_with_probe(exp)
+        assert evaluation.episodes == 3
+        check_batches_built_on_the_driver(records, arrived, exp)
+        return
     records, evaluation = run_with_probe(exp)
     assert evaluation.episodes == 3
     assert math.isfinite(evaluation.episode_length_mean)

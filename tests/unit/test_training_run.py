@@ -123,7 +123,10 @@ def test_restored_run_continues_the_iteration_count(calls: list[str], tmp_path: 
         next(iterator)
         next(iterator)
         first.save(tmp_path)
-    assert json.loads((tmp_path / training.STATE_FILE).read_text()) == {"iteration": 2}
+    state = json.loads((tmp_path / training.STATE_FILE).read_text())
+    assert state["iteration"] == 2
+    assert state["train_seconds"] == pytest.approx(first.train_seconds)
+    assert state["next_evaluation"] == 0  # no evaluation during training configured
     with training.TrainingRun(_exp()) as second:
         second.restore(tmp_path)
         reports = list(second.iterations())
@@ -167,3 +170,28 @@ def test_ensure_ray_keeps_the_level_the_application_gave_ray(
     finally:
         ray_logger.setLevel(old_levels[0])
         rllib_logger.setLevel(old_levels[1])
+
+
+def test_evaluations_during_training_come_at_each_interval(
+    calls: list[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    evaluated: list[int | None] = []
+
+    def evaluate_module(module: Any, exp: Any, episodes: int | None = None) -> Any:
+        evaluated.append(episodes)
+        return training.EvaluationResult(episodes or 0, 0.5, 0.5, 10.0)
+
+    monkeypatch.setattr(training, "evaluate_module", evaluate_module)
+    monkeypatch.setattr(FakeAlgorithm, "get_module", lambda self: object())
+    exp = _exp(
+        "stop.env_steps=700", "evaluation.interval_env_steps=250", "evaluation.interval_episodes=7"
+    )
+    with training.TrainingRun(exp) as run:
+        reports = list(run.iterations())
+    # 100 steps per iteration: 250 is crossed at 300 and 500 at 500; 750 is never reached.
+    with_eval = [r.env_steps for r in reports if metrics.PERIODIC_EVAL_SUCCESS_RATE in r.metrics]
+    assert with_eval == [300, 500]
+    assert evaluated == [7, 7]
+    last = next(r for r in reports if r.env_steps == 500).metrics
+    assert last[metrics.PERIODIC_EVAL_EPISODES] == 7
+    assert 0 <= last[metrics.PERIODIC_EVAL_TRAIN_SECONDS] <= run.train_seconds
