@@ -65,6 +65,8 @@ RLLIB_EPISODE_RETURN_MEAN = "episode_return_mean"
 CURRICULUM_PREFIX = "curriculum/"
 #: Finished episodes the driver's curricula have recorded so far.
 CURRICULUM_EPISODES_RECORDED = "episodes_recorded"
+#: RFCL stage of ``curriculum.schedule: staged`` (1: reverse starts, 2: forward starts).
+CURRICULUM_STAGE = "stage"
 #: RFCL's reverse curriculum (``ReverseCurriculum.progress``): mean t_i / T_i over the demos, the
 #: share of demos solved, whether the stage is done, and the start pointers t_i themselves.
 REVERSE_MEAN_RELATIVE_POINTER = "reverse/mean_relative_pointer"

@@ -71,6 +71,8 @@ class CurriculumSpec:
     demos: str
     bidirectional: bool
     forward_fraction: float
+    #: ``mixed`` (λ every reset) or ``staged`` (RFCL: reverse only, then forward only).
+    schedule: str
     reverse: ReverseCurriculumSpec
     forward: ForwardCurriculumSpec
     seed: int

@@ -40,7 +40,9 @@ penalty:
   unused_mode: off_reference
 curriculum:
   bidirectional: true
-  forward_fraction: 0.5
+  # RFCL's two stages: reverse starts until 90 % of the demos are solved from their first
+  # state, then forward (PLR) starts with the stage-1 replay as offline data.
+  schedule: staged
 stop:
   env_steps: 200000
 evaluation:

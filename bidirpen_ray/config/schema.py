@@ -374,6 +374,13 @@ class CurriculumConfig(_Section):
         "(the rest start in reverse). Only used when bidirectional is on.",
     )
     alpha: UnitInterval = Field(0.5, description="α of V_C = α V_F + (1 − α) V_R.")
+    schedule: Literal["mixed", "staged"] = Field(
+        "mixed",
+        description="mixed: every reset starts forward with probability λ (§III.C). staged: "
+        "RFCL's two stages -- reverse starts only until the reverse stage is done "
+        "(curriculum.reverse.solved_fraction of the demos solved from their first state), then "
+        "forward (PLR) starts only; RLPD then also keeps the stage-1 replay as offline data.",
+    )
     reverse: ReverseCurriculumConfig = Field(default_factory=ReverseCurriculumConfig)
     forward: ForwardCurriculumConfig = Field(default_factory=ForwardCurriculumConfig)
 

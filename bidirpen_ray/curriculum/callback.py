@@ -23,7 +23,7 @@ from ray.rllib.callbacks.callbacks import RLlibCallback
 
 from bidirpen_ray import metrics
 from bidirpen_ray.curriculum.forward import ForwardCurriculum
-from bidirpen_ray.curriculum.reset_wrapper import FORWARD, REVERSE, build_curricula
+from bidirpen_ray.curriculum.reset_wrapper import FORWARD, REVERSE, STAGED, build_curricula
 from bidirpen_ray.curriculum.reverse import ReverseCurriculum
 from bidirpen_ray.demos.maniskill_format import load_demos
 from bidirpen_ray.specs import CurriculumSpec
@@ -63,6 +63,8 @@ class CurriculumCallback(RLlibCallback):
         self.forward: ForwardCurriculum | None = None
         self._forward_seeds: frozenset[int] = frozenset()
         self._bidirectional = False
+        #: RFCL's two stages (``curriculum.schedule: staged``) instead of the λ mixture.
+        self.staged = False
         self.episodes_recorded = 0
 
     def on_algorithm_init(
@@ -76,6 +78,7 @@ class CurriculumCallback(RLlibCallback):
         self.reverse, self.forward = build_curricula(spec, lengths)
         self._forward_seeds = frozenset(self.forward.seeds)
         self._bidirectional = spec.bidirectional
+        self.staged = spec.bidirectional and spec.schedule == STAGED
         self._broadcast(algorithm.env_runner_group)
 
     def on_env_runners_recreated(
@@ -118,6 +121,12 @@ class CurriculumCallback(RLlibCallback):
             runners[f"{metrics.CURRICULUM_PREFIX}{key}"] = value
         runners[f"{metrics.CURRICULUM_PREFIX}{metrics.REVERSE_POINTER_MOVES}"] = moved
 
+    @property
+    def stage(self) -> int:
+        """RFCL's stage: 1 while reverse starts run (always 1 under ``mixed``), 2 once a
+        ``staged`` schedule has switched to forward starts."""
+        return 2 if self.staged and self.reverse is not None and self.reverse.stage_done else 1
+
     def progress(self) -> dict[str, Any]:
         """Reverse and forward progress (numbers only; t_i as min / mean / max)."""
         if self.reverse is None or self.forward is None:
@@ -132,6 +141,7 @@ class CurriculumCallback(RLlibCallback):
             metrics.REVERSE_MAX_START_POINTER: float(max(pointers)),
             **self.forward.progress(),
             metrics.CURRICULUM_EPISODES_RECORDED: float(self.episodes_recorded),
+            metrics.CURRICULUM_STAGE: float(self.stage),
         }
 
     def _state(self) -> dict[str, Any]:

@@ -41,6 +41,9 @@ from bidirpen_ray.envs.demo_state_env import DEMO_STATE_OPTION, DemoStateEnv
 from bidirpen_ray.reference import ReferenceSet, ReferenceTrajectory
 from bidirpen_ray.specs import CurriculumSpec
 
+#: ``CurriculumSpec.schedule`` of RFCL's two stages (reverse only, then forward only).
+STAGED = "staged"
+
 logger = logging.getLogger(__name__)
 
 FORWARD = "forward"
@@ -132,6 +135,7 @@ class CurriculumResetWrapper(gym.Wrapper[Any, Any, Any, Any]):
             time.perf_counter() - tick,
         )
         self.bidirectional = spec.bidirectional
+        self.staged = spec.bidirectional and spec.schedule == STAGED
         # q_c = λ q_F + (1 − λ) q_R (§III.C): a share 1 − λ of the resets start in reverse.
         self.reverse_probability = 1.0 - spec.forward_fraction if spec.bidirectional else 0.0
         self.reverse, self.forward = build_curricula(spec, self.references.demo_lengths)
@@ -161,6 +165,16 @@ class CurriculumResetWrapper(gym.Wrapper[Any, Any, Any, Any]):
         self._outcomes = []
         return out
 
+    def _starts_in_reverse(self) -> bool:
+        """λ (``mixed``), or RFCL's stages (``staged``): reverse until the driver's reverse
+        curriculum -- loaded into this wrapper after every iteration -- reports its stage done,
+        forward from then on. One draw of the rng either way, so the stream of starts is the
+        same function of the seed."""
+        draw = self._rng.random()
+        if self.staged:
+            return not self.reverse.stage_done
+        return bool(draw < self.reverse_probability)
+
     # -- gym API ----------------------------------------------------------------------------
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -169,7 +183,7 @@ class CurriculumResetWrapper(gym.Wrapper[Any, Any, Any, Any]):
             self._rng = np.random.default_rng(seed)
         self._steps = 0
         self._return = 0.0
-        if self._rng.random() < self.reverse_probability:
+        if self._starts_in_reverse():
             choice = self.reverse.sample_start(self._rng)
             traj = self.demos.trajectories[choice.demo_id]
             # Through the whole wrapper chain (gymnasium's order checker sees the reset).

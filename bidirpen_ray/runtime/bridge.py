@@ -80,6 +80,7 @@ def curriculum_settings(exp: ExperimentConfig) -> CurriculumSpec:
         demos=str(demo_path_for(exp)),
         bidirectional=exp.curriculum.bidirectional,
         forward_fraction=exp.curriculum.forward_fraction,
+        schedule=exp.curriculum.schedule,
         reverse=ReverseCurriculumSpec(
             step_size=rev.step_size,
             success_streak=rev.success_streak,

@@ -165,3 +165,33 @@ def test_forward_starts_keep_the_grids_own_bfs_reference(tmp_path: Path) -> None
         start = tuple(info["position"])
         assert [tuple(c) for c in info["reference"]] == optimal_path(MAZE8, start, MAZE8.goal)
         assert 0 <= info["reset_seed"] < 1000  # PLR's seed pool (forward curriculum)
+
+
+def test_staged_schedule_runs_reverse_only_then_forward_only(tmp_path: Path) -> None:
+    """RFCL's two stages (``curriculum.schedule: staged``): λ is ignored; every start is a
+    reverse start until the driver's reverse curriculum reports its stage done, every start is
+    a forward (PLR) start after."""
+    exp = load_config(
+        None,
+        [
+            f"env.demo_dir={tmp_path}",
+            "env.num_demos=5",
+            "curriculum.bidirectional=true",
+            "curriculum.forward_fraction=0.9",
+            "curriculum.schedule=staged",
+        ],
+    )
+    prepare_demos(exp)
+    env = make_training_env(env_config_for(exp))
+    assert isinstance(env, CurriculumResetWrapper)
+    assert all(env.reset()[1]["is_reverse"] for _ in range(50))
+    driver, _ = build_curricula(curriculum_settings(exp), env.references.demo_lengths)
+    # Solve every demo from its first state: pointers walk back to 0, then succeed from 0.
+    for i in range(driver.num_demos):
+        for _ in range(4 * driver.demo_lengths[i] + 4):
+            driver.record(i, driver.start_pointers[i], True)
+    assert driver.stage_done
+    env.load_curriculum_state({"reverse": driver.state_dict()})
+    starts = [env.reset()[1] for _ in range(50)]
+    assert not any(info["is_reverse"] for info in starts)
+    assert all(info["start_index"] == 0 for info in starts)

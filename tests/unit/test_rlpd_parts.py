@@ -237,3 +237,24 @@ def test_deterministic_evaluation_action_is_the_squashed_mode() -> None:
     gaussian = TorchDiagGaussian.from_logits(logits)
     torch.testing.assert_close(policy_action(gaussian, True), logits[:, :2])
     assert policy_action(squashed, False).abs().max() <= 1.0
+
+
+def test_stage_two_moves_the_stage_one_replay_into_the_offline_table() -> None:
+    from types import SimpleNamespace
+
+    from bidirpen_ray.algorithms.bidir_rlpd.bidir_rlpd import BidirRLPD
+
+    algo: Any = _Algo(0.5, 32)
+    algo.config.seed = 0
+    algo._stage_two = False
+    stage = SimpleNamespace(stage=1)
+    algo.curriculum_callback = lambda: stage
+    assert not BidirRLPD.maybe_enter_stage_two(algo)  # stage 1: nothing moves
+    assert (len(algo.demo_table), len(algo.online_table)) == (40, 50)
+    stage.stage = 2
+    assert BidirRLPD.maybe_enter_stage_two(algo)
+    assert len(algo.demo_table) == 90  # 40 demo rows + 50 stage-1 rows
+    assert len(algo.online_table) == 0
+    rows = algo.demo_table.sample_all()
+    assert rows[IS_DEMO].sum() == 40  # the stage-1 rows keep their own (online) flag
+    assert not BidirRLPD.maybe_enter_stage_two(algo)  # once only

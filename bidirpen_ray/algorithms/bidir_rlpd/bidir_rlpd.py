@@ -67,6 +67,7 @@ from bidirpen_ray.algorithms.bidir_rlpd.transition_table import (
 from bidirpen_ray.algorithms.bidir_sac.bidir_sac import BidirSAC, BidirSACConfig
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import policy_penalty_is_active
 from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.curriculum.callback import CurriculumCallback
 from bidirpen_ray.demos.maniskill_format import load_demos
 from bidirpen_ray.specs import DemoSpec
 
@@ -238,6 +239,7 @@ class BidirRLPD(BidirSAC):
         )
         self.demo_table = None
         self._update_credit = 0.0
+        self._stage_two = False
         if self.config.demo_fraction > 0 and self.config.demos is not None:
             from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_episodes_for
 
@@ -260,6 +262,37 @@ class BidirRLPD(BidirSAC):
                 spec.path,
                 len(self.demo_table),
             )
+
+    def curriculum_callback(self) -> CurriculumCallback | None:
+        """The driver's curriculum callback (None without a curriculum)."""
+        callbacks = self.callbacks if isinstance(self.callbacks, list) else [self.callbacks]
+        return next((c for c in callbacks if isinstance(c, CurriculumCallback)), None)
+
+    def maybe_enter_stage_two(self) -> bool:
+        """RFCL's switch (``curriculum.schedule: staged``): when the reverse stage is done, the
+        stage-1 replay joins the demos as offline data and the online table starts empty, so
+        stage 2's forward episodes are sampled symmetrically against everything stage 1 saw.
+        True on the step it happens."""
+        if self._stage_two:
+            return False
+        callback = self.curriculum_callback()
+        if callback is None or callback.stage != 2 or len(self.online_table) == 0:
+            return False
+        stage_one = self.online_table.sample_all()
+        offline = stage_one
+        if self.demo_table is not None:
+            demos = self.demo_table.sample_all()
+            offline = {c: np.concatenate([demos[c], stage_one[c]]) for c in demos}
+        self.demo_table = TransitionTable(len(offline[Columns.REWARDS]), seed=self.config.seed)
+        self.demo_table.add(offline)
+        self.online_table = TransitionTable(self.online_table.capacity, seed=self.config.seed)
+        self._stage_two = True
+        logger.info(
+            "RLPD stage 2: %d stage-1 transitions join the offline table (%d rows)",
+            len(stage_one[Columns.REWARDS]),
+            len(self.demo_table),
+        )
+        return True
 
     def demo_batch_size(self) -> int:
         """Demonstration transitions per train batch: round(demo_fraction · B)."""
@@ -310,6 +343,8 @@ class BidirRLPD(BidirSAC):
                 _return_metrics=True,
             )
         self.metrics.aggregate(env_runner_results, key=ENV_RUNNER_RESULTS)
+        # Before this step's rows go in, so the fresh online table is never empty.
+        self.maybe_enter_stage_two()
         with self.metrics.log_time((TIMERS, REPLAY_BUFFER_ADD_DATA_TIMER)):
             added = self.online_table.add(transition_columns(episodes, **self.policy_columns))
         env_steps = self.metrics.peek(

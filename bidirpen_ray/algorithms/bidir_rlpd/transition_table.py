@@ -170,6 +170,15 @@ class TransitionTable:
         index = self.rng.integers(self._size, size=n)
         return {name: values[index] for name, values in self._columns.items()}
 
+    def sample_all(self) -> dict[str, np.ndarray]:
+        """Every row held, oldest first (copies)."""
+        order = (
+            (self._next + np.arange(self._size)) % self.capacity
+            if self._size == self.capacity
+            else np.arange(self._size)
+        )
+        return {name: values[order] for name, values in self._columns.items()}
+
     def get_state(self) -> dict[str, Any]:
         return {
             "columns": {k: v[: self._size] for k, v in self._columns.items()},
