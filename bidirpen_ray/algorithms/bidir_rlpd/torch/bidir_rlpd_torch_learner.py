@@ -21,6 +21,13 @@ one ``update()`` call takes ``n`` steps. Per step:
 3. Polyak update of every target member after the step's optimizer steps (τ), so ``n`` steps in
    one call also make ``n`` target updates.
 
+Kept off the per-step path, measured with ``scripts/bench_sac_update.py`` (docs/benchmarks.md):
+RLlib's ``apply_gradients`` checks every gradient tensor with its own ``isfinite().all()`` (one
+synchronising check per parameter), here one check covers all of them; Polyak is one
+``torch._foreach_lerp_``; and the diagnostics (losses, Q statistics, batch shares -- all
+``window=1`` values, of which only the last survives the reduce) are logged on the last gradient
+step of each ``update()`` call only, with the step counters summed over the call.
+
 The paper's distillation objective ``KL(π_teacher ‖ π_θ) − λ P_total`` (§VI.B) is read as RLPD's
 RL objective on demonstration + online data: the demos play the teacher, entering through the
 symmetric batches; P_total enters through r' and the policy term.
@@ -28,6 +35,8 @@ symmetric batches; P_total enters through r' and the policy term.
 
 from __future__ import annotations
 
+import logging
+import math
 from typing import Any
 
 import torch
@@ -45,7 +54,6 @@ from ray.rllib.algorithms.sac.sac_learner import (
 )
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.learner.learner import POLICY_LOSS_KEY, Learner
-from ray.rllib.core.learner.utils import update_target_network
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.metrics import ALL_MODULES, NUM_TARGET_UPDATES
 from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
@@ -60,6 +68,14 @@ from bidirpen_ray.algorithms.bidir_sac.torch.bidir_sac_torch_learner import Bidi
 from bidirpen_ray.connectors.add_info_column_to_batch import IS_DEMO
 
 ALPHA_LOSS_KEY = "alpha_loss"
+logger = logging.getLogger(__name__)
+
+
+def polyak(main_net: torch.nn.Module, target_net: torch.nn.Module, tau: float) -> None:
+    """θ' ← (1 − τ) θ' + τ θ for every parameter, as one fused ``_foreach_lerp_`` (RLlib's
+    ``update_target_network`` makes a state-dict copy per call)."""
+    with torch.no_grad():
+        torch._foreach_lerp_(list(target_net.parameters()), list(main_net.parameters()), tau)
 
 
 def subset_min_target(
@@ -80,6 +96,28 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         super().build()
         self.gradient_steps = 0
         self._update_actor = True
+        #: Gradient steps left in the current ``update()`` call (diagnostics on the last one).
+        self._steps_left = 0
+        self._call_counts = {"critic": 0, "actor": 0}
+        self._last_actor_stats: dict[str, Any] = {}
+        self._target_updates = 0
+
+    @override(BidirSACTorchLearner)
+    def update(self, *args: Any, **kwargs: Any) -> Any:
+        """RLlib's ``Learner.update``, knowing how many minibatch steps the call makes."""
+        size = kwargs.get("minibatch_size")
+        data = kwargs.get("training_data")
+        batch = kwargs.get("batch")
+        if batch is None and data is not None:
+            batch = data.batch
+        count = len(batch) if batch is not None else 0
+        self._steps_left = math.ceil(count / size) if size and count else 1
+        self._call_counts = {"critic": 0, "actor": 0}
+        return super().update(*args, **kwargs)
+
+    @property
+    def _log_now(self) -> bool:
+        return self._steps_left <= 1
 
     @override(BidirSACTorchLearner)
     def configure_optimizers_for_module(self, module_id: ModuleID, config: Any = None) -> None:
@@ -124,7 +162,6 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         self.gradient_steps += 1
         self._update_actor = self.gradient_steps % int(config.actor_update_every) == 0
         alpha = torch.exp(self.curr_log_alpha[module_id])
-        log = self.metrics.log_dict
 
         # 1. Critic: REDQ target from a random subset of the target ensemble.
         q_all = fwd_out[QF_ENSEMBLE_PREDS]  # [E, B, A] discrete, [E, B] continuous
@@ -151,6 +188,22 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
             squared = batch["weights"].to(q_taken.dtype) * squared
         critic_loss = squared.mean()
         self._temp_losses[(module_id, QF_LOSS_KEY)] = critic_loss
+        self._call_counts["critic"] += 1
+        self._call_counts["actor"] += int(self._update_actor)
+        if self._log_now:
+            self._log_critic_step(module_id, batch, q_taken, target, critic_loss)
+        if not self._update_actor:
+            return critic_loss
+        return critic_loss + self._actor_and_alpha_losses(module_id, module, batch, fwd_out)
+
+    def _log_critic_step(
+        self,
+        module_id: ModuleID,
+        batch: dict[str, Any],
+        q_taken: torch.Tensor,
+        target: torch.Tensor,
+        critic_loss: torch.Tensor,
+    ) -> None:
         critic_stats = {
             QF_LOSS_KEY: critic_loss,
             QF_MEAN_KEY: q_taken.mean(),
@@ -160,12 +213,23 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         }
         if IS_DEMO in batch:
             critic_stats[metrics.RLPD_BATCH_DEMO_FRACTION] = batch[IS_DEMO].float().mean()
-        log(critic_stats, key=module_id, window=1)
-        self.metrics.log_value((module_id, metrics.RLPD_CRITIC_UPDATES), 1, reduce="lifetime_sum")
-        if not self._update_actor:
-            return critic_loss
+        self.metrics.log_dict(critic_stats, key=module_id, window=1)
+        for name, key in (
+            ("critic", metrics.RLPD_CRITIC_UPDATES),
+            ("actor", metrics.RLPD_ACTOR_UPDATES),
+        ):
+            if self._call_counts[name]:
+                self.metrics.log_value(
+                    (module_id, key), self._call_counts[name], reduce="lifetime_sum"
+                )
+        self._call_counts = {"critic": 0, "actor": 0}
 
-        # 2. Actor on the ensemble mean, plus §VI.E's policy penalty; then the temperature.
+    def _actor_and_alpha_losses(
+        self, module_id: ModuleID, module: Any, batch: dict[str, Any], fwd_out: dict[str, Any]
+    ) -> TensorType:
+        """2. Actor on the ensemble mean, plus §VI.E's policy penalty; then the temperature."""
+        alpha = torch.exp(self.curr_log_alpha[module_id])
+        q_all = fwd_out[QF_ENSEMBLE_PREDS]
         if module.discrete:
             probs, log_probs = fwd_out[ACTION_PROBS], fwd_out[ACTION_LOG_PROBS]
             q_mean = q_all.mean(0).detach()
@@ -181,25 +245,21 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
             term = self.continuous_policy_penalty_term(batch, logits)
         if term is not None:
             policy_loss = policy_loss + term
-            log({metrics.SAC_POLICY_PENALTY: term}, key=module_id, window=1)
         alpha_loss = -torch.mean(
             self.curr_log_alpha[module_id] * (logp.detach() + self.target_entropy[module_id])
         )
         self._temp_losses[(module_id, POLICY_LOSS_KEY)] = policy_loss
         self._temp_losses[(module_id, ALPHA_LOSS_KEY)] = alpha_loss
-        log(
-            {
-                POLICY_LOSS_KEY: policy_loss,
-                ALPHA_LOSS_KEY: alpha_loss,
-                "alpha_value": alpha[0],
-                "target_entropy": self.target_entropy[module_id],
-                LOGPS_KEY: logp.mean(),
-            },
-            key=module_id,
-            window=1,
-        )
-        self.metrics.log_value((module_id, metrics.RLPD_ACTOR_UPDATES), 1, reduce="lifetime_sum")
-        return critic_loss + policy_loss + alpha_loss
+        self._last_actor_stats = {
+            POLICY_LOSS_KEY: policy_loss.detach(),
+            ALPHA_LOSS_KEY: alpha_loss.detach(),
+            "alpha_value": alpha[0].detach(),
+            "target_entropy": self.target_entropy[module_id],
+            LOGPS_KEY: logp.detach().mean(),
+        }
+        if term is not None:
+            self._last_actor_stats[metrics.SAC_POLICY_PENALTY] = term.detach()
+        return policy_loss + alpha_loss
 
     @override(BidirSACTorchLearner)
     def compute_loss_for_module(
@@ -211,7 +271,12 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         fwd_out: dict[str, TensorType],
     ) -> TensorType:
         loss = self.rlpd_loss(module_id=module_id, config=config, batch=batch, fwd_out=fwd_out)
-        self._log_direction_metrics(module_id, batch, fwd_out)
+        if self._log_now:
+            self._log_direction_metrics(module_id, batch, fwd_out)
+            if self._last_actor_stats:
+                self.metrics.log_dict(self._last_actor_stats, key=module_id, window=1)
+                self._last_actor_stats = {}
+        self._steps_left -= 1
         return loss
 
     @override(BidirSACTorchLearner)
@@ -241,13 +306,37 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
 
     @override(BidirSACTorchLearner)
     def apply_gradients(self, gradients_dict: ParamDict) -> None:
-        """The optimizer steps, then this step's Polyak update of the target ensemble."""
-        super().apply_gradients(gradients_dict)
+        """The optimizer steps, then this step's Polyak update of the target ensemble.
+
+        RLlib's version checks each gradient with its own ``isfinite().all()``; here one check
+        over all gradient norms decides, with RLlib's semantics: non-finite gradients are
+        zeroed (``torch_skip_nan_gradients`` off) or the step is skipped (on). Learning-rate
+        schedules take RLlib's own path.
+        """
+        if self._lr_scheduler_classes is not None:
+            super().apply_gradients(gradients_dict)
+        else:
+            grads = list(gradients_dict.values())
+            finite = bool(torch.isfinite(torch.stack(torch._foreach_norm(grads))).all())
+            if not finite and self.config.torch_skip_nan_gradients:
+                logger.warning("non-finite gradients: this gradient step is skipped")
+                return
+            for pid, grad in gradients_dict.items():
+                self._params[pid].grad = grad if finite else torch.nan_to_num(grad)
+            for module_id, optimizer_names in self._module_optimizers.items():
+                for optimizer_name in optimizer_names:
+                    self.get_optimizer(module_id, optimizer_name).step()
         for module_id, module in self.module._rl_modules.items():
             tau = self.config.get_config_for_module(module_id).tau
             for main_net, target_net in module.unwrapped().get_target_network_pairs():
-                update_target_network(main_net=main_net, target_net=target_net, tau=tau)
-            self.metrics.log_value((module_id, NUM_TARGET_UPDATES), 1, reduce="lifetime_sum")
+                polyak(main_net, target_net, tau)
+            if self._log_now:
+                self.metrics.log_value(
+                    (module_id, NUM_TARGET_UPDATES), self._target_updates + 1, reduce="lifetime_sum"
+                )
+                self._target_updates = 0
+            else:
+                self._target_updates += 1
 
     @override(BidirSACTorchLearner)
     def after_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
