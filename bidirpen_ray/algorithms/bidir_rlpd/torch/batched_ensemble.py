@@ -115,7 +115,7 @@ class BatchedEnsembleMLP(nn.Module):
                 scale, shift = self.norm_weights[i], self.norm_biases[i]
                 if detach_params:
                     scale, shift = scale.detach(), shift.detach()
-                x = F.layer_norm(x, x.shape[-1:]) * scale + shift
+                x = torch.addcmul(shift, F.layer_norm(x, x.shape[-1:]), scale)
             x = self._act(x)
         return x
 
