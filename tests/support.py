@@ -105,6 +105,9 @@ def mlflow_server(root: Path) -> Iterator[str]:
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
         start_new_session=True,
+        # MLflow's job runners (8 background processes the tests never use) took the server's
+        # start past 90 s and its stop past 30 s on a loaded 2-core host; 17 s / 2 s without.
+        env={**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"},
     )
     uri = f"http://127.0.0.1:{port}"
     deadline = time.monotonic() + 90

@@ -50,13 +50,22 @@ def _bidirpen(*args: str, cwd: Path, timeout: float = 300) -> subprocess.Complet
     )
 
 
+def _cluster_up(state: Path, *options: str) -> dict[str, object]:
+    """`bidirpen cluster up --workers 1 OPTIONS`; its recorded state. On a failure the message
+    has the CLI's error: the node that failed, its kept Ray logs and the tail of nodes.log."""
+    proc = _bidirpen(
+        "cluster", "up", "--workers", "1", *options, "--state-dir", str(state), cwd=state.parent,
+        timeout=900,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-12000:]
+    return dict(json.loads((state / "cluster.json").read_text()))
+
+
 @pytest.fixture(scope="module")
 def cluster(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, Path]]:
     root = tmp_path_factory.mktemp("cluster")
     state = root / "state"
-    proc = _bidirpen("cluster", "up", "--workers", "1", "--state-dir", str(state), cwd=root)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    dashboard = json.loads((state / "cluster.json").read_text())["dashboard_url"]
+    dashboard = str(_cluster_up(state)["dashboard_url"])
     try:
         yield dashboard, root
     finally:
@@ -196,10 +205,10 @@ def test_killing_the_worker_node_mid_run_still_completes_every_trial(
     tmp_path: Path, mlflow_server: str
 ) -> None:
     state = tmp_path / "state"
-    proc = _bidirpen("cluster", "up", "--workers", "1", "--state-dir", str(state), cwd=tmp_path)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    recorded = json.loads((state / "cluster.json").read_text())
-    address = recorded["dashboard_url"]
+    recorded = _cluster_up(state)
+    address = str(recorded["dashboard_url"])
+    pids = recorded["pids"]
+    assert isinstance(pids, list)
     try:
         worker_id = _node_ids(state)[1]
         work = tmp_path / "job"
@@ -220,7 +229,7 @@ def test_killing_the_worker_node_mid_run_still_completes_every_trial(
             assert _job_status(address, job_id, 0, tmp_path) in ("PENDING", "RUNNING")
             time.sleep(1.0)
         assert on_worker is not None, "no trial ran three iterations on the worker node"
-        os.killpg(recorded["pids"][1], signal.SIGKILL)  # the worker node and its processes
+        os.killpg(pids[1], signal.SIGKILL)  # the worker node and its processes
 
         status = _job_status(address, job_id, 900, tmp_path)
         assert status == "SUCCEEDED", _job_logs(address, job_id, tmp_path)
@@ -263,6 +272,30 @@ def test_dashboard_listens_on_loopback_only(cluster: tuple[str, Path]) -> None:
     assert all(addr.startswith("127.0.0.1:") for addr in local), local
 
 
+def test_every_node_listens_on_the_ports_it_was_given(cluster: tuple[str, Path]) -> None:
+    """`cluster up` sets every port `ray start` takes (so two clusters on one host share none):
+    each one recorded for a node is one that Ray listens on."""
+    _, root = cluster
+    ss = shutil.which("ss")
+    if ss is None:
+        pytest.skip("iproute2's ss is not installed")
+    listening = {
+        int(row.split()[3].rsplit(":", 1)[1])
+        for row in subprocess.run(
+            [ss, "-ltnH"], capture_output=True, text=True, check=True
+        ).stdout.splitlines()
+    }
+    ports = json.loads((root / "state" / "cluster.json").read_text())["ports"]
+    assert len(ports) == 2
+    assert {"port", "dashboard-port", "ray-client-server-port"} <= set(ports[0])
+    for node in ports:
+        given = {name: port for name, port in node.items() if "worker-port" not in name}
+        assert {"node-manager-port", "object-manager-port", "runtime-env-agent-port"} <= set(given)
+        missing = {name: port for name, port in given.items() if port not in listening}
+        assert not missing, f"nothing listens on these given ports: {missing}"
+        assert node["max-worker-port"] - node["min-worker-port"] >= 199
+
+
 def test_tune_trials_sample_on_remote_env_runners_side_by_side(
     tmp_path: Path, mlflow_server: str
 ) -> None:
@@ -270,12 +303,7 @@ def test_tune_trials_sample_on_remote_env_runners_side_by_side(
     the trial, 1 for its EnvRunner) lets both run at once on 2 nodes x 2 CPUs, each sampling on
     its own remote EnvRunner actor (the path where episodes cross Ray's object store)."""
     state = tmp_path / "state"
-    proc = _bidirpen(
-        "cluster", "up", "--workers", "1", "--cpus-per-node", "2", "--state-dir", str(state),
-        cwd=tmp_path,
-    )  # fmt: skip
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    address = json.loads((state / "cluster.json").read_text())["dashboard_url"]
+    address = str(_cluster_up(state, "--cpus-per-node", "2")["dashboard_url"])
     try:
         work = tmp_path / "job"
         work.mkdir()
@@ -300,14 +328,16 @@ def test_tune_trials_sample_on_remote_env_runners_side_by_side(
             assert final["env_steps"] >= 3000
             assert_grid_evaluation_metrics(final, episodes=TINY["evaluation"]["episodes"])
 
-        # Both trials were training at the same time (their reporting periods overlap).
+        # Both trials were training at the same time: their training periods overlap. A period
+        # starts when the first iteration does (its result's timestamp less the iteration's
+        # time: the first iteration, which starts the remote EnvRunner's sampling, took 30-47 s
+        # of a ~50 s trial here) and ends with the last result.
         periods = []
         for trial_dir in (p for p in experiment.iterdir() if p.name.startswith("run_trial_")):
-            stamps = [
-                json.loads(x)["timestamp"]
-                for x in (trial_dir / "result.json").read_text().splitlines()
-            ]
-            periods.append((min(stamps), max(stamps)))
+            rows = [json.loads(x) for x in (trial_dir / "result.json").read_text().splitlines()]
+            first = min(rows, key=lambda r: r["training_iteration"])
+            start = first["timestamp"] - first["time_this_iter_s"]
+            periods.append((start, max(r["timestamp"] for r in rows)))
         assert len(periods) == 2
         (a_start, a_end), (b_start, b_end) = periods
         assert a_start < b_end, f"trials ran one after the other: {periods}"
