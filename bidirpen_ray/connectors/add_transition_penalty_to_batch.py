@@ -99,7 +99,9 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
                 self.add_n_batch_items(
                     batch,
                     OPTIMAL_ACTIONS,
-                    items_to_add=self._optimal_masks(start_infos),
+                    items_to_add=stack_start_infos(
+                        start_infos, OPTIMAL_ACTIONS, (self.num_actions,), bool, "A*_s from the env"
+                    ),
                     num_items=n,
                     single_agent_episode=episode,
                 )
@@ -107,45 +109,39 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
                 self.add_n_batch_items(
                     batch,
                     REFERENCE_ACTION,
-                    items_to_add=self._reference_actions(start_infos),
+                    items_to_add=stack_start_infos(
+                        start_infos,
+                        REFERENCE_ACTION,
+                        (self.action_dim,),
+                        np.float32,
+                        "a*_t from the demos (penalty on, a demo file)",
+                    ),
                     num_items=n,
                     single_agent_episode=episode,
                 )
         return batch
 
-    def _reference_actions(self, infos: list[dict[str, Any]]) -> np.ndarray:
-        out = np.zeros((len(infos), int(self.action_dim or 0)), dtype=np.float32)
-        for i, info in enumerate(infos):
-            if info_keys.REFERENCE_ACTION not in info:
-                raise ValueError(
-                    f"a replayed transition's start info has no {info_keys.REFERENCE_ACTION!r} "
-                    f"(keys: {sorted(info)}); the continuous SAC policy penalty (§VI.E) needs "
-                    "a*_t from the demos (penalty on, a demo file). Set "
-                    "algorithm.sac.policy_penalty: false to keep the reward term only"
-                )
-            value = np.asarray(info[info_keys.REFERENCE_ACTION], dtype=np.float32)
-            if value.shape != (self.action_dim,):
-                raise ValueError(
-                    f"{info_keys.REFERENCE_ACTION!r} must have shape ({self.action_dim},), "
-                    f"got {value.shape}"
-                )
-            out[i] = value
-        return out
 
-    def _optimal_masks(self, infos: list[dict[str, Any]]) -> np.ndarray:
-        masks = np.zeros((len(infos), int(self.num_actions or 0)), dtype=bool)
-        for i, info in enumerate(infos):
-            if info_keys.OPTIMAL_ACTIONS not in info:
-                raise ValueError(
-                    f"a replayed transition's start info has no {info_keys.OPTIMAL_ACTIONS!r} "
-                    f"(keys: {sorted(info)}); the SAC policy penalty (§VI.E) needs A*_s from the "
-                    "env. Use an env that reports it, or set algorithm.sac.policy_penalty: false"
-                )
-            mask = np.asarray(info[info_keys.OPTIMAL_ACTIONS], dtype=bool)
-            if mask.shape != (self.num_actions,):
-                raise ValueError(
-                    f"{info_keys.OPTIMAL_ACTIONS!r} must have shape ({self.num_actions},), "
-                    f"got {mask.shape}"
-                )
-            masks[i] = mask
-        return masks
+def stack_start_infos(
+    infos: list[dict[str, Any]], key: str, shape: tuple[int, ...], dtype: Any, source: str
+) -> np.ndarray:
+    """``info[key]`` of every transition's start info, stacked ``[len(infos), *shape]``: the
+    inputs of the §VI.E policy term (A*_s masks, a*_t reference actions).
+
+    Raises:
+        ValueError: an info lacks ``key`` (the message names ``source``, where it comes from)
+            or holds a value of another shape.
+    """
+    out = np.zeros((len(infos), *shape), dtype=dtype)
+    for i, info in enumerate(infos):
+        if key not in info:
+            raise ValueError(
+                f"a transition's start info has no {key!r} (keys: {sorted(info)}); the SAC "
+                f"policy penalty (§VI.E) needs {source}. Use an env and demos that report it, "
+                "or set algorithm.sac.policy_penalty: false to keep the reward term only"
+            )
+        value = np.asarray(info[key], dtype=dtype)
+        if value.shape != shape:
+            raise ValueError(f"{key!r} must have shape {shape}, got {value.shape}")
+        out[i] = value
+    return out

@@ -30,10 +30,14 @@ from ray.rllib.core.columns import Columns
 
 from bidirpen_ray import info_keys
 from bidirpen_ray.connectors.add_info_column_to_batch import IS_DEMO, IS_REVERSE
-from bidirpen_ray.connectors.add_transition_penalty_to_batch import OPTIMAL_ACTIONS, STEP_PENALTY
+from bidirpen_ray.connectors.add_transition_penalty_to_batch import (
+    OPTIMAL_ACTIONS,
+    REFERENCE_ACTION,
+    STEP_PENALTY,
+    stack_start_infos,
+)
 
-#: Batch column: a*_t of each transition's start state (continuous §VI.E policy term).
-REFERENCE_ACTION = info_keys.REFERENCE_ACTION
+__all__ = ["REFERENCE_ACTION", "TransitionTable", "transition_columns"]
 
 
 def transition_columns(
@@ -78,34 +82,16 @@ def transition_columns(
             ),
         }
         if optimal_actions is not None:
-            columns[OPTIMAL_ACTIONS] = _stack_info(
-                infos[:-1], info_keys.OPTIMAL_ACTIONS, (optimal_actions,), bool
+            columns[OPTIMAL_ACTIONS] = stack_start_infos(
+                infos[:-1], OPTIMAL_ACTIONS, (optimal_actions,), bool, "A*_s from the env"
             )
         if reference_action is not None:
-            columns[REFERENCE_ACTION] = _stack_info(
-                infos[:-1], info_keys.REFERENCE_ACTION, (reference_action,), np.float32
+            columns[REFERENCE_ACTION] = stack_start_infos(
+                infos[:-1], REFERENCE_ACTION, (reference_action,), np.float32, "a*_t from the demos"
             )
         for name, values in columns.items():
             parts.setdefault(name, []).append(values)
     return {name: np.concatenate(values) for name, values in parts.items()}
-
-
-def _stack_info(
-    infos: Sequence[Mapping[str, Any]], key: str, shape: tuple[int, ...], dtype: Any
-) -> np.ndarray:
-    out = np.zeros((len(infos), *shape), dtype=dtype)
-    for i, info in enumerate(infos):
-        if key not in info:
-            raise ValueError(
-                f"a transition's start info has no {key!r} (keys: {sorted(info)}); the §VI.E "
-                "policy term needs it from the env. Use an env that reports it, or set "
-                "algorithm.sac.policy_penalty: false"
-            )
-        value = np.asarray(info[key], dtype=dtype)
-        if value.shape != shape:
-            raise ValueError(f"{key!r} must have shape {shape}, got {value.shape}")
-        out[i] = value
-    return out
 
 
 class TransitionTable:

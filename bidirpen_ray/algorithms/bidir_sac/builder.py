@@ -25,23 +25,31 @@ def sac_model_config(exp: ExperimentConfig) -> dict[str, Any]:
     return dataclasses.asdict(base)
 
 
+def shared_sac_settings(exp: ExperimentConfig, replay_buffer_type: str) -> dict[str, Any]:
+    """``SACConfig.training`` kwargs from ``exp.algorithm.sac`` and ``gamma`` -- what every
+    SAC-family config (ours and RLlib's stock one) takes from the experiment."""
+    sac = exp.algorithm.sac
+    return {
+        "gamma": exp.algorithm.gamma,
+        "actor_lr": sac.actor_lr,
+        "critic_lr": sac.critic_lr,
+        "alpha_lr": sac.alpha_lr,
+        "initial_alpha": sac.initial_alpha,
+        "target_entropy": sac.target_entropy,
+        "tau": sac.tau,
+        "n_step": sac.n_step,
+        "train_batch_size_per_learner": sac.train_batch_size,
+        "replay_buffer_config": {"type": replay_buffer_type, "capacity": sac.replay_capacity},
+        "num_steps_sampled_before_learning_starts": sac.learning_starts,
+        "training_intensity": sac.training_intensity,
+    }
+
+
 def sac_training(config: ConfigT, exp: ExperimentConfig) -> ConfigT:
     """Apply ``exp.algorithm.sac`` (§VI.E; paper defaults §V) and the learner's spec."""
-    sac = exp.algorithm.sac
     config.training(
-        gamma=exp.algorithm.gamma,
-        actor_lr=sac.actor_lr,
-        critic_lr=sac.critic_lr,
-        alpha_lr=sac.alpha_lr,
-        initial_alpha=sac.initial_alpha,
-        target_entropy=sac.target_entropy,
-        tau=sac.tau,
-        n_step=sac.n_step,
-        train_batch_size_per_learner=sac.train_batch_size,
-        replay_buffer_config={"type": EPISODE_REPLAY_BUFFER, "capacity": sac.replay_capacity},
-        num_steps_sampled_before_learning_starts=sac.learning_starts,
-        training_intensity=sac.training_intensity,
-        policy_penalty=sac.policy_penalty,
+        **shared_sac_settings(exp, EPISODE_REPLAY_BUFFER),
+        policy_penalty=exp.algorithm.sac.policy_penalty,
     )
     config.rl_module(model_config=sac_model_config(exp))
     config.learners(learner_config_dict=learner_config_dict(exp))

@@ -79,7 +79,14 @@ def sac_policy_penalty(
     unused = penalties.expected_unused_action_off_reference(
         action_probs, optimal_mask, c_unused=penalty.c_unused
     )
-    # P_D = ω_dev · 0 + ω_unused · E_π[u]: the deviation share is constant in π (module docstring).
+    return _weighted_unused_term(unused, is_reverse, penalty)
+
+
+def _weighted_unused_term(
+    unused: torch.Tensor, is_reverse: torch.Tensor, penalty: PenaltySpec
+) -> torch.Tensor:
+    """ρ · P_total with P_D = ω_dev · 0 + ω_unused · E_π[u]: the deviation share is constant in
+    π (module docstring)."""
     p_direction = penalties.direction_penalty(
         torch.zeros_like(unused),
         unused,
@@ -163,17 +170,4 @@ def continuous_sac_policy_penalty(
     off = squashed_gaussian_off_box_probability(
         dist_inputs, reference_action, penalty.action_tolerance, low, high
     )
-    unused = penalty.c_unused * off
-    p_direction = penalties.direction_penalty(
-        torch.zeros_like(unused),
-        unused,
-        omega_dev=penalty.omega_dev,
-        omega_unused=penalty.omega_unused,
-    )
-    p_total = penalties.bidirectional_total(
-        p_direction,
-        is_reverse.to(device=unused.device).bool(),
-        omega_f=penalty.omega_f,
-        omega_r=penalty.omega_r,
-    )
-    return penalty.rho * p_total
+    return _weighted_unused_term(penalty.c_unused * off, is_reverse, penalty)

@@ -13,7 +13,7 @@ from __future__ import annotations
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 from ray.rllib.algorithms.sac import SACConfig
 
-from bidirpen_ray.algorithms.bidir_sac.builder import sac_model_config
+from bidirpen_ray.algorithms.bidir_sac.builder import sac_model_config, shared_sac_settings
 from bidirpen_ray.config.schema import ExperimentConfig
 
 #: RLlib's default replay for SAC (``SACConfig().replay_buffer_config["type"]`` in 2.60).
@@ -23,20 +23,6 @@ STOCK_REPLAY_BUFFER = "PrioritizedEpisodeReplayBuffer"
 def rllib_sac_config(exp: ExperimentConfig) -> AlgorithmConfig:
     """Stock ``SACConfig`` with the experiment's shared SAC settings; the bridge adds the env,
     runners, callbacks and seed."""
-    sac = exp.algorithm.sac
-    config = SACConfig().training(
-        gamma=exp.algorithm.gamma,
-        actor_lr=sac.actor_lr,
-        critic_lr=sac.critic_lr,
-        alpha_lr=sac.alpha_lr,
-        initial_alpha=sac.initial_alpha,
-        target_entropy=sac.target_entropy,
-        tau=sac.tau,
-        n_step=sac.n_step,
-        train_batch_size_per_learner=sac.train_batch_size,
-        replay_buffer_config={"type": STOCK_REPLAY_BUFFER, "capacity": sac.replay_capacity},
-        num_steps_sampled_before_learning_starts=sac.learning_starts,
-        training_intensity=sac.training_intensity,
-    )
+    config = SACConfig().training(**shared_sac_settings(exp, STOCK_REPLAY_BUFFER))
     config.rl_module(model_config=sac_model_config(exp))
     return config

@@ -131,17 +131,7 @@ class BidirSACTorchLearner(SACTorchLearner):
             module_id=module_id, config=config, batch=batch, fwd_out=fwd_out
         )
         term = self.policy_penalty_term(batch, fwd_out[ACTION_PROBS])
-        if term is None:
-            return total_loss
-        # The actor's own loss (its optimizer reads it in compute_gradients) gets J_π's P_total.
-        policy_loss = self._temp_losses[(module_id, POLICY_LOSS_KEY)] + term
-        self._temp_losses[(module_id, POLICY_LOSS_KEY)] = policy_loss
-        self.metrics.log_dict(
-            {POLICY_LOSS_KEY: policy_loss, metrics.SAC_POLICY_PENALTY: term},
-            key=module_id,
-            window=1,
-        )
-        return total_loss + term
+        return self._with_policy_term(module_id, total_loss, term)
 
     @override(SACTorchLearner)
     def _compute_loss_for_module_continuous(
@@ -156,6 +146,13 @@ class BidirSACTorchLearner(SACTorchLearner):
             module_id=module_id, config=config, batch=batch, fwd_out=fwd_out
         )
         term = self.continuous_policy_penalty_term(batch, fwd_out[Columns.ACTION_DIST_INPUTS])
+        return self._with_policy_term(module_id, total_loss, term)
+
+    def _with_policy_term(
+        self, module_id: ModuleID, total_loss: TensorType, term: torch.Tensor | None
+    ) -> TensorType:
+        """Add J_π's P_total (§VI.E) to the actor's own loss (its optimizer reads it in
+        ``compute_gradients``) and to the total; unchanged where the term is inactive."""
         if term is None:
             return total_loss
         policy_loss = self._temp_losses[(module_id, POLICY_LOSS_KEY)] + term
