@@ -258,8 +258,10 @@ def test_rlpd_on_pickcube_trains_on_demo_and_online_rows_of_both_directions(
         assert set(np.unique(online[IS_REVERSE]).tolist()) == {0.0, 1.0}
         assert online[IS_DEMO].max() == 0.0
         critic_steps = learner["rlpd/critic_updates"]
-        # UTD 0.5 from learning_starts on (the remainder carried): ±1 step of rounding.
-        assert abs(critic_steps - 0.5 * (len(algo.online_table) - 200)) <= 2 + 0.5 * 2 * 1
+        # UTD 0.5 per env step from the training step that crossed learning_starts (its own
+        # 2 samples included) on; the carried remainder is below 1 step.
+        owed = 0.5 * (len(algo.online_table) - 200)
+        assert owed - 1 <= critic_steps <= owed + 1.5
         assert learner["rlpd/actor_updates"] == critic_steps // 2
         assert learner["rlpd/batch_demo_fraction"] == pytest.approx(0.5)
         assert np.isfinite(learner["qf_loss"])

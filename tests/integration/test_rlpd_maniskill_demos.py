@@ -1,8 +1,8 @@
-"""RLPD's offline buffer from motion-planning demos, against the real CPU simulator (§VI.B).
+"""RLPD's offline demo episodes from motion-planning demos, against the real CPU simulator (§VI.B).
 
 Needs ManiSkill with a working Vulkan device (`bash scripts/setup.sh --maniskill`). Two PushCube-v1
 demos are planned and converted to ``pd_joint_delta_pos`` here (~15 s); PickCube-v1 uses the
-session's demo fixture. Each buffer episode is then replayed in the training env from its seed:
+session's demo fixture. Each demo episode is then replayed in the training env from its seed:
 its observations, φ(s), rewards and end must be the env's own.
 """
 
@@ -17,7 +17,7 @@ import pytest
 pytest.importorskip("mani_skill")
 
 from bidirpen_ray import info_keys
-from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_replay_buffer
+from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_episodes_for
 from bidirpen_ray.config.schema import PenaltyConfig
 from bidirpen_ray.demos.maniskill_format import DemoFileError, load_demos
 from bidirpen_ray.demos.motion_planning import generate_demos
@@ -47,28 +47,27 @@ def _fresh_env(task: str) -> Any:
 
 
 @pytest.mark.parametrize("task", ["PushCube-v1", "PickCube-v1"])
-def test_demo_buffer_is_what_the_training_env_returns(
+def test_demo_episodes_are_what_the_training_env_returns(
     task: str, request: pytest.FixtureRequest
 ) -> None:
     path = request.getfixturevalue("pushcube_demos" if task == "PushCube-v1" else "pickcube_demos")
     demos = load_demos(path, env_id=task)
     env = _fresh_env(task)
     try:
-        buffer = demo_replay_buffer(
-            demos, 2, PENALTY, env.observation_space, env.action_space, env_config=_env_config(task)
+        made = demo_episodes_for(
+            demos, 2, PENALTY, env.observation_space, env.action_space, _env_config(task)
         )
-        episodes = sorted(buffer.episodes, key=lambda e: e.get_infos(0)[info_keys.DEMO_ID])
+        episodes = sorted(made, key=lambda e: e.get_infos(0)[info_keys.DEMO_ID])
         # Cut after the first success (the env terminates there).
         first_success = [np.flatnonzero(np.asarray(t.success))[0] for t in demos.trajectories[:2]]
         assert [len(e) for e in episodes] == [int(k) + 1 for k in first_success]
-        assert buffer.get_num_timesteps() == sum(len(e) for e in episodes)
         # obs[0] is the env's reset observation (all resets before any step: no stale contacts).
         for episode, traj in zip(episodes, demos.trajectories, strict=False):
             np.testing.assert_array_equal(env.reset(seed=traj.seed)[0], episode.get_observations(0))
     finally:
         env.close()
     # Replayed in file order from a fresh env (the recording's history: ManiSkill's CPU sim
-    # carries contact state across resets), the env returns the buffer's observations. Measured
+    # carries contact state across resets), the env returns the episodes' observations. Measured
     # max abs difference: 0 in a process of its own, up to 1.1e-5 (joint velocities) in this
     # test session; each demo in a fresh env of its own drifts by up to 0.008 (PickCube) and
     # 0.18 (PushCube) once contacts begin, while a misaligned or reordered observation is off by
@@ -108,4 +107,4 @@ def test_demos_of_another_controller_are_refused_by_the_real_env(pickcube_demo_d
     finally:
         env.close()
     with pytest.raises(DemoFileError, match=r"'pd_joint_pos', but the training env's controller"):
-        demo_replay_buffer(demos, 1, None, *spaces, env_config=config)
+        demo_episodes_for(demos, 1, None, *spaces, config)

@@ -9,7 +9,7 @@ import pytest
 from gymnasium import spaces
 
 from bidirpen_ray.algorithms.bidir_ppo.target_policy import demo_pairs, fit_target_policy
-from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_replay_buffer, demo_to_episode
+from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_episodes_for, demo_to_episode
 from bidirpen_ray.config import load_config
 from bidirpen_ray.demos.grid_demos import write_grid_demos
 from bidirpen_ray.demos.maniskill_format import DemoDataset, DemoFileError, load_demos
@@ -106,9 +106,9 @@ def test_rlpd_demo_rewards_are_shaped_by_the_same_penalty(
 def test_rlpd_buffer_holds_exactly_the_first_demos(
     demos: DemoDataset, env_spaces: tuple, tmp_path: Path
 ) -> None:
-    buffer = demo_replay_buffer(demos, 3, None, *env_spaces)
-    assert buffer.get_num_timesteps() == sum(t.length for t in demos.trajectories[:3])
+    episodes = demo_episodes_for(demos, 3, None, *env_spaces)
+    assert sum(len(e) for e in episodes) == sum(t.length for t in demos.trajectories[:3])
     with pytest.raises(DemoFileError, match=r"algorithm\.rlpd\.num_demos"):
-        demo_replay_buffer(demos, 5, None, *env_spaces)
+        demo_episodes_for(demos, 5, None, *env_spaces)
     with pytest.raises(DemoFileError, match="discrete"):
-        demo_replay_buffer(demos, 1, None, env_spaces[0], spaces.Box(-1.0, 1.0, (2,)))
+        demo_episodes_for(demos, 1, None, env_spaces[0], spaces.Box(-1.0, 1.0, (2,)))

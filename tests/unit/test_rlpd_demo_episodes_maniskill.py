@@ -19,7 +19,6 @@ from bidirpen_ray import info_keys
 from bidirpen_ray.algorithms.bidir_rlpd import maniskill_demo_episodes
 from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import (
     demo_episodes_for,
-    demo_replay_buffer,
     shaped_episode,
 )
 from bidirpen_ray.algorithms.bidir_rlpd.maniskill_demo_episodes import (
@@ -198,7 +197,7 @@ def test_coverage_needs_discrete_actions() -> None:
         _episode(_traj(), PenaltyConfig(rho=RHO, unused_mode="coverage").spec())
 
 
-# -- the buffer, with a fake training env ------------------------------------------------------
+# -- the demo episodes, with a fake training env ----------------------------------------------
 
 
 #: The fake env's reset observations differ from the recorded obs[0] by this (a contact flag).
@@ -261,23 +260,21 @@ def fake_env(monkeypatch: pytest.MonkeyPatch) -> Any:
     return install
 
 
-def _buffer(demos: DemoDataset, num_demos: int = 2, penalty: Any = None) -> Any:
-    return demo_replay_buffer(
-        demos, num_demos, penalty, OBS_SPACE, ACT_SPACE, env_config=ENV_CONFIG
-    )
+def _episodes(demos: DemoDataset, num_demos: int = 2, penalty: Any = None) -> Any:
+    return demo_episodes_for(demos, num_demos, penalty, OBS_SPACE, ACT_SPACE, ENV_CONFIG)
 
 
-def test_buffer_holds_the_kept_transitions_of_the_first_demos(fake_env: Any) -> None:
+def test_episodes_hold_the_kept_transitions_of_the_first_demos(fake_env: Any) -> None:
     demos = _dataset(_traj(0, success_from=3), _traj(1, success_from=5), _traj(2))
     made = fake_env(demos)
-    buffer = _buffer(demos, 2, OFF_REFERENCE)
-    assert buffer.get_num_timesteps() == 4 + 6
+    episodes = _episodes(demos, 2, OFF_REFERENCE)
+    assert sum(len(e) for e in episodes) == 4 + 6
     assert made["env"].feature_calls == 2
     assert made["env"].steps == 2
     assert FakeManiSkillEnv.closed
-    rewards = sorted(float(r) for ep in buffer.episodes for r in ep.get_rewards())
+    rewards = sorted(float(r) for ep in episodes for r in ep.get_rewards())
     assert rewards == [0.0] * 8 + [1.0, 1.0]
-    for episode, traj in zip(buffer.episodes, demos.trajectories, strict=False):
+    for episode, traj in zip(episodes, demos.trajectories, strict=False):
         observations = episode.get_observations()
         recorded = np.asarray(traj.obs)
         # The first observation is the env's reset observation, the others are as recorded.
@@ -294,15 +291,16 @@ def test_the_grid_entry_points_serve_maniskill_demos(fake_env: Any) -> None:
     episodes = demo_episodes_for(demos, 2, None, OBS_SPACE, ACT_SPACE, ENV_CONFIG)
     assert [len(e) for e in episodes] == [4, 2]
     assert [e.get_infos(0)[info_keys.DEMO_ID] for e in episodes] == [0, 1]
-    buffer = demo_replay_buffer(demos, 1, None, OBS_SPACE, ACT_SPACE, env_config=ENV_CONFIG)
-    assert buffer.get_num_timesteps() == 4
+    assert [
+        len(e) for e in demo_episodes_for(demos, 1, None, OBS_SPACE, ACT_SPACE, ENV_CONFIG)
+    ] == [4]
 
 
 def test_controller_mismatch_names_both_controllers_and_the_conversion(fake_env: Any) -> None:
     demos = _dataset(_traj(0), _traj(1, control_mode="pd_joint_pos"))
     fake_env(demos)
     with pytest.raises(DemoFileError) as err:
-        _buffer(demos)
+        _episodes(demos)
     text = str(err.value)
     assert str(demos.json_path) in text
     assert "episodes [1] use control_mode 'pd_joint_pos'" in text
@@ -316,7 +314,7 @@ def test_observation_shape_mismatch_names_file_field_and_shapes(fake_env: Any) -
     demos = _dataset(_traj(0, obs_dim=OBS_DIM + 3))
     fake_env(demos)
     with pytest.raises(DemoFileError, match=rf"{H5}: traj_0/obs holds .* \(7,\).* \(4,\)"):
-        _buffer(demos, 1)
+        _episodes(demos, 1)
 
 
 def test_actions_outside_the_box_are_refused(fake_env: Any) -> None:
@@ -327,7 +325,7 @@ def test_actions_outside_the_box_are_refused(fake_env: Any) -> None:
     with pytest.raises(
         DemoFileError, match=r"traj_0/actions\[2, 1\] = 1.5 lies outside .*-1.0, 1.0"
     ):
-        _buffer(demos, 1)
+        _episodes(demos, 1)
 
 
 def test_missing_success_flags_are_refused(fake_env: Any) -> None:
@@ -337,14 +335,14 @@ def test_missing_success_flags_are_refused(fake_env: Any) -> None:
     )
     fake_env(demos)
     with pytest.raises(DemoFileError, match="traj_0/success is missing"):
-        _buffer(demos, 1)
+        _episodes(demos, 1)
 
 
 def test_a_dense_training_reward_is_refused(fake_env: Any) -> None:
     demos = _dataset(_traj(0))
     fake_env(demos, reward_mode="dense")
     with pytest.raises(ValueError, match=r"env.reward_mode 'dense'; allowed: 'sparse'"):
-        _buffer(demos, 1)
+        _episodes(demos, 1)
 
 
 def test_demos_recorded_with_other_env_settings_are_refused(fake_env: Any) -> None:
@@ -353,7 +351,7 @@ def test_demos_recorded_with_other_env_settings_are_refused(fake_env: Any) -> No
     with pytest.raises(
         DemoFileError, match=r"traj_0/obs\[1\] is not what the training env returns .* 0\.001 >"
     ):
-        _buffer(demos, 1)
+        _episodes(demos, 1)
     assert FakeManiSkillEnv.closed
 
 
@@ -364,6 +362,6 @@ def test_demos_of_another_task_or_too_few_are_refused(fake_env: Any) -> None:
     with pytest.raises(DemoFileError, match=r"'PickCube-v1', but the training env is 'PushCube"):
         maniskill_episodes_for(demos, 1, None, OBS_SPACE, ACT_SPACE, env_config=other)
     with pytest.raises(DemoFileError, match=r"needs 2 demos \(algorithm\.rlpd\.num_demos\)"):
-        _buffer(demos, 2)
+        _episodes(demos, 2)
     with pytest.raises(DemoFileError, match="Box observation and action spaces"):
         maniskill_episodes_for(demos, 1, None, OBS_SPACE, spaces.Discrete(3), env_config=ENV_CONFIG)

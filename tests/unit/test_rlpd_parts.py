@@ -179,9 +179,8 @@ def test_transition_table_wraps_and_samples_what_it_holds() -> None:
     np.testing.assert_array_equal(sample["x"], sample["y"].astype(float))
     with pytest.raises(ValueError, match="differ from the table"):
         table.add({"x": np.zeros(1)})
-    restored = TransitionTable(4)
-    restored.set_state(table.get_state())
-    np.testing.assert_array_equal(restored.sample(50)["x"], table.sample(50)["x"])
+    # Oldest first, across the wrap.
+    np.testing.assert_array_equal(table.sample_all()["x"], [2.0, 3.0, 4.0, 5.0])
 
 
 class _Algo:

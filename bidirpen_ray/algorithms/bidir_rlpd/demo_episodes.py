@@ -14,7 +14,7 @@ count the demo transitions it trains on. Nothing here builds or steps an env.
 
 ManiSkill's motion-planning demos (continuous actions) are converted for the training env by
 :mod:`bidirpen_ray.algorithms.bidir_rlpd.maniskill_demo_episodes` (sparse reward relabelled,
-φ(s) read from the restored sim states); :func:`demo_replay_buffer` serves both families, and
+φ(s) read from the restored sim states); :func:`demo_episodes_for` serves both families, and
 :func:`shaped_episode` is the shaping step they share.
 """
 
@@ -28,7 +28,6 @@ import numpy as np
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 
 from bidirpen_ray import info_keys, penalties
-from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
 from bidirpen_ray.connectors.penalty_reward_shaping import episode_penalties
 from bidirpen_ray.demos.maniskill_format import DemoDataset, DemoFileError, DemoTrajectory
 from bidirpen_ray.envs.grid_maze import AGENT_CELL
@@ -226,30 +225,6 @@ def demo_episodes_for(
         demo_to_episode(t, penalty, observation_space, action_space)
         for t in first_demos(demos, num_demos)
     ]
-
-
-def demo_replay_buffer(
-    demos: DemoDataset,
-    num_demos: int,
-    penalty: PenaltySpec | None,
-    observation_space: gym.Space[Any],
-    action_space: gym.Space[Any],
-    *,
-    env_config: Mapping[str, Any] | None = None,
-) -> TransitionReplayBuffer:
-    """A uniform replay buffer holding :func:`demo_episodes_for` of the same arguments.
-
-    Its capacity equals the episodes' total length, so nothing is ever evicted.
-
-    Raises:
-        DemoFileError / ValueError: As :func:`demo_episodes_for`.
-    """
-    episodes = demo_episodes_for(
-        demos, num_demos, penalty, observation_space, action_space, env_config
-    )
-    buffer = TransitionReplayBuffer(capacity=sum(len(e) for e in episodes))
-    buffer.add(episodes)
-    return buffer
 
 
 def first_demos(demos: DemoDataset, num_demos: int) -> tuple[DemoTrajectory, ...]:

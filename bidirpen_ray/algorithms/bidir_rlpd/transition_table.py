@@ -164,17 +164,3 @@ class TransitionTable:
             else np.arange(self._size)
         )
         return {name: values[order] for name, values in self._columns.items()}
-
-    def get_state(self) -> dict[str, Any]:
-        return {
-            "columns": {k: v[: self._size] for k, v in self._columns.items()},
-            "next": self._next,
-            "added": self.added,
-            "rng": self.rng.bit_generator.state,
-        }
-
-    def set_state(self, state: Mapping[str, Any]) -> None:
-        self._columns, self._size, self._next = {}, 0, 0
-        self.add(state["columns"])
-        self._next, self.added = int(state["next"]) % self.capacity, int(state["added"])
-        self.rng.bit_generator.state = state["rng"]
