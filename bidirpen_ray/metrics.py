@@ -43,6 +43,8 @@ SAC_QF_MEAN_REVERSE = "bidir/qf_mean_reverse"
 RLPD_BATCH_DEMO_FRACTION = "rlpd/batch_demo_fraction"
 #: Critic and actor updates the RLPD learner performed (UTD: critic ≫ actor).
 RLPD_CRITIC_UPDATES = "rlpd/critic_updates"
+#: β-weighted §VI.B distillation loss on the batch's demo rows (``rlpd.distill_weight`` > 0).
+RLPD_DISTILL_LOSS = "rlpd/distill_loss"
 RLPD_ACTOR_UPDATES = "rlpd/actor_updates"
 
 #: Evaluation protocol results (§V; README "Method").

@@ -4,7 +4,7 @@
 # Sizes from RFCL's ManiSkill configs ([256]x3 ReLU, batch 256, lr 3e-4, tau 0.005, no entropy
 # backup); UTD 0.5 and 2 critics are its wall-time setting, measured here in docs/benchmarks.md.
 #   bidirpen train --config tune_configs/pushcube_rlpd.yaml
-#   bidirpen ablate --config tune_configs/pushcube_rlpd.yaml --seeds 0 1 2
+#   bidirpen ablate --config tune_configs/pushcube_rlpd.yaml   # the ablation section below
 base: base.yaml
 name: pushcube-rlpd
 env:
@@ -40,7 +40,12 @@ penalty:
   unused_mode: off_reference
 curriculum:
   bidirectional: true
-  forward_fraction: 0.5
+  # RFCL's two stages: reverse starts until 90 % of the demos are solved from their first
+  # state, then forward (PLR) starts with the stage-1 replay as offline data. Mixed λ = 0.5
+  # with δ = 1 reached 0 % in 28.6k steps (docs/benchmarks.md).
+  schedule: staged
+  reverse:
+    step_size: 4          # RFCL's reverse_step_size (its ManiSkill3 configs)
 stop:
   env_steps: 50000
 evaluation:

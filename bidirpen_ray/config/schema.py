@@ -171,6 +171,12 @@ class RLPDConfig(_Section):
     backup_entropy: bool = Field(
         False, description="Subtract α log π(a'|s') in the critic target (RFCL: off)."
     )
+    distill_weight: NonNegative = Field(
+        0.0,
+        description="β of §VI.B's distillation term KL(π_teacher ‖ π_θ) in the actor loss, "
+        "read with the demonstrator as teacher: β · mean over the batch's demo rows of "
+        "−log π_θ(a_demo | s). 0: RLPD/RFCL's actor loss only.",
+    )
     layer_norm: bool = True
 
     @model_validator(mode="after")
@@ -179,6 +185,11 @@ class RLPDConfig(_Section):
             raise ValueError(
                 f"critic_subset_size ({self.critic_subset_size}) must not exceed "
                 f"critic_ensemble_size ({self.critic_ensemble_size})"
+            )
+        if self.distill_weight > 0 and self.demo_fraction == 0:
+            raise ValueError(
+                f"distill_weight ({self.distill_weight}) needs demo rows in each batch: "
+                "set demo_fraction > 0, or distill_weight to 0"
             )
         return self
 

@@ -37,12 +37,26 @@ def _assert_user_error(proc: subprocess.CompletedProcess[str], *fragments: str) 
     [
         ("algorithm.rlpd.demo_fraction=1.5", ("algorithm.rlpd.demo_fraction", "1")),
         ("algorithm.rlpd.utd_ratio=0", ("algorithm.rlpd.utd_ratio", "greater than 0")),
+        (
+            "algorithm.rlpd.distill_weight=-1",
+            ("algorithm.rlpd.distill_weight", "greater than or equal to 0"),
+        ),
     ],
 )
 def test_out_of_range_rlpd_settings(
     tmp_path: Path, override: str, fragments: tuple[str, ...]
 ) -> None:
     _assert_user_error(_train(tmp_path, "env.name=PickCube-v1", override), *fragments)
+
+
+def test_distillation_without_demo_rows(tmp_path: Path) -> None:
+    proc = _train(
+        tmp_path,
+        "env.name=PickCube-v1",
+        "algorithm.rlpd.distill_weight=1.0",
+        "algorithm.rlpd.demo_fraction=0",
+    )
+    _assert_user_error(proc, "algorithm.rlpd", "distill_weight", "demo_fraction > 0")
 
 
 def test_a_missing_demo_file(tmp_path: Path) -> None:

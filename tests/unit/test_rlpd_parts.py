@@ -257,3 +257,99 @@ def test_stage_two_moves_the_stage_one_replay_into_the_offline_table() -> None:
     rows = algo.demo_table.sample_all()
     assert rows[IS_DEMO].sum() == 40  # the stage-1 rows keep their own (online) flag
     assert not BidirRLPD.maybe_enter_stage_two(algo)  # once only
+
+
+def _distill_inputs(
+    discrete: bool, logits: torch.Tensor, actions: torch.Tensor, is_demo: list[bool]
+) -> tuple[Any, Any, dict[str, Any], dict[str, Any]]:
+    from types import SimpleNamespace
+
+    from ray.rllib.algorithms.sac.sac_learner import ACTION_LOG_PROBS
+    from ray.rllib.core.distribution.torch.torch_distribution import TorchSquashedGaussian
+
+    module = SimpleNamespace(
+        discrete=discrete, get_train_action_dist_cls=lambda: TorchSquashedGaussian
+    )
+    config = SimpleNamespace(distill_weight=0.5)
+    batch = {Columns.ACTIONS: actions, IS_DEMO: torch.tensor(is_demo, dtype=torch.float32)}
+    fwd_out: dict[str, Any] = {Columns.ACTION_DIST_INPUTS: logits}
+    if discrete:
+        fwd_out[ACTION_LOG_PROBS] = torch.log_softmax(logits, -1)
+    return module, config, batch, fwd_out
+
+
+def test_distill_term_is_the_demo_rows_negative_log_likelihood() -> None:
+    """§VI.B: β · mean over demo rows of −log π(a_demo|s), by hand for the tanh-Gaussian."""
+    from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_learner import (
+        BidirRLPDTorchLearner,
+    )
+
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.randn(4, 4, generator=gen)  # 2-dim actions: loc ‖ log_std
+    actions = torch.tensor([[0.3, -0.5], [0.9, 0.1], [-0.2, 0.4], [0.0, 0.0]])
+    is_demo = [True, False, True, False]
+    loss = BidirRLPDTorchLearner._distill_loss(
+        *_distill_inputs(False, logits, actions, is_demo)
+    )
+    assert loss is not None
+    loc, log_std = logits.chunk(2, -1)
+    expected = []
+    for row in (0, 2):
+        u = torch.atanh(actions[row])
+        normal = torch.distributions.Normal(loc[row], log_std[row].clamp(-20, 2).exp())
+        logp = normal.log_prob(u).sum() - torch.log(1 - actions[row] ** 2).sum()
+        expected.append(-logp)
+    assert float(loss) == pytest.approx(0.5 * float(torch.stack(expected).mean()), rel=1e-4)
+
+    # The online rows do not enter: changing their logits leaves the loss as it is.
+    other = logits.clone()
+    other[[1, 3]] += 5.0
+    again = BidirRLPDTorchLearner._distill_loss(*_distill_inputs(False, other, actions, is_demo))
+    assert again is not None and float(again) == pytest.approx(float(loss))
+
+
+def test_distill_term_is_finite_on_the_action_bound_and_pulls_the_mode_to_the_demo() -> None:
+    from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_learner import (
+        BidirRLPDTorchLearner,
+    )
+
+    demo_action = torch.tensor([[1.0, -0.6]])  # a motion-planned gripper command sits on 1
+    logits = torch.zeros(1, 4, requires_grad=True)
+    optimizer = torch.optim.Adam([logits], lr=0.05)
+    for _ in range(300):
+        loss = BidirRLPDTorchLearner._distill_loss(
+            *_distill_inputs(False, logits, demo_action, [True])
+        )
+        assert loss is not None and torch.isfinite(loss)
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+    mode = torch.tanh(logits.detach()[0, :2])
+    assert float(mode[0]) > 0.95 and float(mode[1]) == pytest.approx(-0.6, abs=0.05)
+
+
+def test_distill_term_on_discrete_actions_is_the_cross_entropy() -> None:
+    from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_learner import (
+        BidirRLPDTorchLearner,
+    )
+
+    logits = torch.tensor([[2.0, 0.0, -1.0], [0.0, 0.0, 0.0], [0.5, 1.5, 0.0]])
+    actions = torch.tensor([0, 2, 1])
+    loss = BidirRLPDTorchLearner._distill_loss(
+        *_distill_inputs(True, logits, actions, [True, False, True])
+    )
+    expected = torch.nn.functional.cross_entropy(logits[[0, 2]], actions[[0, 2]])
+    assert loss is not None and float(loss) == pytest.approx(0.5 * float(expected), rel=1e-6)
+
+
+def test_distill_term_is_off_without_weight_or_demo_rows() -> None:
+    from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_learner import (
+        BidirRLPDTorchLearner,
+    )
+
+    logits, actions = torch.zeros(2, 3), torch.tensor([0, 1])
+    module, config, batch, fwd_out = _distill_inputs(True, logits, actions, [False, False])
+    assert BidirRLPDTorchLearner._distill_loss(module, config, batch, fwd_out) is None
+    module, config, batch, fwd_out = _distill_inputs(True, logits, actions, [True, False])
+    config.distill_weight = 0.0
+    assert BidirRLPDTorchLearner._distill_loss(module, config, batch, fwd_out) is None

@@ -90,6 +90,9 @@ class BidirRLPDConfig(BidirSACConfig):
             over between training steps.
         actor_update_every: The actor and α update on every k-th critic step.
         backup_entropy: Subtract α log π(a'|s') in the critic target (SAC); RFCL: off.
+        distill_weight: β of §VI.B's distillation term: β · E_demo[−log π_θ(a_demo|s)] is added
+            to the actor loss on the batch's demo rows (KL(π_teacher ‖ π_θ) up to the teacher's
+            constant entropy, the demonstrator as teacher); 0 turns it off (RLPD/RFCL).
     """
 
     def __init__(self, algo_class: type | None = None) -> None:
@@ -104,6 +107,7 @@ class BidirRLPDConfig(BidirSACConfig):
         self.utd_ratio = 1.0
         self.actor_update_every = 1
         self.backup_entropy = False
+        self.distill_weight = 0.0
         # RLPD's ensemble replaces SAC's twin Q.
         self.twin_q = False
 
@@ -121,6 +125,7 @@ class BidirRLPDConfig(BidirSACConfig):
         utd_ratio: float | Any = NotProvided,
         actor_update_every: int | Any = NotProvided,
         backup_entropy: bool | Any = NotProvided,
+        distill_weight: float | Any = NotProvided,
         **kwargs: Any,
     ) -> Any:
         """BidirSAC's ``training()`` plus RLPD's settings (see the class attributes)."""
@@ -136,6 +141,7 @@ class BidirRLPDConfig(BidirSACConfig):
             "utd_ratio": utd_ratio,
             "actor_update_every": actor_update_every,
             "backup_entropy": backup_entropy,
+            "distill_weight": distill_weight,
         }
         for name, value in settings.items():
             if value is not NotProvided:
@@ -188,6 +194,13 @@ class BidirRLPDConfig(BidirSACConfig):
             )
         if self.actor_update_every < 1:
             raise ValueError(f"actor_update_every must be >= 1, got {self.actor_update_every}")
+        if not self.distill_weight >= 0:
+            raise ValueError(f"distill_weight must be >= 0, got {self.distill_weight}")
+        if self.distill_weight > 0 and self.demo_fraction == 0:
+            raise ValueError(
+                "distill_weight > 0 needs demo rows in the batch: set demo_fraction > 0 "
+                "or distill_weight to 0"
+            )
         if self.n_step != 1:
             raise ValueError(
                 f"BidirRLPD replays one-step transitions; n_step must be 1, got {self.n_step}"

@@ -24,6 +24,7 @@ def bidir_rlpd_config(exp: ExperimentConfig) -> AlgorithmConfig:
         utd_ratio=rlpd.utd_ratio,
         actor_update_every=rlpd.actor_update_every,
         backup_entropy=rlpd.backup_entropy,
+        distill_weight=rlpd.distill_weight,
         critic_hiddens=None if rlpd.critic_hidden_sizes is None else list(rlpd.critic_hidden_sizes),
     )
     return config

@@ -16,8 +16,10 @@ one ``update()`` call takes ``n`` steps. Per step:
 2. Actor and temperature, every ``actor_update_every``-th step:
    ``J_π = E_s E_{ã∼π} [α log π(ã|s) − mean_i Q_i(s, ã)] + ρ · E_π[P_total]`` -- the ensemble
    mean (critic parameters detached, so only ã carries the gradient), plus §VI.E's policy penalty
-   (:mod:`~bidirpen_ray.algorithms.bidir_sac.policy_penalty`); α is tuned towards the target
-   entropy (−|A|/2 for continuous actions under ``target_entropy: auto``).
+   (:mod:`~bidirpen_ray.algorithms.bidir_sac.policy_penalty`), plus, with ``distill_weight`` β >
+   0, §VI.B's distillation term ``β · E_{(s, a)∈demo rows}[−log π(a|s)]`` (see below); α is
+   tuned towards the target entropy (−|A|/2 for continuous actions under ``target_entropy:
+   auto``).
 3. Polyak update of every target member after the step's optimizer steps (τ), so ``n`` steps in
    one call also make ``n`` target updates.
 
@@ -30,7 +32,11 @@ step of each ``update()`` call only, with the step counters summed over the call
 
 The paper's distillation objective ``KL(π_teacher ‖ π_θ) − λ P_total`` (§VI.B) is read as RLPD's
 RL objective on demonstration + online data: the demos play the teacher, entering through the
-symmetric batches; P_total enters through r' and the policy term.
+symmetric batches; P_total enters through r' and the policy term. With ``distill_weight`` β > 0
+the KL is also there literally: for the demonstrator as teacher, ``E_{s,a∼teacher}[KL(π_teacher ‖
+π_θ)] = E[−log π_θ(a|s)] + const``, so β times the mean negative log-likelihood of the batch's
+demo actions joins the actor loss (demo actions are clipped to ``1 − DISTILL_ACTION_MARGIN`` of
+the box, where the tanh squash is invertible).
 """
 
 from __future__ import annotations
@@ -68,6 +74,10 @@ from bidirpen_ray.algorithms.bidir_sac.torch.bidir_sac_torch_learner import Bidi
 from bidirpen_ray.connectors.add_info_column_to_batch import IS_DEMO
 
 ALPHA_LOSS_KEY = "alpha_loss"
+#: Demo actions are clipped this far (as a share of the half-width) inside the action box before
+#: ``log π``: the tanh squash is not invertible on the boundary, and motion-planning demos sit on
+#: it (PushCube's gripper action is exactly 1).
+DISTILL_ACTION_MARGIN = 1e-3
 logger = logging.getLogger(__name__)
 
 
@@ -194,7 +204,7 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
             self._log_critic_step(module_id, batch, q_taken, target, critic_loss)
         if not self._update_actor:
             return critic_loss
-        return critic_loss + self._actor_and_alpha_losses(module_id, module, batch, fwd_out)
+        return critic_loss + self._actor_and_alpha_losses(module_id, module, batch, fwd_out, config)
 
     def _log_critic_step(
         self,
@@ -225,7 +235,12 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         self._call_counts = {"critic": 0, "actor": 0}
 
     def _actor_and_alpha_losses(
-        self, module_id: ModuleID, module: Any, batch: dict[str, Any], fwd_out: dict[str, Any]
+        self,
+        module_id: ModuleID,
+        module: Any,
+        batch: dict[str, Any],
+        fwd_out: dict[str, Any],
+        config: Any,
     ) -> TensorType:
         """2. Actor on the ensemble mean, plus §VI.E's policy penalty; then the temperature."""
         alpha = torch.exp(self.curr_log_alpha[module_id])
@@ -245,6 +260,9 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
             term = self.continuous_policy_penalty_term(batch, logits)
         if term is not None:
             policy_loss = policy_loss + term
+        distill = self._distill_loss(module, config, batch, fwd_out)
+        if distill is not None:
+            policy_loss = policy_loss + distill
         alpha_loss = -torch.mean(
             self.curr_log_alpha[module_id] * (logp.detach() + self.target_entropy[module_id])
         )
@@ -259,7 +277,36 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         }
         if term is not None:
             self._last_actor_stats[metrics.SAC_POLICY_PENALTY] = term.detach()
+        if distill is not None:
+            self._last_actor_stats[metrics.RLPD_DISTILL_LOSS] = distill.detach()
         return policy_loss + alpha_loss
+
+    @staticmethod
+    def _distill_loss(
+        module: Any, config: Any, batch: dict[str, Any], fwd_out: dict[str, Any]
+    ) -> torch.Tensor | None:
+        """§VI.B: ``β · mean_{demo rows} −log π(a_demo|s)`` (module docstring); None when β is 0
+        or the batch has no demo rows."""
+        beta = float(getattr(config, "distill_weight", 0.0))
+        if beta <= 0 or IS_DEMO not in batch:
+            return None
+        demo = batch[IS_DEMO] > 0.5
+        if not bool(demo.any()):
+            return None
+        actions = batch[Columns.ACTIONS][demo]
+        if module.discrete:
+            log_probs = fwd_out[ACTION_LOG_PROBS][demo]
+            nll = -log_probs.gather(-1, actions.to(torch.int64).view(-1, 1)).squeeze(-1)
+        else:
+            logits = fwd_out[Columns.ACTION_DIST_INPUTS][demo]
+            dist = module.get_train_action_dist_cls().from_logits(logits)
+            low, high = dist.low, dist.high
+            half = (torch.as_tensor(high) - torch.as_tensor(low)) / 2.0
+            middle = (torch.as_tensor(high) + torch.as_tensor(low)) / 2.0
+            bound = half * (1.0 - DISTILL_ACTION_MARGIN)
+            inside = torch.clamp(actions.to(logits.dtype) - middle, -bound, bound) + middle
+            nll = -dist.logp(inside)
+        return beta * nll.mean()
 
     @override(BidirSACTorchLearner)
     def compute_loss_for_module(
