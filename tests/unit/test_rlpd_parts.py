@@ -288,9 +288,7 @@ def test_distill_term_is_the_demo_rows_negative_log_likelihood() -> None:
     logits = torch.randn(4, 4, generator=gen)  # 2-dim actions: loc ‖ log_std
     actions = torch.tensor([[0.3, -0.5], [0.9, 0.1], [-0.2, 0.4], [0.0, 0.0]])
     is_demo = [True, False, True, False]
-    loss = BidirRLPDTorchLearner._distill_loss(
-        *_distill_inputs(False, logits, actions, is_demo)
-    )
+    loss = BidirRLPDTorchLearner._distill_loss(*_distill_inputs(False, logits, actions, is_demo))
     assert loss is not None
     loc, log_std = logits.chunk(2, -1)
     expected = []
@@ -305,7 +303,8 @@ def test_distill_term_is_the_demo_rows_negative_log_likelihood() -> None:
     other = logits.clone()
     other[[1, 3]] += 5.0
     again = BidirRLPDTorchLearner._distill_loss(*_distill_inputs(False, other, actions, is_demo))
-    assert again is not None and float(again) == pytest.approx(float(loss))
+    assert again is not None
+    assert float(again) == pytest.approx(float(loss))
 
 
 def test_distill_term_is_finite_on_the_action_bound_and_pulls_the_mode_to_the_demo() -> None:
@@ -320,12 +319,14 @@ def test_distill_term_is_finite_on_the_action_bound_and_pulls_the_mode_to_the_de
         loss = BidirRLPDTorchLearner._distill_loss(
             *_distill_inputs(False, logits, demo_action, [True])
         )
-        assert loss is not None and torch.isfinite(loss)
+        assert loss is not None
+        assert torch.isfinite(loss)
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
     mode = torch.tanh(logits.detach()[0, :2])
-    assert float(mode[0]) > 0.95 and float(mode[1]) == pytest.approx(-0.6, abs=0.05)
+    assert float(mode[0]) > 0.95
+    assert float(mode[1]) == pytest.approx(-0.6, abs=0.05)
 
 
 def test_distill_term_on_discrete_actions_is_the_cross_entropy() -> None:
@@ -339,7 +340,8 @@ def test_distill_term_on_discrete_actions_is_the_cross_entropy() -> None:
         *_distill_inputs(True, logits, actions, [True, False, True])
     )
     expected = torch.nn.functional.cross_entropy(logits[[0, 2]], actions[[0, 2]])
-    assert loss is not None and float(loss) == pytest.approx(0.5 * float(expected), rel=1e-6)
+    assert loss is not None
+    assert float(loss) == pytest.approx(0.5 * float(expected), rel=1e-6)
 
 
 def test_distill_term_is_off_without_weight_or_demo_rows() -> None:
