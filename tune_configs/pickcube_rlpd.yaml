@@ -35,6 +35,10 @@ algorithm:
     utd_ratio: 0.5
     actor_update_every: 1
     backup_entropy: false
+    # §VI.B's distillation term (β · demo-row NLL, location only). 0 is RFCL's actor loss: on
+    # PushCube it left the actor at its initial mean (|tanh μ| ≈ 0 on demo states after 12k
+    # steps) and the reverse frontier where a never-updated policy gets it (docs/benchmarks.md).
+    distill_weight: 1.0
 penalty:
   enabled: true
   unused_mode: off_reference

@@ -299,6 +299,16 @@ def test_distill_term_is_the_demo_rows_negative_log_likelihood() -> None:
         expected.append(-logp)
     assert float(loss) == pytest.approx(0.5 * float(torch.stack(expected).mean()), rel=1e-4)
 
+    # Only the location learns from the teacher: the scale gets no gradient.
+    leaf = logits.clone().requires_grad_(True)
+    pulled = BidirRLPDTorchLearner._distill_loss(*_distill_inputs(False, leaf, actions, is_demo))
+    assert pulled is not None
+    pulled.backward()
+    assert leaf.grad is not None
+    assert leaf.grad[[0, 2], :2].abs().sum() > 0
+    assert float(leaf.grad[:, 2:].abs().sum()) == 0.0
+    assert float(leaf.grad[[1, 3]].abs().sum()) == 0.0
+
     # The online rows do not enter: changing their logits leaves the loss as it is.
     other = logits.clone()
     other[[1, 3]] += 5.0

@@ -36,7 +36,9 @@ symmetric batches; P_total enters through r' and the policy term. With ``distill
 the KL is also there literally: for the demonstrator as teacher, ``E_{s,a∼teacher}[KL(π_teacher ‖
 π_θ)] = E[−log π_θ(a|s)] + const``, so β times the mean negative log-likelihood of the batch's
 demo actions joins the actor loss (demo actions are clipped to ``1 − DISTILL_ACTION_MARGIN`` of
-the box, where the tanh squash is invertible).
+the box, where the tanh squash is invertible). For continuous actions the scale is held fixed in
+that term (the gradient reaches the location only): SAC's temperature keeps the entropy at its
+target, and a term that also narrowed σ made α climb steadily (1.0 → 1.37 in 3k PushCube updates).
 """
 
 from __future__ import annotations
@@ -298,7 +300,10 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
             log_probs = fwd_out[ACTION_LOG_PROBS][demo]
             nll = -log_probs.gather(-1, actions.to(torch.int64).view(-1, 1)).squeeze(-1)
         else:
-            logits = fwd_out[Columns.ACTION_DIST_INPUTS][demo]
+            loc, log_std = fwd_out[Columns.ACTION_DIST_INPUTS][demo].chunk(2, -1)
+            # The teacher moves the location only: with the scale in the gradient the NLL would
+            # shrink σ below SAC's target entropy, and α would rise without bound to undo it.
+            logits = torch.cat([loc, log_std.detach()], -1)
             dist = module.get_train_action_dist_cls().from_logits(logits)
             low, high = dist.low, dist.high
             half = (torch.as_tensor(high) - torch.as_tensor(low)) / 2.0
