@@ -231,6 +231,7 @@ def test_rlpd_on_pickcube_trains_on_demo_and_online_rows_of_both_directions(
             "algorithm.rlpd.num_demos=2",
             "algorithm.rlpd.utd_ratio=0.5",
             "algorithm.rlpd.actor_update_every=2",
+            "algorithm.rlpd.distill_weight=1.0",
         ],
     )
     algo = build_algorithm_config(exp).build_algo()
@@ -265,5 +266,7 @@ def test_rlpd_on_pickcube_trains_on_demo_and_online_rows_of_both_directions(
         assert learner["rlpd/actor_updates"] == critic_steps // 2
         assert learner["rlpd/batch_demo_fraction"] == pytest.approx(0.5)
         assert np.isfinite(learner["qf_loss"])
+        # §VI.B's distillation term ran on the demo rows through the module's own distribution.
+        assert np.isfinite(learner["rlpd/distill_loss"])
     finally:
         algo.stop()
