@@ -365,3 +365,29 @@ def test_distill_term_is_off_without_weight_or_demo_rows() -> None:
     module, config, batch, fwd_out = _distill_inputs(True, logits, actions, [True, False])
     config.distill_weight = 0.0
     assert BidirRLPDTorchLearner._distill_loss(module, config, batch, fwd_out) is None
+
+
+def test_the_tolerance_box_keeps_its_probability_when_normalised_per_dimension() -> None:
+    """An env box with unequal spans: P(‖a − a*‖_∞ > tol) in env units equals the normalised
+    space's with one half-width per dimension (a single scalar would be wrong on all but one)."""
+    from bidirpen_ray.algorithms.bidir_sac.policy_penalty import (
+        normalised_reference_and_tolerance,
+    )
+
+    env_low, env_high = torch.tensor([-1.0, -4.0, 0.0]), torch.tensor([1.0, 4.0, 0.5])
+    gen = torch.Generator().manual_seed(3)
+    dist_inputs = torch.randn(6, 6, generator=gen) * 0.7
+    reference = env_low + torch.rand(6, 3, generator=gen) * (env_high - env_low)
+    tol = 0.2
+    in_env_units = squashed_gaussian_off_box_probability(
+        dist_inputs, reference, tol, env_low, env_high
+    )
+    unit_reference, unit_tol = normalised_reference_and_tolerance(reference, tol, env_low, env_high)
+    assert unit_tol.tolist() == pytest.approx([0.2, 0.05, 0.8])
+    normalised = squashed_gaussian_off_box_probability(dist_inputs, unit_reference, unit_tol)
+    torch.testing.assert_close(normalised, in_env_units, rtol=1e-5, atol=1e-6)
+    # The old scalar reading (tol · 2 / min span) differs: the check can fail.
+    scalar = squashed_gaussian_off_box_probability(
+        dist_inputs, unit_reference, float(unit_tol.min())
+    )
+    assert not torch.allclose(scalar, in_env_units, atol=1e-3)

@@ -112,7 +112,7 @@ _EDGE = 1e-6
 def squashed_gaussian_off_box_probability(
     dist_inputs: torch.Tensor,
     reference_action: torch.Tensor,
-    tol: float,
+    tol: float | torch.Tensor,
     low: float | torch.Tensor = -1.0,
     high: float | torch.Tensor = 1.0,
 ) -> torch.Tensor:
@@ -122,7 +122,7 @@ def squashed_gaussian_off_box_probability(
     Args:
         dist_inputs: ``[B, 2D]``: μ ‖ log σ before squashing (log σ clipped as RLlib clips it).
         reference_action: a*, ``[B, D]``, in the squashed space ``[low, high]``.
-        tol: half-width of the box, ≥ 0.
+        tol: half-width of the box, ≥ 0: a scalar or one per action dimension (``[D]``).
         low / high: the squashed space's bounds (scalars or ``[D]``).
 
     Returns:
@@ -135,9 +135,10 @@ def squashed_gaussian_off_box_probability(
         >>> round(out.item(), 4)  # P(|tanh(z)| > 0.5), z ~ N(0, 1): P(|z| > atanh 0.5)
         0.5839
     """
-    if tol < 0:
-        raise ValueError(f"tol must be >= 0, got {tol}")
     loc, log_std = dist_inputs.chunk(2, dim=-1)
+    tol = torch.as_tensor(tol, dtype=loc.dtype, device=loc.device)
+    if bool((tol < 0).any()):
+        raise ValueError(f"tol must be >= 0, got {tol.tolist()}")
     std = log_std.clamp(*LOG_STD_RANGE).exp()
     low_t = torch.as_tensor(low, dtype=loc.dtype, device=loc.device)
     high_t = torch.as_tensor(high, dtype=loc.dtype, device=loc.device)
@@ -156,6 +157,20 @@ def squashed_gaussian_off_box_probability(
     return 1.0 - inside
 
 
+def normalised_reference_and_tolerance(
+    reference_action: torch.Tensor, tol: float, env_low: torch.Tensor, env_high: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """a* and the tolerance box, from the env's action box into RLlib's normalised ``[-1, 1]``.
+
+    The box ``‖a − a*‖_∞ ≤ tol`` is in env units; dimension d of the normalised space is the
+    env's stretched by ``2 / (high_d − low_d)``, so the tolerance becomes one half-width per
+    dimension (``[D]``), and the off-box probability is the same in both spaces.
+    """
+    span = (env_high - env_low).to(reference_action)
+    reference = (reference_action - env_low.to(reference_action)) / span * 2.0 - 1.0
+    return reference, tol * 2.0 / span
+
+
 def continuous_sac_policy_penalty(
     dist_inputs: torch.Tensor,
     reference_action: torch.Tensor,
@@ -163,11 +178,12 @@ def continuous_sac_policy_penalty(
     penalty: PenaltySpec,
     low: float | torch.Tensor = -1.0,
     high: float | torch.Tensor = 1.0,
+    tol: float | torch.Tensor | None = None,
 ) -> torch.Tensor:
     r"""ρ · ω_D · ω_unused · C_unused · P_π(‖a − a*‖_∞ > tol) per state (§VI.E, §VI.D);
-    ``tol`` is ``penalty.action_tolerance``. Shapes as in
+    ``tol`` defaults to ``penalty.action_tolerance`` (pass the per-dimension tolerance of
+    :func:`normalised_reference_and_tolerance` for normalised actions). Shapes as in
     :func:`squashed_gaussian_off_box_probability`; returns ``[B]``."""
-    off = squashed_gaussian_off_box_probability(
-        dist_inputs, reference_action, penalty.action_tolerance, low, high
-    )
+    box = penalty.action_tolerance if tol is None else tol
+    off = squashed_gaussian_off_box_probability(dist_inputs, reference_action, box, low, high)
     return _weighted_unused_term(penalty.c_unused * off, is_reverse, penalty)

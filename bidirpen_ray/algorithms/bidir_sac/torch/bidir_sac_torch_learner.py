@@ -35,6 +35,7 @@ from ray.rllib.utils.typing import ModuleID, TensorType
 from bidirpen_ray import metrics
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import (
     continuous_sac_policy_penalty,
+    normalised_reference_and_tolerance,
     policy_penalty_is_active,
     sac_policy_penalty,
 )
@@ -183,16 +184,16 @@ class BidirSACTorchLearner(SACTorchLearner):
             return None
         reference = batch[REFERENCE_ACTION].to(dist_inputs.dtype)
         low, high = self._action_bounds
-        tol = self.penalty.action_tolerance
+        tol: float | torch.Tensor = self.penalty.action_tolerance
         if isinstance(low, float):  # normalised actions: a* and tol into [-1, 1]
             env_low, env_high = self._env_bounds
             finite = bool(torch.isfinite(env_low).all() and torch.isfinite(env_high).all())
             if finite and not (bool((env_low == -1).all()) and bool((env_high == 1).all())):
-                span = (env_high - env_low).to(reference)
-                reference = (reference - env_low.to(reference)) / span * 2.0 - 1.0
-                tol = float(tol * 2.0 / span.min())
+                reference, tol = normalised_reference_and_tolerance(
+                    reference, self.penalty.action_tolerance, env_low, env_high
+                )
         per_state = continuous_sac_policy_penalty(
-            dist_inputs, reference, batch[IS_REVERSE], self.penalty, low, high
+            dist_inputs, reference, batch[IS_REVERSE], self.penalty, low, high, tol=tol
         )
         return per_state.mean()
 
