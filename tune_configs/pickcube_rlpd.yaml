@@ -21,7 +21,11 @@ algorithm:
     actor_lr: 3.0e-4
     critic_lr: 3.0e-4
     alpha_lr: 3.0e-4
-    initial_alpha: 1.0
+    # RFCL starts α at 1.0; at UTD 0.5 Adam needs ~10k updates to bring it down, and until then
+    # σ ≈ 1 (pre-tanh) makes every action nearly random. PushCube seed 0, reverse frontier
+    # (mean t_i/T_i): 0.588 at 10k steps from α = 0.02, 0.70 at 7k from 0.1, 0.725 at 4.8k from
+    # 1.0 -- where a never-updated policy gets it (0.713-0.725 at 8k; docs/benchmarks.md).
+    initial_alpha: 0.02
     target_entropy: auto      # -|A|/2 on continuous actions
     tau: 0.005
     train_batch_size: 256
