@@ -289,7 +289,7 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
     ) -> torch.Tensor | None:
         """§VI.B: ``β · mean_{demo rows} −log π(a_demo|s)`` (module docstring); None when β is 0
         or the batch has no demo rows."""
-        beta = float(getattr(config, "distill_weight", 0.0))
+        beta = float(config.distill_weight)
         if beta <= 0 or IS_DEMO not in batch:
             return None
         demo = batch[IS_DEMO] > 0.5
