@@ -90,6 +90,16 @@ def _load(config: Path | None, overrides: tuple[str, ...], extra: list[str]) -> 
         raise _user_error(str(err)) from None
 
 
+def _check_tracking(uri: str, *, create: bool) -> None:
+    """The tracking store answers (or exists, for a read-only command) before anything starts."""
+    from bidirpen_ray.tracking.store_check import TrackingStoreError, check_tracking_store
+
+    try:
+        check_tracking_store(uri, create=create)
+    except TrackingStoreError as err:
+        raise _user_error(str(err)) from None
+
+
 def _require_installed(exp: ExperimentConfig) -> None:
     """A ManiSkill task without the ``[maniskill]`` extra is a user error before anything runs
     (the default set-up installs only what the grid maze needs; README "ManiSkill3 tasks")."""
@@ -151,6 +161,8 @@ def train(
     extra = _flag_overrides(algo, variant, env_name, seed, env_steps, tracking_uri, no_tracking)
     exp = _load(config, overrides, extra)
     _require_installed(exp)
+    if exp.tracking.enabled:
+        _check_tracking(exp.tracking.tracking_uri, create=True)
 
     from bidirpen_ray.cli_progress import TrainProgress
     from bidirpen_ray.training import IterationReport, TrainingRun
@@ -307,6 +319,8 @@ def _load_job_config(
     extra = _flag_overrides(None, None, None, None, None, tracking_uri, no_tracking)
     exp = _load(config, overrides, extra)
     _require_installed(exp)
+    if exp.tracking.enabled:
+        _check_tracking(exp.tracking.tracking_uri, create=True)
     from bidirpen_ray.tune.search_space import check_search_space
 
     try:
@@ -361,6 +375,12 @@ def _run_job(
     if auto_resume and not resume:
         resume = can_resume(exp, job)  # type: ignore[arg-type]
         logger.info("--auto-resume: %s", "resuming" if resume else "nothing to resume, starting")
+    elif resume and not can_resume(exp, job):  # type: ignore[arg-type]
+        saved = experiment_path(exp, job)  # type: ignore[arg-type]
+        raise _user_error(
+            f"nothing to resume at {saved}: no Tune experiment state there (same --config, --set "
+            "name=... and tune.storage_path as the run to continue?)"
+        )
     _quiet_libraries(
         "ray.rllib", "ray.tune", "optuna", *(["mlflow"] if exp.tracking.enabled else [])
     )
@@ -495,6 +515,7 @@ def _print_report(uri: str, experiment_name: str, name: str, out: Path | None) -
 @click.option("--out", type=click.Path(path_type=Path), help="Folder (default reports/NAME).")
 def report_command(name: str, tracking_uri: str, mlflow_experiment: str, out: Path | None) -> None:
     """Regenerate Table I, heatmaps (Fig. 8-12), learning curves and a summary from MLflow."""
+    _check_tracking(tracking_uri, create=False)
     _print_report(tracking_uri, mlflow_experiment, name, out)
 
 
@@ -761,7 +782,10 @@ def cluster_wait(address: str, count: int, timeout: float) -> None:
     """Wait until COUNT nodes of the cluster at ADDRESS are alive (called by the batch script)."""
     from bidirpen_ray.cluster.nodes import wait_for_nodes
 
-    alive = wait_for_nodes(address, count, timeout)
+    try:
+        alive = wait_for_nodes(address, count, timeout)
+    except ValueError as err:
+        raise _user_error(str(err)) from None
     if alive < count:
         raise _user_error(f"only {alive} of {count} Ray nodes alive at {address}")
 
@@ -808,6 +832,15 @@ def jobs_group() -> None:
     """List, read and stop Ray jobs."""
 
 
+@contextlib.contextmanager
+def _jobs_api(address: str) -> Any:
+    """An unreachable Jobs API, an unknown job id or a malformed address: one line, exit 2."""
+    try:
+        yield
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        raise _user_error(f"Ray Jobs API at {address}: {err}") from None
+
+
 @jobs_group.command("list")
 @click.option("--address", required=True)
 def jobs_list(address: str) -> None:
@@ -816,7 +849,9 @@ def jobs_list(address: str) -> None:
     table = Table(title=f"Ray jobs at {address}")
     for name in ("job_id", "status", "entrypoint"):
         table.add_column(name)
-    for job in jobs.list_jobs(address):
+    with _jobs_api(address):
+        listed = jobs.list_jobs(address)
+    for job in listed:
         table.add_row(job["job_id"], job["status"], job["entrypoint"])
     stdout.print(table)
 
@@ -830,7 +865,8 @@ def jobs_wait(address: str, timeout: float, job_id: str) -> None:
     running after TIMEOUT seconds or ended otherwise)."""
     from bidirpen_ray.cluster import jobs
 
-    status = jobs.wait(address, job_id, timeout)
+    with _jobs_api(address):
+        status = jobs.wait(address, job_id, timeout)
     stdout.print(f"{job_id}: {status}")
     if status != "SUCCEEDED":
         raise click.exceptions.Exit(1)
@@ -842,7 +878,9 @@ def jobs_wait(address: str, timeout: float, job_id: str) -> None:
 def jobs_logs(address: str, job_id: str) -> None:
     from bidirpen_ray.cluster import jobs
 
-    stdout.print(jobs.logs(address, job_id), end="", highlight=False, markup=False)
+    with _jobs_api(address):
+        text = jobs.logs(address, job_id)
+    stdout.print(text, end="", highlight=False, markup=False)
 
 
 @jobs_group.command("stop")
@@ -851,7 +889,9 @@ def jobs_logs(address: str, job_id: str) -> None:
 def jobs_stop(address: str, job_id: str) -> None:
     from bidirpen_ray.cluster import jobs
 
-    stdout.print(f"{job_id}: {'stop requested' if jobs.stop(address, job_id) else 'not running'}")
+    with _jobs_api(address):
+        requested = jobs.stop(address, job_id)
+    stdout.print(f"{job_id}: {'stop requested' if requested else 'not running'}")
 
 
 @main.group()

@@ -430,6 +430,8 @@ def up(
     ``timeout``: seconds each node's start may take to join. A node whose ``ray start`` exits
     first is started once more on fresh ports (``START_ATTEMPTS``).
     """
+    if state_dir.exists() and not state_dir.is_dir():
+        raise ClusterError(f"--state-dir {state_dir} is a file; name a folder (it is created)")
     state_dir.mkdir(parents=True, exist_ok=True)
     if (state_dir / STATE_FILE).exists():
         raise ClusterError(
@@ -490,7 +492,13 @@ def read_state(state_dir: Path) -> ClusterState:
     path = state_dir / STATE_FILE
     if not path.exists():
         raise ClusterError(f"no cluster recorded in {path}; start one with `bidirpen cluster up`")
-    return ClusterState(**json.loads(path.read_text()))
+    try:
+        return ClusterState(**json.loads(path.read_text()))
+    except (json.JSONDecodeError, TypeError, UnicodeDecodeError) as err:
+        raise ClusterError(
+            f"{path} is not a cluster record written by `bidirpen cluster up` ({err}); stop its "
+            "Ray processes with `ray stop` and remove the file"
+        ) from None
 
 
 def down(state_dir: Path, timeout: float = 60) -> int:

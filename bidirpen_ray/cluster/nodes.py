@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import socket
 import time
 
 logger = logging.getLogger(__name__)
@@ -17,6 +18,16 @@ def wait_for_nodes(address: str, count: int, timeout: float) -> int:
     import ray
 
     deadline = time.monotonic() + timeout
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise ValueError(f"GCS address {address!r} is not HOST:PORT")
+    # ray.init blocks for about a minute on a GCS that is not listening yet (its own connect
+    # timeout), past our deadline: wait for the port to accept first.
+    while not _accepts(host, int(port)):
+        if time.monotonic() > deadline:
+            logger.info("nothing listens at %s after %.0f s", address, timeout)
+            return 0
+        time.sleep(0.5)
     while True:
         try:
             ray.init(address=address, logging_level=logging.ERROR, log_to_driver=False)
@@ -36,3 +47,11 @@ def wait_for_nodes(address: str, count: int, timeout: float) -> int:
         return alive
     finally:
         ray.shutdown()
+
+
+def _accepts(host: str, port: int) -> bool:
+    try:
+        with socket.create_connection((host, port), timeout=1.0):
+            return True
+    except OSError:
+        return False

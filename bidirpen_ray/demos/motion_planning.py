@@ -135,7 +135,8 @@ def generate_demos(
         on_attempt: Called after every seed with ``(seed, stored, stored_so_far)``.
 
     Raises:
-        ValueError: ``num_demos`` < 1, or the target exists and ``overwrite`` is False.
+        ValueError: ``num_demos`` < 1, the target exists and ``overwrite`` is False, or
+            ``control_mode`` is not one of the robot's controllers (checked before planning).
         DemoGenerationError: The task has no motion-planning solution (the message lists the
             supported ones), or fewer than ``num_demos`` plans succeeded in ``max_attempts``.
         VulkanUnavailableError: SAPIEN found no Vulkan device (the message names the command
@@ -158,7 +159,6 @@ def generate_demos(
         for p in (h5_path, json_path):
             if p.exists():
                 raise ValueError(f"{p} exists; pass overwrite=True (--overwrite) to replace it")
-    h5_path.parent.mkdir(parents=True, exist_ok=True)
 
     import gymnasium as gym
     from mani_skill.utils.wrappers.record import RecordEpisode
@@ -167,15 +167,23 @@ def generate_demos(
     saved: list[int] = []
     failed: dict[int, str] = {}
     start = time.perf_counter()
+    with explain_vulkan_errors():
+        env = gym.make(
+            env_id,
+            obs_mode="state",
+            control_mode=PLANNER_CONTROL_MODE,
+            render_mode="rgb_array",
+            sim_backend="physx_cpu",
+        )
+    supported = list(env.unwrapped.agent.supported_control_modes)  # type: ignore[attr-defined]
+    if control_mode is not None and control_mode not in supported:
+        env.close()  # before anything is written
+        raise ValueError(
+            f"control mode {control_mode!r} is not a controller of {env_id}'s robot; "
+            f"allowed: {', '.join(supported)}"
+        )
+    h5_path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=h5_path.parent, prefix=".demos-") as tmp:
-        with explain_vulkan_errors():
-            env = gym.make(
-                env_id,
-                obs_mode="state",
-                control_mode=PLANNER_CONTROL_MODE,
-                render_mode="rgb_array",
-                sim_backend="physx_cpu",
-            )
         env = RecordEpisode(
             env,
             output_dir=tmp,
