@@ -179,6 +179,9 @@ def auth_env() -> dict[str, str]:
     return {
         **os.environ,
         "RAY_AUTH_MODE": "token",
+        # No Prometheus endpoint: Ray's metrics exporter listens on every interface and answers
+        # without the token (cluster/README.md, "Ports"); nothing here reads it.
+        "RAY_enable_metrics_collection": "0",
         "PATH": bin_dir + os.pathsep + os.environ.get("PATH", ""),
     }
 
@@ -200,7 +203,6 @@ def node_ports(picker: PortPicker, *, head: bool, cpus: int) -> dict[str, int]:
         "object-manager-port",
         "dashboard-agent-listen-port",
         "dashboard-agent-grpc-port",
-        "metrics-export-port",
         "runtime-env-agent-port",
     ]
     ports = {name: picker.port() for name in names}

@@ -350,3 +350,103 @@ def test_tune_trials_sample_on_remote_env_runners_side_by_side(
         assert all(r.info.status == "FINISHED" for r in runs)
     finally:
         _bidirpen("cluster", "down", "--state-dir", str(state), cwd=tmp_path)
+
+
+#: How a caller without the token is refused on each port ``cluster up`` gives a node: a gRPC
+#: method of the service listening there (UNAUTHENTICATED expected; an unknown method would only
+#: get UNIMPLEMENTED, so each probe names a real one) or an HTTP GET (401 expected).
+TOKEN_PROBES: dict[str, str] = {
+    "port": "grpc:/ray.rpc.NodeInfoGcsService/GetAllNodeInfo",
+    "node-manager-port": "grpc:/ray.rpc.NodeManagerService/GetNodeStats",
+    "object-manager-port": "grpc:/ray.rpc.ObjectManagerService/Pull",
+    "dashboard-agent-grpc-port": "grpc:/ray.rpc.ReporterService/GetTraceback",
+    "ray-client-server-port": "grpc:/ray.rpc.RayletDriver/ClusterInfo",
+    "worker-port": "grpc:/ray.rpc.CoreWorkerService/GetCoreWorkerStats",
+    "dashboard-agent-listen-port": "http",
+    "runtime-env-agent-port": "http",
+}
+LOOPBACK = {"127.0.0.1", "::1", "::ffff:127.0.0.1"}
+
+
+def _listeners(pids: list[int]) -> dict[int, set[str]]:
+    """Port -> bind addresses of every TCP listener of the cluster's processes (each node is a
+    process group led by its recorded pid: raylet, GCS, agents, workers)."""
+    import psutil
+
+    found: dict[int, set[str]] = {}
+    for proc in psutil.process_iter():
+        try:
+            if os.getpgid(proc.pid) not in pids:
+                continue
+            conns = proc.net_connections(kind="tcp")
+        except (psutil.Error, ProcessLookupError):
+            continue
+        for conn in conns:
+            if conn.status == psutil.CONN_LISTEN:
+                found.setdefault(conn.laddr.port, set()).add(conn.laddr.ip)
+    return found
+
+
+def _refuses_without_token(port: int, probe: str) -> str | None:
+    """None if 127.0.0.1:port refuses a caller without the token, else what it answered."""
+    if probe == "http":
+        import socket
+
+        with socket.create_connection(("127.0.0.1", port), timeout=5) as sock:
+            sock.sendall(b"GET / HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n")
+            answer = sock.recv(4096)
+        ok = answer.startswith(b"HTTP/1.") and b" 401 " in answer.split(b"\r\n", 1)[0]
+        return None if ok or b"Unauthorized" in answer else answer[:200].decode(errors="replace")
+    import grpc
+
+    method = probe.removeprefix("grpc:")
+    with grpc.insecure_channel(f"127.0.0.1:{port}") as channel:
+        call = channel.unary_unary(method, request_serializer=bytes, response_deserializer=bytes)
+        try:
+            call(b"", timeout=10)
+        except grpc.RpcError as err:
+            code = err.code()  # type: ignore[attr-defined]
+            return None if code == grpc.StatusCode.UNAUTHENTICATED else f"{code.name} {method}"
+    return f"answered {method}"
+
+
+#: Listeners bound only to the host's own address (Ray resolves ``--node-ip-address=127.0.0.1``
+#: to it): the runtime-env agent binds its node IP alone. Test traffic stays on 127.0.0.0/8, so
+#: these are accounted for by role, not probed (its aiohttp app has Ray's token middleware).
+OWN_ADDRESS_ONLY = {"runtime-env-agent-port"}
+
+
+def test_every_listening_port_is_loopback_or_refuses_callers_without_the_token(
+    cluster: tuple[str, Path],
+) -> None:
+    """cluster/README.md "Ports": each listener of the cluster's processes is bound to loopback,
+    or refuses a caller without the token. Probes go to 127.0.0.1 only: a wildcard listener
+    answers there, and a listener on the host's own address is probed through its twin on
+    127.0.0.1 (Ray's agents bind both); :data:`OWN_ADDRESS_ONLY` lists the roles with no twin."""
+    _, root = cluster
+    state = json.loads((root / "state" / "cluster.json").read_text())
+    role: dict[int, str] = {}
+    for node in state["ports"]:
+        role.update({port: name for name, port in node.items() if "worker-port" not in name})
+        for port in range(node["min-worker-port"], node["max-worker-port"] + 1):
+            role[port] = "worker-port"
+    listeners = _listeners(state["pids"])
+    assert len(listeners) >= 10, listeners  # GCS, dashboard, 2 x (raylet, agents, ...)
+    exposed = {port: addrs for port, addrs in listeners.items() if addrs - LOOPBACK}
+    unaccounted = {port: addrs for port, addrs in exposed.items() if port not in role}
+    assert not unaccounted, f"listeners beyond loopback on ports `up` did not give: {unaccounted}"
+    reachable = {
+        port: addrs for port, addrs in exposed.items() if addrs & (LOOPBACK | {"0.0.0.0", "::"})
+    }
+    own_only = {role[port] for port in exposed.keys() - reachable.keys()}
+    assert own_only <= OWN_ADDRESS_ONLY, f"bound to the host's address only: {own_only}"
+    answers = {
+        f"{role[port]} {port} {sorted(addrs)}": _refuses_without_token(
+            port, TOKEN_PROBES[role[port]]
+        )
+        for port, addrs in reachable.items()
+    }
+    assert len(answers) >= 6, answers  # GCS, client server, 2 x (raylet, object mgr, agent)
+    assert all(a is None for a in answers.values()), answers
+    dashboard = int(state["dashboard_url"].rsplit(":", 1)[1])
+    assert listeners[dashboard] <= LOOPBACK, listeners[dashboard]

@@ -40,6 +40,9 @@ head_node=${nodes[0]}
 
 # --- token authentication: a token of this job, readable by the user only ---
 export RAY_AUTH_MODE=token RAY_AUTH_TOKEN_PATH="$job_dir/ray_token"
+# No Prometheus endpoint: Ray's metrics exporter listens on every interface and answers without
+# the token (cluster/README.md, "Ports").
+export RAY_enable_metrics_collection=0
 python -c 'import secrets; print(secrets.token_hex(32))' >"$RAY_AUTH_TOKEN_PATH"
 chmod 600 "$RAY_AUTH_TOKEN_PATH"
 
@@ -61,7 +64,7 @@ trap 'rm -rf "$tmp"' EXIT
 args=(--block --node-ip-address="$ip" --num-cpus="${SLURM_CPUS_PER_TASK:-1}" --num-gpus="$BP_GPUS"
     --temp-dir="$tmp" --node-manager-port=$b --object-manager-port=$(( b + 1 ))
     --dashboard-agent-listen-port=$(( b + 2 )) --dashboard-agent-grpc-port=$(( b + 3 ))
-    --metrics-export-port=$(( b + 4 )) --runtime-env-agent-port=$(( b + 5 ))
+    --runtime-env-agent-port=$(( b + 5 ))
     --min-worker-port=$(( b + 10 )) --max-worker-port=$(( b + BP_NODE_BLOCK - 1 ))
     --resources="{\"bidirpen_node_$index\": 1}")
 if [[ $role == head ]]; then
