@@ -9,9 +9,10 @@ requested checkpoints (``tune/preemption.py``) and, at the end, the final result
 
 Checkpoints (every ``tune.checkpoint_every`` iterations and at the end) hold the RLlib algorithm
 and the trial's progress (:meth:`TrainingRun.save`), so ``Tuner.restore`` and ``FailureConfig``
-retries resume a trial where it stopped instead of starting it over. The job's driver made the
-demos before the trials started (``tune/runner.py``), so a trial's own preparation step only
-validates the file.
+retries resume a trial where it stopped instead of starting it over; a truncated or corrupted
+latest checkpoint falls back to the one before it (:func:`restore_latest_readable`). The job's
+driver made the demos before the trials started (``tune/runner.py``), so a trial's own
+preparation step only validates the file.
 """
 
 from __future__ import annotations
@@ -143,6 +144,54 @@ def _report_with_checkpoint(
         tune.report(values, checkpoint=tune.Checkpoint.from_directory(tmp))
 
 
+class CheckpointsUnreadableError(RuntimeError):
+    """No checkpoint of the trial could be restored (message lists each one and why)."""
+
+
+def _earlier_checkpoints(checkpoint: tune.Checkpoint) -> list[Path]:
+    """The trial's other ``checkpoint_<n>`` folders before ``checkpoint``, newest first (Tune
+    keeps every one: the job sets no ``num_to_keep``). Local or shared file systems only."""
+    here = Path(checkpoint.path)
+    if type(checkpoint.filesystem).__name__ != "LocalFileSystem" or not here.parent.is_dir():
+        return []
+    return sorted(
+        (p for p in here.parent.glob("checkpoint_*") if p.is_dir() and p.name < here.name),
+        reverse=True,
+    )
+
+
+def restore_latest_readable(run: TrainingRun, checkpoint: tune.Checkpoint) -> Path:
+    """Restore ``run`` from ``checkpoint``, or, when that one is truncated or corrupted (a node
+    died while writing it, a disk filled up), from the newest earlier checkpoint that loads.
+
+    The trial then repeats the iterations after that checkpoint, and the run loop's state
+    (iteration, env steps, curriculum) is the checkpoint's, so nothing is counted twice.
+
+    Raises:
+        CheckpointsUnreadableError: None of the trial's checkpoints loads.
+    """
+    failures: list[str] = []
+    with checkpoint.as_directory() as directory:
+        try:
+            run.restore(Path(directory))
+            return Path(checkpoint.path)
+        except Exception as err:  # any unreadable file: pickle, msgpack, torch, json, missing
+            failures.append(f"{checkpoint.path}: {type(err).__name__}: {err}")
+            logger.warning("checkpoint %s is unreadable (%s); trying the one before", *failures)
+    for earlier in _earlier_checkpoints(checkpoint):
+        try:
+            run.restore(earlier)
+        except Exception as err:
+            failures.append(f"{earlier}: {type(err).__name__}: {err}")
+            logger.warning("checkpoint %s is unreadable too (%s)", earlier, err)
+            continue
+        logger.warning("resumed from %s, the newest checkpoint that loads", earlier)
+        return earlier
+    raise CheckpointsUnreadableError(
+        "no checkpoint of this trial loads: " + "; ".join(f[:300] for f in failures)
+    )
+
+
 def run_trial(config: dict[str, Any]) -> None:
     """Tune entry point.
 
@@ -165,8 +214,7 @@ def run_trial(config: dict[str, Any]) -> None:
     checkpoint = tune.get_checkpoint()
     with TrainingRun(exp) as run:
         if checkpoint is not None:
-            with checkpoint.as_directory() as directory:
-                run.restore(Path(directory))
+            restore_latest_readable(run, checkpoint)
         for report in run.iterations():
             values = iteration_values(report, run.algorithm)
             if report.last:

@@ -4,6 +4,7 @@ and `--auto-resume` continues every trial from its checkpoint to the end."""
 
 from __future__ import annotations
 
+import itertools
 import json
 import signal
 import time
@@ -13,6 +14,7 @@ import pytest
 from mlflow.tracking import MlflowClient
 from support import bidirpen, finish, job_runs, runs_of, write_experiment
 
+from bidirpen_ray.training import STATE_FILE
 from bidirpen_ray.tune.preemption import PREEMPTED_EXIT
 
 EXPERIMENT = "bidirpen-tests"
@@ -134,6 +136,58 @@ def test_sigterm_stops_at_once_and_loses_no_finished_trial(
     # The trial finished before SIGTERM kept its run and was not trained or evaluated again.
     assert len(client.get_metric_history(finished[0], "evaluation/success_rate")) == 1
     assert len(client.get_metric_history(finished[0], "score")) == 12
+
+
+def test_corrupted_latest_checkpoint_resumes_from_the_one_before(
+    mlflow_server: str, tmp_path: Path
+) -> None:
+    """A node dies while writing a checkpoint: `--resume` continues from the one before it."""
+    name = "corrupt-checkpoint"
+    storage = tmp_path / "ray_results"
+    config = write_experiment(
+        tmp_path / f"{name}.yaml",
+        name,
+        stop={"env_steps": 6000},  # 12 iterations of 500 steps
+        tune={"checkpoint_every": 2, "storage_path": str(storage)},
+        ablation={"algorithms": ["ppo"], "variants": ["baseline"], "seeds": [0]},
+    )
+    client = MlflowClient(tracking_uri=mlflow_server)
+    args = _args(config, mlflow_server)
+    proc = bidirpen(*args, cwd=tmp_path)
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline:  # past the checkpoints of iterations 2 and 4
+        runs = runs_of(client, EXPERIMENT, "ablation", name)
+        if runs and len(client.get_metric_history(runs[0].info.run_id, "score")) >= 5:
+            break
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        time.sleep(0.5)
+    else:
+        pytest.fail("the trial did not get to iteration 5 in time")
+    proc.send_signal(signal.SIGUSR1)  # a last checkpoint, then stop
+    _, err = proc.communicate(timeout=180)
+    assert proc.returncode == PREEMPTED_EXIT, err[-3000:]
+    (trial_dir,) = [
+        p for p in (storage / f"ablation-{name}").iterdir() if (p / "result.json").exists()
+    ]
+    checkpoints = sorted(trial_dir.glob("checkpoint_*"))
+    assert len(checkpoints) >= 3, checkpoints  # iterations 2, 4 and the signal's
+    latest, before = checkpoints[-1], checkpoints[-2]
+    before_iteration = json.loads((before / STATE_FILE).read_text())["iteration"]
+    corrupted = 0
+    for f in latest.rglob("*"):
+        if f.is_file() and f.stat().st_size > 0:
+            f.write_bytes(f.read_bytes()[: f.stat().st_size // 2])  # truncated mid-write
+            corrupted += 1
+    assert corrupted >= 2
+
+    _, err = finish(bidirpen(*args, cwd=tmp_path))
+    (run,) = runs_of(client, EXPERIMENT, "ablation", name)
+    assert run.info.status == "FINISHED"
+    assert "evaluation/success_rate" in run.data.metrics
+    iterations = [int(r["trial_iteration"]) for r in _results(trial_dir)]  # type: ignore[call-overload]
+    # 1..k before the signal, then from the checkpoint before the corrupted one to the end.
+    restart = next(i for i, (a, b) in enumerate(itertools.pairwise(iterations)) if b <= a) + 1
+    assert iterations[restart:] == list(range(before_iteration + 1, 13)), iterations
 
 
 def test_signal_handlers_are_the_callers_again_after_the_job(
