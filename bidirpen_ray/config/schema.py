@@ -261,6 +261,12 @@ class AlgorithmSettings(_Section):
         0,
         description="Remote Learner actors (1 CPU each); 0 updates in the trial's own process.",
     )
+    env_runner_restart_delay_s: NonNegative = Field(
+        5.0,
+        description="A remote EnvRunner that died (its env raised, its process or node died) is "
+        "recreated after this many seconds and training goes on; the curriculum state is pushed "
+        "to it (RLlib's restart_failed_env_runners; its default delay is 60 s).",
+    )
     sac: SACConfig = Field(default_factory=SACConfig)
     rlpd: RLPDConfig = Field(default_factory=RLPDConfig)
     lagrangian: LagrangianConfig = Field(default_factory=LagrangianConfig)

@@ -131,6 +131,10 @@ def build_algorithm_config(exp: ExperimentConfig) -> AlgorithmConfig:
             num_envs_per_env_runner=exp.env.num_envs_per_env_runner,
         )
         .learners(num_learners=exp.algorithm.num_learners)
+        .fault_tolerance(
+            restart_failed_env_runners=True,
+            delay_between_env_runner_restarts_s=exp.algorithm.env_runner_restart_delay_s,
+        )
         .callbacks(callbacks)
         .debugging(seed=exp.seed, log_level="WARN")
         .reporting(metrics_num_episodes_for_smoothing=100)

@@ -10,7 +10,9 @@ reads those tags.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
+from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
@@ -30,4 +32,34 @@ def make_training_env(env_config: Mapping[str, Any]) -> gym.Env[Any, Any]:
     penalty = env_config.get(PENALTY_KEY)
     if penalty:
         env = PenaltyRewardWrapper(env, penalty)
+    if env_config.get(CRASH_ONCE_KEY):
+        env = CrashOnceWrapper(env, Path(env_config[CRASH_ONCE_KEY]))
     return env
+
+
+#: ``env_config`` key for fault-injection tests (never set from a config file): a folder; the
+#: first env, in any process, to take :data:`CRASH_AFTER_STEPS` steps claims ``crashed`` in it
+#: and kills its process (an EnvRunner dying mid-sample, as RLlib's ``CartPoleCrashing`` does).
+CRASH_ONCE_KEY = "crash_once_dir"
+CRASH_AFTER_STEPS = 150
+
+
+class CrashOnceWrapper(gym.Wrapper[Any, Any, Any, Any]):
+    """Kill this process once, mid-episode, the first time any env gets to step
+    :data:`CRASH_AFTER_STEPS` (tests only; :data:`CRASH_ONCE_KEY`)."""
+
+    def __init__(self, env: gym.Env[Any, Any], marker_dir: Path) -> None:
+        super().__init__(env)
+        self._marker = marker_dir / "crashed"
+        self._steps = 0
+
+    def step(self, action: Any) -> Any:
+        self._steps += 1
+        if self._steps == CRASH_AFTER_STEPS:
+            try:
+                self._marker.open("x").close()  # exactly one env in all processes claims it
+            except FileExistsError:
+                pass
+            else:
+                os._exit(1)
+        return self.env.step(action)
