@@ -22,9 +22,11 @@ import pytest
 import yaml
 from grid_evaluation import assert_grid_evaluation_metrics
 from mlflow.tracking import MlflowClient
-from support import TINY, runs_of, tune_experiment
+from support import TINY, runs_of, tune_experiment, write_experiment
 
+from bidirpen_ray.config import VARIANTS
 from bidirpen_ray.metrics import ENV_RUNNER_NODES, LEARNER_NODES
+from bidirpen_ray.tracking.tune_runs import TAG_TRIAL_ID
 
 NODE_PROBE = """
 import ray
@@ -450,3 +452,65 @@ def test_every_listening_port_is_loopback_or_refuses_callers_without_the_token(
     assert all(a is None for a in answers.values()), answers
     dashboard = int(state["dashboard_url"].rsplit(":", 1)[1])
     assert listeners[dashboard] <= LOOPBACK, listeners[dashboard]
+
+
+def _processes_of(pgids: list[int], temp_dir: str) -> list[str]:
+    """Processes still in a node's process group, or started with the cluster's temp dir."""
+    import psutil
+
+    left = []
+    for proc in psutil.process_iter(["pid", "cmdline"]):
+        try:
+            in_group = os.getpgid(proc.pid) in pgids
+        except ProcessLookupError:
+            continue
+        cmdline = " ".join(proc.info["cmdline"] or [])
+        if in_group or temp_dir in cmdline:
+            left.append(f"{proc.pid} {cmdline[:160]}")
+    return left
+
+
+def test_24_trials_4_at_a_time_all_finish_and_down_leaves_no_ray_process(
+    tmp_path: Path, mlflow_server: str
+) -> None:
+    """Load: a 24-trial ablation (ppo x 4 variants x 6 seeds, 4 concurrent) through the Jobs API
+    on a 2-node x 2-CPU cluster: every trial FINISHED with exactly one MLflow child run each, and
+    `cluster down` leaves no process of the cluster behind."""
+    state = tmp_path / "state"
+    recorded = _cluster_up(state, "--cpus-per-node", "2")
+    address = str(recorded["dashboard_url"])
+    pids = [int(p) for p in recorded["pids"]]  # type: ignore[union-attr]
+    temp_dir = str(recorded["temp_dir"])
+    name = "cluster-load"
+    try:
+        work = tmp_path / "job"
+        work.mkdir()
+        write_experiment(
+            work / "experiment.yaml",
+            name,
+            stop={"env_steps": 1000},
+            evaluation={"episodes": 5},
+            tune={"storage_path": str(tmp_path / "shared" / "ray_results")},
+            ablation={
+                "algorithms": ["ppo"],
+                "variants": list(VARIANTS),
+                "seeds": list(range(6)),
+                "max_concurrent_trials": 4,
+            },
+        )
+        job_id = _submit(address, work, tmp_path, mlflow_server, "ablate")
+        status = _job_status(address, job_id, 1500, tmp_path)
+        assert status == "SUCCEEDED", _job_logs(address, job_id, tmp_path)
+        client = MlflowClient(tracking_uri=mlflow_server)
+        runs = runs_of(client, "bidirpen-tests", "ablation", name)
+        assert len(runs) == 24, [r.data.tags.get("trial_name") for r in runs]
+        assert all(r.info.status == "FINISHED" for r in runs)
+        assert all("evaluation/success_rate" in r.data.metrics for r in runs)
+        assert len({r.data.tags[TAG_TRIAL_ID] for r in runs}) == 24
+    finally:
+        down = _bidirpen("cluster", "down", "--state-dir", str(state), cwd=tmp_path)
+    assert down.returncode == 0, down.stderr[-2000:]
+    deadline = time.monotonic() + 30
+    while (left := _processes_of(pids, temp_dir)) and time.monotonic() < deadline:
+        time.sleep(1.0)
+    assert not left, f"processes left after cluster down: {left}"
