@@ -363,6 +363,7 @@ def _run_job(
 ) -> Any:
     from bidirpen_ray.cli_progress import TrialProgress
     from bidirpen_ray.demos.motion_planning import DemoGenerationError
+    from bidirpen_ray.tracking.tune_runs import TrackingOutageError
     from bidirpen_ray.training import ensure_ray
     from bidirpen_ray.tune.preemption import PREEMPTED_EXIT
     from bidirpen_ray.tune.runner import can_resume, experiment_path, run_job
@@ -395,6 +396,9 @@ def _run_job(
         )
     except (ValueError, DemoGenerationError) as err:
         raise _user_error(str(err)) from None
+    except TrackingOutageError as err:
+        console.print(f"[bold red]error:[/] {escape(str(err))}", highlight=False, soft_wrap=True)
+        raise click.exceptions.Exit(1) from None
     if result.interrupted:
         command = "tune" if job == "tune" else "ablate"
         where = f" --config {config}" if config else ""

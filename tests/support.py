@@ -82,9 +82,10 @@ def finish(proc: subprocess.Popen[str], timeout: float = 600) -> tuple[str, str]
 
 
 @contextlib.contextmanager
-def mlflow_server(root: Path) -> Iterator[str]:
-    """A real `mlflow server` bound to 127.0.0.1 with a sqlite store and served artifacts."""
-    port = free_port()
+def mlflow_server(root: Path, port: int | None = None) -> Iterator[str]:
+    """A real `mlflow server` bound to 127.0.0.1 with a sqlite store and served artifacts (on
+    ``port``, e.g. to restart one, else a free one)."""
+    port = port or free_port()
     proc = subprocess.Popen(
         [
             sys.executable,

@@ -16,8 +16,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
+import os
+import time
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 from typing import Any
 
 import mlflow
@@ -37,6 +41,39 @@ TAG_EXPERIMENT_PATH = "bidirpen.tune_experiment_path"
 TAG_TRIAL_ID = "bidirpen.trial_id"
 TAG_CONFIG_HASH = "bidirpen.config_hash"
 _BATCH = 900  # MLflow's log_batch takes at most 1000 metrics per call
+#: How long the end of a job waits for an unreachable MLflow server to come back, writing what
+#: the trials reported meanwhile (:meth:`TrialRunRecorder.on_experiment_end`).
+FLUSH_WINDOW_S = 300.0
+#: MLflow's REST client retries a refused request 7 times with exponential backoff (minutes);
+#: the recorder keeps the records itself and tries again on the next event, so one try is enough.
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "1")
+os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "20")
+
+logger = logging.getLogger(__name__)
+
+
+class TrackingOutageError(RuntimeError):
+    """The MLflow server stayed unreachable past the job's end (message says what is unwritten)."""
+
+
+@dataclass(frozen=True)
+class _TrialRef:
+    """What a record needs of a Tune trial (kept while the server is away)."""
+
+    trial_id: str
+    config: dict[str, Any]
+    name: str
+
+    @classmethod
+    def of(cls, trial: Any) -> _TrialRef:
+        return cls(str(trial.trial_id), dict(trial.config), str(trial))
+
+
+@dataclass
+class _Record:
+    kind: str  # start | result | complete | error
+    trial: _TrialRef
+    result: dict[str, Any] = field(default_factory=dict)
 
 
 def version_tags() -> dict[str, str]:
@@ -118,6 +155,11 @@ def _finite(values: Mapping[str, Any]) -> dict[str, float]:
 class TrialRunRecorder(tune.Callback):
     """Driver-side Tune callback writing each trial to its own nested MLflow run.
 
+    An unreachable server loses nothing: every event becomes a record, written in order; one
+    that fails stays queued with the ones after it and is tried again on the next event and, at
+    the job's end, for up to :data:`FLUSH_WINDOW_S` (then :class:`TrackingOutageError`). Metric
+    points carry their own step and timestamp, so late ones land where they belong.
+
     Args:
         tracking_uri: The MLflow store.
         experiment_name: The MLflow experiment of the parent and child runs.
@@ -143,6 +185,9 @@ class TrialRunRecorder(tune.Callback):
         self._client: MlflowClient | None = None
         self._runs: dict[str, str] = {}
         self._nodes: dict[str, dict[str, str]] = {}
+        #: Records not written yet, oldest first: the server was unreachable (buffer, retry).
+        self._pending: list[_Record] = []
+        self._outage_since: float | None = None
 
     @property
     def client(self) -> MlflowClient:
@@ -150,7 +195,7 @@ class TrialRunRecorder(tune.Callback):
             self._client = MlflowClient(tracking_uri=self.tracking_uri)
         return self._client
 
-    def _child_run(self, trial: Any) -> str:
+    def _child_run(self, trial: _TrialRef) -> str:
         if trial.trial_id in self._runs:
             return self._runs[trial.trial_id]
         experiment_id = _experiment_id(self.client, self.experiment_name)
@@ -170,7 +215,7 @@ class TrialRunRecorder(tune.Callback):
         self._runs[trial.trial_id] = run_id
         return run_id
 
-    def _create_child(self, trial: Any, experiment_id: str) -> str:
+    def _create_child(self, trial: _TrialRef, experiment_id: str) -> str:
         exp = self.experiment_of(trial.config)
         tags = {
             **version_tags(),
@@ -182,9 +227,9 @@ class TrialRunRecorder(tune.Callback):
             "variant": exp.variant,
             "env": exp.env.name,
             "seed": str(exp.seed),
-            "trial_name": str(trial),
+            "trial_name": trial.name,
         }
-        run = self.client.create_run(experiment_id, tags=tags, run_name=str(trial))
+        run = self.client.create_run(experiment_id, tags=tags, run_name=trial.name)
         run_id = str(run.info.run_id)
         params = [
             Param(key, str(value)[:MAX_PARAM_LENGTH])
@@ -199,24 +244,89 @@ class TrialRunRecorder(tune.Callback):
         self.client.log_text(run_id, config_to_yaml(exp), "config.yaml")
         return run_id
 
+    # -- Tune's hooks: each event becomes a record, then every pending record is written -------
     def on_trial_start(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        self._child_run(trial)
+        self._record(_Record("start", _TrialRef.of(trial)))
 
     def on_trial_restore(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        self._child_run(trial)
+        self._record(_Record("start", _TrialRef.of(trial)))
 
     def on_trial_result(
         self, iteration: int, trials: list[Any], trial: Any, result: dict[str, Any], **info: Any
     ) -> None:
-        run_id = self._child_run(trial)
+        self._record(_Record("result", _TrialRef.of(trial), dict(result)))
+
+    def on_trial_complete(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+        self._record(_Record("complete", _TrialRef.of(trial)))
+
+    def on_trial_error(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
+        self._record(_Record("error", _TrialRef.of(trial)))
+
+    def on_experiment_end(self, trials: list[Any], **info: Any) -> None:
+        deadline = time.monotonic() + FLUSH_WINDOW_S
+        while self._pending and time.monotonic() < deadline:
+            time.sleep(2.0)
+            self._flush()
+        if self._pending:
+            trials_left = sorted({r.trial.name for r in self._pending})
+            raise TrackingOutageError(
+                f"MLflow server {self.tracking_uri} unreachable for {FLUSH_WINDOW_S:.0f} s after "
+                f"the job ended: {len(self._pending)} records of {len(trials_left)} trials "
+                f"({', '.join(trials_left[:5])}) are not in MLflow; the trials' results are in "
+                "Tune's storage (result.json of each trial)"
+            )
+
+    @property
+    def pending(self) -> int:
+        """Records not written to MLflow yet."""
+        return len(self._pending)
+
+    def _record(self, record: _Record) -> None:
+        self._pending.append(record)
+        self._flush()
+
+    def _flush(self) -> None:
+        while self._pending:
+            try:
+                self._write(self._pending[0])
+            except Exception as err:  # MlflowException, requests' errors, timeouts
+                if self._outage_since is None:
+                    self._outage_since = time.monotonic()
+                    logger.warning(
+                        "MLflow server %s unreachable (%s); keeping the records and retrying",
+                        self.tracking_uri,
+                        type(err).__name__,
+                    )
+                return
+            self._pending.pop(0)
+            if self._outage_since is not None:
+                logger.warning(
+                    "MLflow server %s back after %.0f s; writing the kept records",
+                    self.tracking_uri,
+                    time.monotonic() - self._outage_since,
+                )
+                self._outage_since = None
+
+    def _write(self, record: _Record) -> None:
+        run_id = self._child_run(record.trial)
+        if record.kind == "result":
+            self._write_result(run_id, record.trial, record.result)
+        elif record.kind == "complete":
+            self.client.set_tag(run_id, "trial_status", "completed")
+            self.client.set_terminated(run_id, status=RunStatus.to_string(RunStatus.FINISHED))
+        elif record.kind == "error":
+            self.client.log_batch(run_id, tags=[RunTag("trial_status", "error")])
+            self.client.set_terminated(run_id, status=RunStatus.to_string(RunStatus.FAILED))
+
+    def _write_result(self, run_id: str, trial: _TrialRef, result: dict[str, Any]) -> None:
         if result.get(metrics.REPLAYED_FINAL_RESULT):
             return  # the same final result was logged before the driver died
         # Where the trial and its remote actors run (they move after a node failure).
         placement = {key: str(result[key]) for key in metrics.PLACEMENT_KEYS if key in result}
         if result.get(metrics.NODE_ID) and self._nodes.get(trial.trial_id) != placement:
-            self._nodes[trial.trial_id] = placement
             for key, value in placement.items():
                 self.client.set_tag(run_id, key, value)
+            self._nodes[trial.trial_id] = placement
         step = int(result.get(metrics.ENV_STEPS, result.get(metrics.TUNE_TRAINING_ITERATION, 0)))
         timestamp = int(1000 * float(result.get(metrics.TUNE_TIMESTAMP, 0)))
         values = _finite(
@@ -229,13 +339,3 @@ class TrialRunRecorder(tune.Callback):
         batch = [Metric(k, v, timestamp, step) for k, v in values.items()]
         for start in range(0, len(batch), _BATCH):
             self.client.log_batch(run_id, metrics=batch[start : start + _BATCH])
-
-    def on_trial_complete(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        run_id = self._child_run(trial)
-        self.client.set_tag(run_id, "trial_status", "completed")
-        self.client.set_terminated(run_id, status=RunStatus.to_string(RunStatus.FINISHED))
-
-    def on_trial_error(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:
-        run_id = self._child_run(trial)
-        self.client.log_batch(run_id, tags=[RunTag("trial_status", "error")])
-        self.client.set_terminated(run_id, status=RunStatus.to_string(RunStatus.FAILED))

@@ -330,7 +330,10 @@ def _fit(
         for signum, handler in handlers.items():
             signal.signal(signum, handler)
         if parent_id is not None:
-            tune_runs.finish_parent(exp.tracking.tracking_uri, parent_id, status)
+            try:
+                tune_runs.finish_parent(exp.tracking.tracking_uri, parent_id, status)
+            except Exception as err:  # the server is away: the trials' records say more
+                logger.warning("could not mark MLflow parent run %s %s: %s", parent_id, status, err)
     return grid, guard
 
 

@@ -5,6 +5,7 @@ Every job runs as its own `bidirpen` process (as a user runs it), with its own l
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import subprocess
@@ -15,11 +16,23 @@ from pathlib import Path
 import pytest
 from grid_evaluation import assert_grid_evaluation_metrics
 from mlflow.tracking import MlflowClient
-from support import TINY, bidirpen, finish, job_runs, parent_name, write_experiment
+from support import (
+    TINY,
+    bidirpen,
+    finish,
+    job_runs,
+    mlflow_server,
+    parent_name,
+    runs_of,
+    tune_experiment,
+    write_experiment,
+)
 
 from bidirpen_ray.config import load_config
 from bidirpen_ray.tracking.tune_runs import TAG_TRIAL_ID
 from bidirpen_ray.tune.trainable import FAIL_ONCE_ENV
+
+EXPERIMENT = "bidirpen-tests"
 
 
 def test_two_trial_tune_is_recorded_in_the_server(mlflow_server: str, tmp_path: Path) -> None:
@@ -221,3 +234,43 @@ def test_failing_trial_is_retried_and_report_regenerates(
     artifacts = {a.path for a in client.list_artifacts(parent.info.run_id, "report")}
     assert "report/table_i.md" in artifacts
     assert "report/summary.md" in artifacts
+
+
+def test_mlflow_server_stopped_and_restarted_mid_job_loses_no_record(tmp_path: Path) -> None:
+    """The tracking server goes away while both trials run and comes back on the same port: the
+    driver keeps the trials' records (tracking/tune_runs.py: buffer, retry), the job ends 0, and
+    every iteration's metric point and the final evaluation are in MLflow."""
+    name = "mlflow-outage"
+    config = tune_experiment(tmp_path / "outage.yaml", name, 6000)  # 12 iterations per trial
+    root = tmp_path / "server"
+    root.mkdir()
+    with contextlib.ExitStack() as first:
+        uri = first.enter_context(mlflow_server(root))
+        client = MlflowClient(tracking_uri=uri)
+        proc = bidirpen("tune", "--config", str(config), "--tracking-uri", uri, cwd=tmp_path)
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:  # both trials past their second iteration
+            runs = runs_of(client, EXPERIMENT, "tune", name)
+            if len(runs) == 2 and all(
+                len(client.get_metric_history(r.info.run_id, "score")) >= 2 for r in runs
+            ):
+                break
+            assert proc.poll() is None, proc.communicate()[1][-3000:]
+            time.sleep(0.5)
+        else:
+            pytest.fail("the trials did not start in time")
+    # Stopped: the trials go on reporting for a while.
+    time.sleep(15)
+    assert proc.poll() is None, "the job ended while the server was away"
+    port = int(uri.rsplit(":", 1)[1])
+    with mlflow_server(root, port=port):
+        finish(proc)
+        runs = runs_of(client, EXPERIMENT, "tune", name)
+        assert len(runs) == 2, "a trial got a second run"
+        for run in runs:
+            assert run.info.status == "FINISHED"
+            assert "evaluation/success_rate" in run.data.metrics
+            steps = [m.step for m in client.get_metric_history(run.info.run_id, "score")]
+            # One point per iteration (env steps ~500 apart), none lost in the outage.
+            assert len(set(steps)) == 12, sorted(steps)
+            assert max(steps) >= 6000, sorted(steps)
