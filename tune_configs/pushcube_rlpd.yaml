@@ -1,8 +1,8 @@
 # The RFCL recipe (Tao et al. 2024) on ManiSkill3 PushCube-v1, CPU simulator: BidirRLPD (SAC +
 # LayerNorm critic ensemble + 50/50 demo/online batches) with sparse reward, penalties and
 # reverse/forward curriculum resets from 5 motion-planning demos (generated on first use).
-# Sizes from RFCL's ManiSkill configs ([256]x3 ReLU, batch 256, lr 3e-4, tau 0.005, no entropy
-# backup); UTD 0.5 and 2 critics are its wall-time setting, measured here in docs/benchmarks.md.
+# Sizes from RFCL's ManiSkill configs (batch 256, lr 3e-4, tau 0.005, no entropy backup, 2 critics
+# as its wall-time setting), except the network and UTD, chosen by measurement (below).
 #   bidirpen train --config tune_configs/pushcube_rlpd.yaml
 #   bidirpen ablate --config tune_configs/pushcube_rlpd.yaml   # the ablation section below
 base: base.yaml
@@ -16,7 +16,11 @@ env:
 algorithm:
   name: rlpd
   gamma: 0.9
-  hidden_sizes: [256, 256, 256]
+  # [256]x2 and UTD 1 instead of RFCL's [256]x3 and UTD 0.5: over seeds 0-2 the reverse frontier
+  # at ~20k env steps was 0.45 / 0.33 / 0.54 against 0.54 / 0.60 (seeds 0-1) for the latter, and
+  # an update costs 26.6 ms instead of 64.8 (obs 35, batch 256, E = 2), so an env step's updates
+  # cost 27 ms instead of 32 (docs/benchmarks.md, "UTD and network").
+  hidden_sizes: [256, 256]
   sac:
     actor_lr: 3.0e-4
     critic_lr: 3.0e-4
@@ -36,7 +40,7 @@ algorithm:
     critic_subset_size: 2
     demo_fraction: 0.5
     num_demos: 5
-    utd_ratio: 0.5
+    utd_ratio: 1.0
     actor_update_every: 1
     backup_entropy: false
     # §VI.B's distillation term (β · demo-row NLL, location only). 0 is RFCL's actor loss: on

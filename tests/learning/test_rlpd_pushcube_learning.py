@@ -4,7 +4,8 @@ What is learned in a CI budget is the reverse curriculum (§III.C, RFCL): a star
 back only after ``success_streak`` successes in a row from it, so how far the frontier gets is how
 far back along the demos the policy solves the task. Random pushes get it some way too (a reverse
 start restores the cube's velocity, and the last steps of a push finish by themselves), so the
-test trains three seeds of ``tune_configs/pushcube_rlpd.yaml`` side by side with a control run of
+test trains three seeds of ``tune_configs/pushcube_rlpd.yaml`` (at the sizes it was measured
+with, :data:`MEASURED_WITH`) side by side with a control run of
 the same config that never updates (``learning_starts`` beyond the budget), and asserts that the
 seeds' mean frontier ends ``MARGIN`` behind the control's and that every seed ends behind it.
 
@@ -34,6 +35,9 @@ SEEDS = (0, 1, 2)
 ENV_STEPS = 6000
 #: How far (in t_i / T_i) the trained seeds' mean must end behind the never-updated control.
 MARGIN = 0.04
+#: The sizes the threshold was measured with (the config has since moved to UTD 1 and [256]x2;
+#: this test was not re-measured with those).
+MEASURED_WITH = ("algorithm.rlpd.utd_ratio=0.5", "algorithm.hidden_sizes=[256,256,256]")
 
 
 @pytest.fixture(scope="module")
@@ -52,6 +56,7 @@ def _start(run_dir: Path, demo_dir: Path, seed: int, *settings: str) -> subproce
         f"env.demo_dir={demo_dir}",
         "evaluation.episodes=2",
         "evaluation.interval_env_steps=null",
+        *MEASURED_WITH,
         *settings,
     ]
     return subprocess.Popen(
