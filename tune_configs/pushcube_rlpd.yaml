@@ -18,8 +18,9 @@ algorithm:
   gamma: 0.9
   # [256]x2 and UTD 1 instead of RFCL's [256]x3 and UTD 0.5: over seeds 0-2 the reverse
   # frontier at ~20k env steps was 0.448 / 0.320 / 0.541, against 0.541 / 0.599 (seeds 0-1) for
-  # the latter; final success 21 / 25 / 8 % at 24k / 30k / 30k steps. And an update costs 26.6 ms instead of 64.8 (obs 35, batch 256, E = 2), so an env step's updates
-  # cost 27 ms instead of 32 (docs/benchmarks.md, "UTD and network").
+  # the latter; final success 21 / 25 / 8 % at 24k / 30k / 30k steps. And an update costs
+  # 26.6 ms instead of 64.8 (obs 35, batch 256, E = 2), so an env step's updates cost 27 ms
+  # instead of 32 (docs/benchmarks.md, "UTD and network").
   hidden_sizes: [256, 256]
   sac:
     actor_lr: 3.0e-4
