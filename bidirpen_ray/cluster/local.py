@@ -256,6 +256,7 @@ def _start_node(
     ]
     env = {
         **auth_env(),
+        **(_no_metric_servers(ports["port"]) if head_node is None else {}),
         # No drain on SIGTERM: it only helps Serve, and with the GCS stopped in the same
         # process group it waits its full 30 s for nothing on every `down`.
         "RAY_GRACEFUL_SHUTDOWN_DRAIN_TIMEOUT_S": "0",
@@ -271,6 +272,14 @@ def _start_node(
             start_new_session=True,  # its own process group, stopped as one
         )
     return _Node(index, attempt, proc, temp_dir, ports, time.monotonic())
+
+
+def _no_metric_servers(gcs_port: int) -> dict[str, str]:
+    """The head's autoscaler and dashboard start Prometheus servers on fixed ports (44217,
+    44227) on all interfaces, answering without the token, with no switch to turn them off;
+    each is skipped when its port cannot be bound, so both are pointed at the GCS's own port
+    (cluster/README.md, "Ports")."""
+    return {"AUTOSCALER_METRIC_PORT": str(gcs_port), "DASHBOARD_METRIC_PORT": str(gcs_port)}
 
 
 def _gcs_address(head: _Node) -> str:

@@ -70,6 +70,10 @@ args=(--block --node-ip-address="$ip" --num-cpus="${SLURM_CPUS_PER_TASK:-1}" --n
 if [[ $role == head ]]; then
     if [[ $BP_DASHBOARD_BIND == loopback ]]; then dash=127.0.0.1; else dash=$ip; fi
     echo "$ip" >"$BP_JOB_DIR/head_ip"
+    # The autoscaler's and the dashboard's Prometheus servers take fixed ports (44217, 44227)
+    # on all interfaces and answer without the token; Ray has no switch for them, and skips
+    # each one whose port cannot be bound: point both at the GCS port (cluster/README.md).
+    export AUTOSCALER_METRIC_PORT=$BP_GCS_PORT DASHBOARD_METRIC_PORT=$BP_GCS_PORT
     exec ray start --head --port="$BP_GCS_PORT" --ray-client-server-port="$BP_CLIENT_PORT" \
         --dashboard-host="$dash" --dashboard-port="$BP_DASHBOARD_PORT" "${args[@]}"
 fi
