@@ -40,7 +40,7 @@ def file_store_path(uri: str) -> Path | None:
     parsed = urlparse(uri)
     if parsed.scheme == "file":
         return Path(unquote(parsed.path))
-    if parsed.scheme == "" or (len(parsed.scheme) == 1 and uri[1:3] in (":\\", ":/")):
+    if parsed.scheme == "":
         return Path(uri)
     return None
 
