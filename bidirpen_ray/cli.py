@@ -165,25 +165,38 @@ def train(
         _check_tracking(exp.tracking.tracking_uri, create=True)
 
     from bidirpen_ray.cli_progress import TrainProgress
-    from bidirpen_ray.training import IterationReport, TrainingRun
+    from bidirpen_ray.training import (
+        IterationReport,
+        TrainingRun,
+        progress_step,
+        samples_env_steps,
+    )
 
     _quiet_libraries(*(["mlflow"] if exp.tracking.enabled else []))
     run = TrainingRun(exp)
     _preflight(run)
+    if samples_env_steps(exp):
+        total, unit = exp.stop.env_steps, "env steps"
+    else:  # plain DP: validation requires stop.iterations
+        total, unit = exp.stop.iterations or 0, "iterations"
     console.print(
         f"[bold]train[/] {exp.algorithm.name} · {exp.variant} · {exp.env.name} · seed {exp.seed}"
-        f" · {exp.stop.env_steps:,} env steps"
+        f" · {total:,} {unit}"
     )
-    with _tracking(exp) as recorder, TrainProgress(console, exp.stop.env_steps) as progress:
+    with (
+        _tracking(exp) as recorder,
+        TrainProgress(console, total, unit.split()[-1]) as progress,
+    ):
 
         def on_iteration(report: IterationReport) -> None:
-            progress.update(report)
+            step = progress_step(exp, report)
+            progress.update(report, step)
             if recorder is not None:
-                recorder.log_metrics(report.metrics, step=report.env_steps)
+                recorder.log_metrics(report.metrics, step=step)
 
         result = run.train(on_iteration)
         if recorder is not None:
-            last_step = result.history[-1].env_steps if result.history else 0
+            last_step = progress_step(exp, result.history[-1]) if result.history else 0
             recorder.log_metrics(result.evaluation.as_metrics(), step=last_step)
 
     _print_learning_progress(result.history)

@@ -22,24 +22,23 @@ from bidirpen_ray.tune.trainable import PARAMS_KEY
 
 
 class TrainProgress:
-    """One bar over a training run's env steps, with the last return and success rate; it reads
-    "evaluating" once the last iteration is in (the protocol's evaluation runs next)."""
+    """One bar over a training run's env steps (or its iterations, for a run that samples none:
+    :func:`~bidirpen_ray.training.progress_step`), with the last return and success rate; it
+    reads "evaluating" once the last iteration is in (the protocol's evaluation runs next)."""
 
-    def __init__(self, console: Console, total_env_steps: int) -> None:
-        self.total = total_env_steps
+    def __init__(self, console: Console, total: int, unit: str = "steps") -> None:
+        self.total = total
         self._progress = Progress(
             TextColumn("[progress.description]{task.description}"),
             BarColumn(),
-            TextColumn("{task.completed:,.0f}/{task.total:,.0f} steps"),
+            TextColumn(f"{{task.completed:,.0f}}/{{task.total:,.0f}} {unit}"),
             TextColumn("return {task.fields[ret]}"),
             TextColumn("success {task.fields[success]}"),
             TimeElapsedColumn(),
             TimeRemainingColumn(),
             console=console,
         )
-        self._task = self._progress.add_task(
-            "training", total=total_env_steps, ret="-", success="-"
-        )
+        self._task = self._progress.add_task("training", total=total, ret="-", success="-")
 
     def __enter__(self) -> TrainProgress:
         self._progress.start()
@@ -53,11 +52,11 @@ class TrainProgress:
     ) -> None:
         self._progress.stop()
 
-    def update(self, report: IterationReport) -> None:
-        """Show one iteration's report."""
+    def update(self, report: IterationReport, step: int) -> None:
+        """Show one iteration's report at ``step`` on the bar's axis."""
         self._progress.update(
             self._task,
-            completed=min(report.env_steps, self.total),
+            completed=min(step, self.total),
             ret=f"{report.episode_return_mean:.3f}",
             success=f"{report.success_rate:.2f}",
         )
@@ -102,11 +101,12 @@ class TrialProgress(tune.Callback):
     ) -> None:
         bar = self._bar()
         running = sum(1 for t in trials if t.status == "RUNNING")
-        steps = int(result.get(metrics.ENV_STEPS, 0))
+        steps = int(result.get(metrics.PROGRESS_STEP, result.get(metrics.ENV_STEPS, 0)))
+        unit = result.get(metrics.PROGRESS_UNIT, "steps")
         score = float(result.get(metrics.SCORE, float("nan")))
         bar.update(
             self._task,
-            last=f"{running} running · {trial}: {steps:,} steps, score {score:.2f}",
+            last=f"{running} running · {trial}: {steps:,} {unit}, score {score:.2f}",
         )
 
     def on_trial_complete(self, iteration: int, trials: list[Any], trial: Any, **info: Any) -> None:

@@ -96,8 +96,13 @@ SCORE = "score"
 #: The episode penalty P_total (learner side for PPO, env side for SAC / RLPD; 0 with the penalty
 #: off), the second objective of a multi-objective search.
 PENALTY_COST = "penalty_cost"
-#: Env steps sampled so far (the learning curve's x axis).
+#: Env steps sampled so far.
 ENV_STEPS = "env_steps"
+#: The learning curve's x axis: env steps, or iterations for a run that samples no env steps
+#: (plain Diffusion Policy; ``training.progress_step``).
+PROGRESS_STEP = "progress_step"
+#: What ``progress_step`` counts: ``"steps"`` or ``"iterations"``.
+PROGRESS_UNIT = "progress_unit"
 #: True on the trial's last result only (after the protocol's evaluation).
 TRIAL_DONE = "trial_done"
 #: True on a result that repeats a finished trial's final result (the driver died after it).

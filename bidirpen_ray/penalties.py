@@ -219,6 +219,12 @@ def _amax_last(x: ArrayT) -> ArrayT:
     return np.amax(x, axis=-1)
 
 
+def _sigmoid(x: ArrayT) -> ArrayT:
+    if isinstance(x, torch.Tensor):
+        return torch.sigmoid(x)
+    return 1.0 / (1.0 + np.exp(-x))
+
+
 def _take_last(x: ArrayT, idx: ArrayT) -> ArrayT:
     """``x[b, t, idx[b, t]]`` for ``x`` ``[B, T, A]`` and ``idx`` ``[B, T]``."""
     if isinstance(x, torch.Tensor):
@@ -508,6 +514,17 @@ def unused_action_off_reference_discrete(
     return _float(off) * c
 
 
+def _check_off_reference_continuous(
+    actions: AnyArray, reference_actions: AnyArray, c_unused: float, tol: float
+) -> tuple[float, float]:
+    """The shared argument checks of the continuous off-reference terms; returns (C, tol)."""
+    _check_array("actions", actions)
+    _check_array("reference_actions", reference_actions)
+    _check_same_shape("actions", actions, "reference_actions", reference_actions)
+    _check_ndim("actions", actions, "[B, T, D...] (at least 3 dims)", actions.ndim >= 3)
+    return _nonneg("c_unused", c_unused), _nonneg("tol", tol)
+
+
 def unused_action_off_reference_continuous(
     actions: ArrayT,
     reference_actions: AnyArray,
@@ -543,12 +560,7 @@ def unused_action_off_reference_continuous(
         >>> unused_action_off_reference_continuous(a, a_ref, c_unused=1.0, tol=0.1).tolist()
         [[1.0, 0.0]]
     """
-    _check_array("actions", actions)
-    _check_array("reference_actions", reference_actions)
-    _check_same_shape("actions", actions, "reference_actions", reference_actions)
-    _check_ndim("actions", actions, "[B, T, D...] (at least 3 dims)", actions.ndim >= 3)
-    c = _nonneg("c_unused", c_unused)
-    eps = _nonneg("tol", tol)
+    c, eps = _check_off_reference_continuous(actions, reference_actions, c_unused, tol)
     B, T = _shape(actions)[:2]
     valid = _mask(mask, actions, (B, T))
 
@@ -562,6 +574,48 @@ def unused_action_off_reference_continuous(
     if valid is not None:
         off = off & valid
     return _float_like(off, a) * c
+
+
+def smooth_unused_action_off_reference_continuous(
+    actions: ArrayT,
+    reference_actions: AnyArray,
+    *,
+    c_unused: float,
+    tol: float,
+    temperature: float,
+) -> ArrayT:
+    r"""A differentiable surrogate of :func:`unused_action_off_reference_continuous`:
+    ``C_unused · σ((||a_t − a*_t||_∞ − tol) / κ)`` per step, κ = ``temperature`` > 0.
+
+    It tends to the indicator as κ → 0 (0.5 · C_unused exactly on the box's edge). Its gradient
+    moves a_t's farthest coordinate towards a*_t; far outside the box it flattens, as the
+    indicator does. Diffusion Policy's auxiliary term on the denoised chunk (§VI.C, DESIGN.md).
+
+    Args:
+        actions: a_t, ``[B, T, D...]`` (trailing dims flattened); gradients flow through it.
+        reference_actions: a*_t, same shape.
+        c_unused: C_unused >= 0.
+        tol: the box half-width, >= 0.
+        temperature: κ > 0, in action units.
+
+    Returns:
+        ``[B, T]`` in the floating dtype of ``actions``.
+
+    Example:
+        >>> import numpy as np
+        >>> a = np.array([[[0.0, 0.1]]])
+        >>> smooth_unused_action_off_reference_continuous(
+        ...     a, np.zeros((1, 1, 2)), c_unused=2.0, tol=0.1, temperature=0.05).tolist()
+        [[1.0]]
+    """
+    c, eps = _check_off_reference_continuous(actions, reference_actions, c_unused, tol)
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    B, T = _shape(actions)[:2]
+    a = _float(actions)
+    a_ref = _float_like(reference_actions, a)
+    dist = _amax_last(abs(a - a_ref).reshape(B, T, -1))
+    return _sigmoid((dist - eps) / temperature) * c
 
 
 def expected_unused_action_off_reference(

@@ -107,6 +107,18 @@ def ensure_ray(num_cpus: int | None = None) -> None:
         )
 
 
+def samples_env_steps(exp: ExperimentConfig) -> bool:
+    """Whether the run samples the env while it trains: all but plain Diffusion Policy on the
+    demos alone (``algorithm.dp.self_imitation: false``, the §VI.C reference row)."""
+    return not (exp.algorithm.name == "dp" and not exp.algorithm.dp.self_imitation)
+
+
+def progress_step(exp: ExperimentConfig, report: IterationReport) -> int:
+    """The x axis of a run's curves (MLflow's step, the progress bar): sampled env steps, or the
+    iteration for a run that samples none (:func:`samples_env_steps`)."""
+    return report.env_steps if samples_env_steps(exp) else report.iteration
+
+
 def stop_reached(exp: ExperimentConfig, iteration: int, env_steps: int) -> bool:
     """``exp.stop``: enough sampled env steps, or (when set) enough iterations."""
     if env_steps >= exp.stop.env_steps:
@@ -219,7 +231,8 @@ class TrainingRun:
 
         With ``evaluation.interval_env_steps`` set, an iteration that crosses the next multiple
         of it also runs the protocol's evaluation (``evaluation.interval_episodes`` episodes)
-        and carries its result in ``metrics`` (``metrics.PERIODIC_EVAL_*``).
+        and carries its result in ``metrics`` (``metrics.PERIODIC_EVAL_*``); so does every
+        ``evaluation.interval_iterations``-th iteration.
         """
         algo = self.algorithm
         while True:
@@ -246,15 +259,20 @@ class TrainingRun:
 
     def _periodic_evaluation(self, env_steps: int) -> dict[str, float]:
         interval = self.exp.evaluation.interval_env_steps
-        if interval is None or env_steps < self.next_evaluation:
+        every = self.exp.evaluation.interval_iterations
+        by_steps = interval is not None and env_steps >= self.next_evaluation
+        by_iterations = every is not None and self.iteration % every == 0
+        if not (by_steps or by_iterations):
             return {}
-        self.next_evaluation = (env_steps // interval + 1) * interval
+        if interval is not None and by_steps:
+            self.next_evaluation = (env_steps // interval + 1) * interval
         module = self.algorithm.get_module()
         if module is None:
             raise RuntimeError("the algorithm has no default RLModule to evaluate")
         result = evaluate_module(module, self.exp, self.exp.evaluation.interval_episodes)
         logger.info(
-            "evaluation at %d env steps: success %.2f over %d episodes",
+            "evaluation at iteration %d (%d env steps): success %.2f over %d episodes",
+            self.iteration,
             env_steps,
             result.success_rate,
             result.episodes,
@@ -344,25 +362,26 @@ def evaluate_module(
 
     Forward starts from the ordinary initial distribution (no reverse starts, no penalty shaping),
     reset seeds ``exp.evaluation.seed + i``, actions from the module's inference distribution
-    (its deterministic mode unless ``exp.evaluation.deterministic`` is off). Success is read from
+    (its deterministic mode unless ``exp.evaluation.deterministic`` is off), or the actions it
+    emits itself (Diffusion Policy: chunked execution, its state reset at every episode start).
+    Success is read from
     the last step's ``info_keys.SUCCESS`` info (success-at-end).
     """
     n_episodes = episodes or exp.evaluation.episodes
     env_config = env_config_for(exp, evaluation=True)
     env = make_training_env(env_config)
-    dist_cls = module.get_inference_action_dist_cls()
     rng_seed = exp.evaluation.seed
+    # Stateful modules (Diffusion Policy) emit actions themselves and have no distribution.
+    dist_cls = None if module.is_stateful() else module.get_inference_action_dist_cls()
     successes, returns, lengths = [], [], []
     try:
         for episode in range(n_episodes):
             obs, info = env.reset(seed=rng_seed + episode)
             done, total, steps = False, 0.0, 0
+            state = initial_batched_state(module)
             while not done:
-                with torch.no_grad():
-                    out = module.forward_inference({Columns.OBS: torch.as_tensor(obs[None])})
-                dist = dist_cls.from_logits(out[Columns.ACTION_DIST_INPUTS])
-                action = np.asarray(
-                    policy_action(dist, exp.evaluation.deterministic)[0].detach().cpu()
+                action, state = module_action(
+                    module, obs, state, dist_cls, exp.evaluation.deterministic
                 )
                 obs, reward, terminated, truncated, info = env.step(action)
                 total += float(reward)
@@ -379,6 +398,40 @@ def evaluate_module(
         return_mean=float(np.mean(returns)),
         episode_length_mean=float(np.mean(lengths)),
     )
+
+
+def initial_batched_state(module: RLModule) -> dict[str, torch.Tensor] | None:
+    """A stateful module's initial state for one env (batch of 1), None for the others."""
+    if not module.is_stateful():
+        return None
+    return {k: torch.as_tensor(v)[None] for k, v in module.get_initial_state().items()}
+
+
+def module_action(
+    module: RLModule,
+    obs: Any,
+    state: dict[str, torch.Tensor] | None,
+    dist_cls: Any,
+    deterministic: bool,
+) -> tuple[np.ndarray, dict[str, torch.Tensor] | None]:
+    """One env action of ``module`` for ``obs`` and its next state (stateful modules only).
+
+    A module that emits actions itself (Diffusion Policy's chunks) is taken at its word; the
+    others give the inputs of their inference distribution ``dist_cls``, whose mode or a sample
+    is taken (:func:`policy_action`).
+    """
+    batch: dict[str, Any] = {Columns.OBS: torch.as_tensor(obs[None])}
+    if state is not None:
+        batch[Columns.STATE_IN] = state
+    with torch.no_grad():
+        out = module.forward_inference(batch)
+    next_state = out.get(Columns.STATE_OUT) if state is not None else None
+    if Columns.ACTIONS in out:
+        return np.asarray(torch.as_tensor(out[Columns.ACTIONS])[0].cpu()), next_state
+    if dist_cls is None:
+        raise ValueError("a module without an inference distribution must emit actions")
+    dist = dist_cls.from_logits(out[Columns.ACTION_DIST_INPUTS])
+    return np.asarray(policy_action(dist, deterministic)[0].detach().cpu()), next_state
 
 
 def policy_action(dist: Any, deterministic: bool) -> torch.Tensor:

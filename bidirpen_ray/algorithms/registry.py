@@ -25,6 +25,8 @@ ALGORITHM_BUILDERS: dict[str, str] = {
     "sac": "bidirpen_ray.algorithms.bidir_sac.builder:bidir_sac_config",
     "rlpd": "bidirpen_ray.algorithms.bidir_rlpd.builder:bidir_rlpd_config",
     "rllib_sac": "bidirpen_ray.algorithms.rllib_sac.builder:rllib_sac_config",
+    "dp": "bidirpen_ray.algorithms.diffusion_policy.builder:diffusion_policy_config",
+    "tdmpc2": "bidirpen_ray.algorithms.tdmpc2.builder:tdmpc2_config",
 }
 
 

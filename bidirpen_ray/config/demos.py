@@ -46,6 +46,20 @@ def demo_path_for(exp: ExperimentConfig) -> Path:
     return default_demo_path(exp.env.demo_dir, exp.env.name, demo_env_kwargs(exp))
 
 
+def with_absolute_demo_paths(exp: ExperimentConfig) -> ExperimentConfig:
+    """``exp`` with a relative ``env.demos`` / ``env.demo_dir`` resolved against this process's
+    working folder (the driver's).
+
+    Tune runs every trial in a working folder of its own, so a relative path names another file
+    there: each trial regenerated the demos the driver had just made (minutes per ManiSkill
+    trial), and a relative ``env.demos`` was not found at all.
+    """
+    env = {"demo_dir": str(Path(exp.env.demo_dir).resolve())}
+    if exp.env.demos is not None:
+        env["demos"] = str(Path(exp.env.demos).resolve())
+    return exp.model_copy(update={"env": exp.env.model_copy(update=env)})
+
+
 def demo_spec_for(exp: ExperimentConfig) -> DemoSpec:
     """The :class:`DemoSpec` of ``exp`` (whether or not anything needs it)."""
     return DemoSpec(
@@ -90,6 +104,10 @@ def _consumer_counts(exp: ExperimentConfig) -> dict[str, int]:
         counts["algorithm.kl_target.num_demos"] = exp.algorithm.kl_target.num_demos
     if rlpd_demo_spec(exp) is not None:
         counts["algorithm.rlpd.num_demos"] = exp.algorithm.rlpd.num_demos
+    if exp.algorithm.name == "dp":
+        counts["algorithm.dp.num_demos"] = exp.algorithm.dp.num_demos
+    if exp.algorithm.name == "tdmpc2" and exp.algorithm.tdmpc2.seed_demos > 0:
+        counts["algorithm.tdmpc2.seed_demos"] = exp.algorithm.tdmpc2.seed_demos
     return counts
 
 
@@ -97,8 +115,8 @@ def needs_demos(exp: ExperimentConfig) -> bool:
     """Whether training ``exp`` reads demos.
 
     Reverse starts (``curriculum.bidirectional``), ManiSkill references (penalty on; the grid
-    computes its own BFS references), π_target (β > 0 on the PPO family) and RLPD's offline half
-    (``demo_fraction > 0``) do.
+    computes its own BFS references), π_target (β > 0 on the PPO family), RLPD's offline half
+    (``demo_fraction > 0``) and Diffusion Policy (always) do.
     """
     return (
         exp.curriculum.bidirectional

@@ -40,11 +40,17 @@ ALGORITHM_NAMES: tuple[str, ...] = (
     "ppo_lagrangian",
     "ppo_kl",
     "rllib_sac",
+    "dp",
+    "tdmpc2",
 )
 #: Algorithms whose penalty is computed on the EnvRunner side and stored with each transition
 #: (README "Method": replayed n-step samples must carry it); the others compute it on the
 #: learner from whole episodes.
 OFF_POLICY_ALGORITHMS: frozenset[str] = frozenset({"sac", "rlpd", "rllib_sac"})
+#: Algorithms whose EnvRunners' env computes p_t per step (``penalty`` in every step's info): the
+#: off-policy ones, Diffusion Policy (its self-imitation weights read P_total from there) and
+#: TD-MPC2 (its replay stores the env's shaped reward r' = r − ρ·p_t).
+ENV_PENALTY_ALGORITHMS: frozenset[str] = OFF_POLICY_ALGORITHMS | {"dp", "tdmpc2"}
 #: RLlib's stock algorithms, kept as reference rows: no penalty, no curriculum.
 STOCK_ALGORITHMS: frozenset[str] = frozenset({"rllib_sac"})
 
@@ -194,6 +200,168 @@ class RLPDConfig(_Section):
         return self
 
 
+class DiffusionPolicySettings(_Section):
+    """Diffusion Policy (Chi et al. 2023; §VI.C): DDPM over action chunks from the demos.
+
+    Defaults: Chi et al.'s horizons (2 / 8 / 16) and schedule (100 squared-cosine steps), a UNet
+    sized for 2 CPU cores (README "Method": [32, 64, 128] instead of ManiSkill's [64, 128, 256]).
+    """
+
+    obs_horizon: PositiveInt = Field(
+        2, description="T_o: observations the chunk is conditioned on."
+    )
+    action_horizon: PositiveInt = Field(8, description="T_a: actions executed per sampled chunk.")
+    prediction_horizon: PositiveInt = Field(16, description="T_p: actions predicted per chunk.")
+    num_diffusion_steps: PositiveInt = Field(100, description="T of the DDPM training schedule.")
+    num_inference_steps: PositiveInt = Field(10, description="DDIM steps per sampled chunk.")
+    down_dims: list[PositiveInt] = Field(
+        default_factory=lambda: [32, 64, 128], description="The UNet's widths per level."
+    )
+    step_embed_dim: PositiveInt = Field(64, description="Diffusion-step embedding size (even).")
+    kernel_size: PositiveInt = Field(5, description="The UNet's convolution kernel (odd).")
+    n_groups: PositiveInt = Field(8, description="GroupNorm groups (divides every width).")
+    lr: Annotated[float, Field(gt=0.0)] = Field(1e-4, description="AdamW learning rate.")
+    weight_decay: NonNegative = Field(1e-6, description="AdamW weight decay.")
+    batch_size: PositiveInt = Field(128, description="Windows per gradient step.")
+    ema_power: Annotated[float, Field(gt=0.0)] = Field(
+        0.75, description="EMA warm-up: decay = min(1 − (1 + step)^−power, 0.9999)."
+    )
+    aux_temperature: Annotated[float, Field(gt=0.0)] = Field(
+        0.05,
+        description="κ of the auxiliary term σ((‖x̂_0 − a*‖_∞ − tol) / κ), action units "
+        "(penalty on only).",
+    )
+    num_demos: PositiveInt = Field(100, description="Demos of the demo file trained on.")
+    self_imitation: bool = Field(
+        True,
+        description="Sample rollouts each iteration and add the successful ones to the "
+        "training set (every Table I configuration); false: plain DP on the demos alone "
+        "(the reference row; needs stop.iterations).",
+    )
+    gradient_steps_per_iteration: PositiveInt = Field(100, description="Per train() call.")
+    rollout_steps_per_iteration: PositiveInt = Field(
+        100, description="Self-imitation: env steps sampled per iteration (whole episodes)."
+    )
+    rollout_capacity: PositiveInt = Field(
+        100_000, description="Self-imitation: rollout windows kept (oldest dropped first)."
+    )
+
+    @model_validator(mode="after")
+    def _network_fits(self) -> DiffusionPolicySettings:
+        if self.obs_horizon - 1 + self.action_horizon > self.prediction_horizon:
+            raise ValueError(
+                f"obs_horizon - 1 + action_horizon ({self.obs_horizon - 1 + self.action_horizon})"
+                f" must not exceed prediction_horizon ({self.prediction_horizon})"
+            )
+        if not self.down_dims:
+            raise ValueError("down_dims needs at least one width")
+        downsampling = 2 ** (len(self.down_dims) - 1)
+        if self.prediction_horizon % downsampling:
+            raise ValueError(
+                f"prediction_horizon ({self.prediction_horizon}) must be divisible by "
+                f"2 ** (len(down_dims) - 1) = {downsampling}"
+            )
+        if any(width % self.n_groups for width in self.down_dims):
+            raise ValueError(
+                f"every down_dims width must be divisible by n_groups ({self.n_groups})"
+            )
+        if self.num_inference_steps > self.num_diffusion_steps:
+            raise ValueError(
+                f"num_inference_steps ({self.num_inference_steps}) must not exceed "
+                f"num_diffusion_steps ({self.num_diffusion_steps})"
+            )
+        if self.step_embed_dim % 2:
+            raise ValueError(f"step_embed_dim must be even, got {self.step_embed_dim}")
+        if self.kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be odd, got {self.kernel_size}")
+        return self
+
+
+class TDMPC2Settings(_Section):
+    """TD-MPC2 (Hansen et al. 2024; §VI.D): a latent world model, MPPI planning.
+
+    Defaults: Hansen et al.'s losses, horizon and optimiser with a small model and a quarter of
+    their MPPI samples for 2 CPU cores (README "Method"); their 5M model is ``latent_dim: 512,
+    enc_dim: 256, mlp_dim: 512, activation: mish`` with ``num_samples: 512, num_elites: 64,
+    num_pi_trajs: 24``.
+    """
+
+    latent_dim: PositiveInt = Field(64, description="Latent size (a multiple of simnorm_dim).")
+    enc_dim: PositiveInt = Field(128, description="The encoder's hidden width.")
+    mlp_dim: PositiveInt = Field(128, description="Hidden width of dynamics, reward, Q, policy.")
+    simnorm_dim: PositiveInt = Field(8, description="SimNorm's group size.")
+    num_q: Annotated[int, Field(ge=2)] = Field(5, description="Q heads (per direction).")
+    num_bins: Annotated[int, Field(ge=2)] = Field(101, description="Two-hot bins (symlog).")
+    activation: Literal["silu", "mish"] = Field(
+        "silu", description="Hidden activation (Hansen et al.: mish; ~11x slower on CPU)."
+    )
+    horizon: int = Field(3, description="H: planning and training horizon (>= 1).")
+    iterations: int = Field(6, description="MPPI iterations per step (>= 1).")
+    num_samples: int = Field(128, description="MPPI action sequences per iteration (>= 1).")
+    num_elites: int = Field(16, description="MPPI elites (1 … num_samples).")
+    num_pi_trajs: Annotated[int, Field(ge=0)] = Field(
+        6, description="Of the samples, sequences from the policy prior."
+    )
+    temperature: Annotated[float, Field(gt=0.0)] = Field(0.5, description="MPPI temperature.")
+    min_std: Annotated[float, Field(gt=0.0)] = Field(0.05, description="MPPI σ floor.")
+    max_std: Annotated[float, Field(gt=0.0)] = Field(2.0, description="MPPI σ at the start.")
+    lr: Annotated[float, Field(gt=0.0)] = Field(3e-4, description="Adam learning rate.")
+    enc_lr_scale: Annotated[float, Field(gt=0.0)] = Field(0.3, description="Encoder lr factor.")
+    batch_size: PositiveInt = Field(256, description="Sub-trajectories per gradient update.")
+    utd_ratio: float = Field(1.0, description="Gradient updates per env step (> 0).")
+    seed_steps: PositiveInt = Field(
+        1000, description="Env steps of uniform actions before planning and learning start."
+    )
+    buffer_capacity: PositiveInt = Field(1_000_000, description="Env steps kept in the replay.")
+    rollout_steps_per_iteration: PositiveInt = Field(
+        200, description="Env steps sampled per train() call."
+    )
+    seed_demos: Annotated[int, Field(ge=0)] = Field(
+        0, description="Demos of the demo file added to the replay before training (0: none)."
+    )
+    consistency_coef: NonNegative = 20.0
+    reward_coef: NonNegative = 0.1
+    value_coef: NonNegative = 0.1
+    entropy_coef: NonNegative = 1e-4
+    rho: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
+        0.5, description="Decay of the loss over the horizon (not the penalty's ρ)."
+    )
+    tau: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
+        0.01, description="EMA rate of the target Q heads."
+    )
+
+    @model_validator(mode="after")
+    def _planner_fits(self) -> TDMPC2Settings:
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {self.horizon}")
+        if self.iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+        if self.num_samples < 1:
+            raise ValueError(f"num_samples must be >= 1, got {self.num_samples}")
+        if not 1 <= self.num_elites <= self.num_samples:
+            raise ValueError(
+                f"num_elites must lie in [1, num_samples = {self.num_samples}], got "
+                f"{self.num_elites}"
+            )
+        if self.num_pi_trajs > self.num_samples:
+            raise ValueError(
+                f"num_pi_trajs ({self.num_pi_trajs}) must not exceed num_samples "
+                f"({self.num_samples})"
+            )
+        if self.min_std > self.max_std:
+            raise ValueError(f"min_std ({self.min_std}) must not exceed max_std ({self.max_std})")
+        if self.latent_dim % self.simnorm_dim:
+            raise ValueError(
+                f"latent_dim ({self.latent_dim}) must be a multiple of simnorm_dim "
+                f"({self.simnorm_dim})"
+            )
+        if self.utd_ratio <= 0:
+            raise ValueError(f"utd_ratio must be > 0, got {self.utd_ratio}")
+        if self.seed_steps < self.horizon:
+            raise ValueError(f"seed_steps ({self.seed_steps}) must be >= horizon ({self.horizon})")
+        return self
+
+
 class LagrangianConfig(_Section):
     """PPO-Lagrangian (§VI.A baseline): max J_r s.t. J_c ≤ d, with a learned multiplier."""
 
@@ -269,6 +437,8 @@ class AlgorithmSettings(_Section):
     )
     sac: SACConfig = Field(default_factory=SACConfig)
     rlpd: RLPDConfig = Field(default_factory=RLPDConfig)
+    dp: DiffusionPolicySettings = Field(default_factory=DiffusionPolicySettings)
+    tdmpc2: TDMPC2Settings = Field(default_factory=TDMPC2Settings)
     lagrangian: LagrangianConfig = Field(default_factory=LagrangianConfig)
     kl_target: KLTargetConfig = Field(default_factory=KLTargetConfig)
 
@@ -533,6 +703,11 @@ class EvaluationConfig(_Section):
         "sampled (the learning curve; steps and minutes to a success target). None: only at "
         "the end.",
     )
+    interval_iterations: PositiveInt | None = Field(
+        None,
+        description="Also evaluate during training every this many iterations (for runs that "
+        "sample no env steps: plain Diffusion Policy). None: by env steps only.",
+    )
     interval_episodes: PositiveInt = Field(
         20, description="Episodes of each evaluation during training (same protocol)."
     )
@@ -577,12 +752,52 @@ class ExperimentConfig(_Section):
                 f"env.reward_mode must be 'sparse' (got {self.env.reward_mode!r}); or set "
                 "algorithm.rlpd.demo_fraction: 0"
             )
+        if self.algorithm.name == "dp":
+            self._diffusion_policy_fits()
+        if self.algorithm.name == "tdmpc2":
+            self._tdmpc2_fits()
         if self.algorithm.name == "rlpd" and self.algorithm.sac.n_step != 1:
             raise ValueError(
                 f"algorithm 'rlpd' replays one-step transitions: algorithm.sac.n_step must be 1, "
                 f"got {self.algorithm.sac.n_step}"
             )
         return self
+
+    def _tdmpc2_fits(self) -> None:
+        if get_entry(self.env.name).family != "maniskill":
+            raise ValueError(
+                "algorithm 'tdmpc2' plans continuous actions (MPPI); "
+                f"{self.env.name!r} has discrete actions: use a ManiSkill task (e.g. "
+                "PushCube-v1, PickCube-v1), or ppo, sac or rlpd on the grid maze"
+            )
+        if self.algorithm.tdmpc2.seed_demos > 0 and self.env.reward_mode != "sparse":
+            # The demos are read through RLPD's conversion, which relabels them with the task's
+            # sparse reward: beside dense online rewards the replay would mix two reward scales.
+            raise ValueError(
+                "algorithm.tdmpc2.seed_demos > 0 adds demos relabelled with the task's sparse "
+                f"reward, so env.reward_mode must be 'sparse' (got {self.env.reward_mode!r}); or "
+                "set algorithm.tdmpc2.seed_demos: 0"
+            )
+
+    def _diffusion_policy_fits(self) -> None:
+        if get_entry(self.env.name).family != "maniskill":
+            raise ValueError(
+                f"algorithm 'dp' (Diffusion Policy) denoises continuous action chunks; "
+                f"{self.env.name!r} has discrete actions: use a ManiSkill task (e.g. "
+                "PickCube-v1, PushCube-v1), or ppo, sac or rlpd on the grid maze"
+            )
+        if self.env.reward_mode != "sparse":
+            raise ValueError(
+                "algorithm 'dp' reads its ManiSkill demos as episodes of the training env with "
+                f"the task's sparse reward, so env.reward_mode must be 'sparse' (got "
+                f"{self.env.reward_mode!r})"
+            )
+        if not self.algorithm.dp.self_imitation and self.stop.iterations is None:
+            raise ValueError(
+                "algorithm.dp.self_imitation: false (plain DP on the demos) samples no env "
+                "steps, so stop.env_steps never ends it: set stop.iterations (each iteration is "
+                "algorithm.dp.gradient_steps_per_iteration gradient steps)"
+            )
 
     @property
     def beta(self) -> float:

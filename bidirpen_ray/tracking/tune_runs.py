@@ -327,7 +327,13 @@ class TrialRunRecorder(tune.Callback):
             for key, value in placement.items():
                 self.client.set_tag(run_id, key, value)
             self._nodes[trial.trial_id] = placement
-        step = int(result.get(metrics.ENV_STEPS, result.get(metrics.TUNE_TRAINING_ITERATION, 0)))
+        # Env steps, or iterations for a trial that samples none (plain DP): never all at 0.
+        step = int(
+            result.get(
+                metrics.PROGRESS_STEP,
+                result.get(metrics.ENV_STEPS, result.get(metrics.TUNE_TRAINING_ITERATION, 0)),
+            )
+        )
         timestamp = int(1000 * float(result.get(metrics.TUNE_TIMESTAMP, 0)))
         values = _finite(
             {

@@ -25,7 +25,7 @@ from ray import tune
 from ray.tune import PlacementGroupFactory
 
 from bidirpen_ray import metrics
-from bidirpen_ray.config.demos import prepare_demos
+from bidirpen_ray.config.demos import prepare_demos, with_absolute_demo_paths
 from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.runtime.bridge import trial_resources
@@ -176,7 +176,9 @@ def run_job(
 ) -> JobResult:
     """Run (or resume) the tune or ablation job of ``exp`` to the end.
 
-    The steps, in order: prepare the demos once on the driver (:func:`prepare_job_demos`), open
+    The steps, in order: resolve the demo paths against the driver's folder
+    (:func:`~bidirpen_ray.config.demos.with_absolute_demo_paths`), prepare the demos once on
+    the driver (:func:`prepare_job_demos`), open
     the MLflow parent run (:func:`_open_parent_run`), build or restore the Tuner with its
     callbacks (:func:`_build_tuner`), fit it with the signal handlers restored afterwards
     (:func:`_fit`), summarise the trials (:func:`summarize_trials`), and for a tune job choose the
@@ -194,6 +196,7 @@ def run_job(
         ValueError: ``resume`` without a restorable experiment at the path.
     """
     _silence_tune_console()
+    exp = with_absolute_demo_paths(exp)  # the trials' working folders are not the driver's
     path = experiment_path(exp, job)
     prepare_job_demos(exp, job)
     parent_id = _open_parent_run(exp, job, path, resume)

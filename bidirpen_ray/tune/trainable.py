@@ -32,7 +32,13 @@ from ray import tune
 
 from bidirpen_ray import metrics
 from bidirpen_ray.config.schema import ExperimentConfig
-from bidirpen_ray.training import EvaluationResult, IterationReport, TrainingRun
+from bidirpen_ray.training import (
+    EvaluationResult,
+    IterationReport,
+    TrainingRun,
+    progress_step,
+    samples_env_steps,
+)
 from bidirpen_ray.tune.preemption import REQUEST_KEY, checkpoint_requested
 from bidirpen_ray.tune.search_space import experiment_for
 
@@ -102,11 +108,13 @@ def remote_placement(algo: Any) -> dict[str, str]:
     }
 
 
-def iteration_values(report: IterationReport, algo: Any) -> dict[str, Any]:
+def iteration_values(report: IterationReport, algo: Any, exp: ExperimentConfig) -> dict[str, Any]:
     """The result a trial reports to Tune for one iteration (before any evaluation)."""
     return {
         **report.metrics,
         metrics.ENV_STEPS: report.env_steps,
+        metrics.PROGRESS_STEP: progress_step(exp, report),
+        metrics.PROGRESS_UNIT: "steps" if samples_env_steps(exp) else "iterations",
         metrics.SUCCESS_RATE: report.success_rate,
         # No finished episode yet reads as 0, so ASHA can still rank the trial.
         metrics.SCORE: 0.0 if math.isnan(report.success_rate) else report.success_rate,
@@ -216,7 +224,7 @@ def run_trial(config: dict[str, Any]) -> None:
         if checkpoint is not None:
             restore_latest_readable(run, checkpoint)
         for report in run.iterations():
-            values = iteration_values(report, run.algorithm)
+            values = iteration_values(report, run.algorithm, exp)
             if report.last:
                 values = final_values(values, run.evaluate())
             elif checkpoint_requested(request, answered):

@@ -128,8 +128,18 @@ def test_token_file_is_readable_by_the_user_only(cluster: tuple[str, Path]) -> N
 
 def _job_status(address: str, job_id: str, timeout: float, root: Path) -> str:
     """`bidirpen jobs wait` (a client process of its own, as a user runs it)."""
+    # The client process gets the wait's own timeout and a margin, not _bidirpen's 300 s
+    # default (the 24-trial job took 290 s alone and longer beside other load).
     proc = _bidirpen(
-        "jobs", "wait", "--address", address, "--timeout", str(timeout), job_id, cwd=root
+        "jobs",
+        "wait",
+        "--address",
+        address,
+        "--timeout",
+        str(timeout),
+        job_id,
+        cwd=root,
+        timeout=timeout + 60,
     )
     return proc.stdout.strip().rsplit(" ", 1)[-1]
 
@@ -216,21 +226,32 @@ def test_killing_the_worker_node_mid_run_still_completes_every_trial(
         work = tmp_path / "job"
         work.mkdir()
         storage = tmp_path / "shared" / "ray_results"
-        _tune_config(work, "cluster-failover", storage, env_steps=6000)
+        # 24 iterations of ~1 s on an idle AMD EPYC core (more on the Xeon): at 6000 steps a
+        # trial finished before the poll below saw it running (fresh-clone run at 23040c9).
+        _tune_config(work, "cluster-failover", storage, env_steps=12000)
         job_id = _submit(address, work, tmp_path, mlflow_server, "tune")
         client = MlflowClient(tracking_uri=mlflow_server)
         deadline = time.monotonic() + 300
+        next_status_check = 0.0
         on_worker = None
         before: set[tuple[int, float]] = set()
         while time.monotonic() < deadline and on_worker is None:
             for run in runs_of(client, "bidirpen-tests", "tune", "cluster-failover"):
                 steps = client.get_metric_history(run.info.run_id, "score")
-                if run.data.tags.get("ray_node_id") == worker_id and len(steps) >= 3:
+                # Two iterations in (a checkpoint to resume from) and still running.
+                if (
+                    run.data.tags.get("ray_node_id") == worker_id
+                    and run.info.status == "RUNNING"
+                    and len(steps) >= 2
+                ):
                     on_worker = run
                     before = {(m.step, m.value) for m in steps}
-            assert _job_status(address, job_id, 0, tmp_path) in ("PENDING", "RUNNING")
-            time.sleep(1.0)
-        assert on_worker is not None, "no trial ran three iterations on the worker node"
+            # The job's status is a CLI call of seconds: asked now and then, not every poll.
+            if on_worker is None and time.monotonic() >= next_status_check:
+                assert _job_status(address, job_id, 0, tmp_path) in ("PENDING", "RUNNING")
+                next_status_check = time.monotonic() + 10.0
+            time.sleep(0.25)
+        assert on_worker is not None, "no running trial reached two iterations on the worker node"
         os.killpg(pids[1], signal.SIGKILL)  # the worker node and its processes
 
         status = _job_status(address, job_id, 900, tmp_path)
@@ -245,7 +266,7 @@ def test_killing_the_worker_node_mid_run_still_completes_every_trial(
         # Nothing recorded is lost: the curve keeps what it had and continues to the end.
         curve = client.get_metric_history(moved.info.run_id, "score")
         assert before <= {(m.step, m.value) for m in curve}
-        assert max(m.step for m in curve) >= 6000
+        assert max(m.step for m in curve) >= 12000
         trial_dir = next(
             p
             for p in (storage / "tune-cluster-failover").iterdir()

@@ -4,7 +4,6 @@ and `--auto-resume` continues every trial from its checkpoint to the end."""
 
 from __future__ import annotations
 
-import itertools
 import json
 import signal
 import time
@@ -101,8 +100,10 @@ def test_usr1_checkpoints_running_trials_and_auto_resume_continues_them(
         # repeating iterations (Tune's record of the trial continues from that checkpoint).
         assert iterations == list(range(1, 13)), iterations
         flagged = [
-            int(r["trial_iteration"]) for r in _results(trial_dir) if r["preemption_checkpoint"]
-        ]  # type: ignore[call-overload]
+            int(r["trial_iteration"])  # type: ignore[call-overload]
+            for r in _results(trial_dir)
+            if r["preemption_checkpoint"]
+        ]
         assert flagged == [stopped_at[trial_dir.name]], "the resumed run checkpointed again"
 
 
@@ -169,10 +170,19 @@ def test_corrupted_latest_checkpoint_resumes_from_the_one_before(
     (trial_dir,) = [
         p for p in (storage / f"ablation-{name}").iterdir() if (p / "result.json").exists()
     ]
-    checkpoints = sorted(trial_dir.glob("checkpoint_*"))
-    assert len(checkpoints) >= 3, checkpoints  # iterations 2, 4 and the signal's
-    latest, before = checkpoints[-1], checkpoints[-2]
-    before_iteration = json.loads((before / STATE_FILE).read_text())["iteration"]
+    recorded = _results(trial_dir)
+    (stopped_at,) = [int(r["trial_iteration"]) for r in recorded if r["preemption_checkpoint"]]  # type: ignore[call-overload]
+    # The checkpoint Tune resumes from is the signal's (the one its record flags). The trial may
+    # have run on and written a later periodic checkpoint before the stop reached it: Tune never
+    # recorded that one, so it is not the one to corrupt (CI run of stop 22 corrupted it instead).
+    by_iteration = {
+        json.loads((c / STATE_FILE).read_text())["iteration"]: c
+        for c in trial_dir.glob("checkpoint_*")
+    }
+    assert stopped_at in by_iteration, sorted(by_iteration)
+    earlier = [i for i in by_iteration if i < stopped_at]
+    assert len(earlier) >= 2, sorted(by_iteration)  # iterations 2 and 4 at least
+    latest, before_iteration = by_iteration[stopped_at], max(earlier)
     corrupted = 0
     for f in latest.rglob("*"):
         if f.is_file() and f.stat().st_size > 0:
@@ -185,9 +195,10 @@ def test_corrupted_latest_checkpoint_resumes_from_the_one_before(
     assert run.info.status == "FINISHED"
     assert "evaluation/success_rate" in run.data.metrics
     iterations = [int(r["trial_iteration"]) for r in _results(trial_dir)]  # type: ignore[call-overload]
-    # 1..k before the signal, then from the checkpoint before the corrupted one to the end.
-    restart = next(i for i, (a, b) in enumerate(itertools.pairwise(iterations)) if b <= a) + 1
-    assert iterations[restart:] == list(range(before_iteration + 1, 13)), iterations
+    # What was recorded before the signal stays; the resumed run goes on from the checkpoint
+    # before the corrupted one to the end.
+    assert iterations[: len(recorded)] == list(range(1, len(recorded) + 1)), iterations
+    assert iterations[len(recorded) :] == list(range(before_iteration + 1, 13)), iterations
 
 
 def test_signal_handlers_are_the_callers_again_after_the_job(

@@ -274,3 +274,38 @@ def test_mlflow_server_stopped_and_restarted_mid_job_loses_no_record(tmp_path: P
             # One point per iteration (env steps ~500 apart), none lost in the outage.
             assert len(set(steps)) == 12, sorted(steps)
             assert max(steps) >= 6000, sorted(steps)
+
+
+def test_trials_read_the_demo_file_a_relative_path_names_in_the_drivers_folder(
+    ray_local: None, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Tune runs a trial in a working folder of its own: a relative ``env.demos`` (or the
+    default ``env.demo_dir``) must still name the driver's file, not one the trial cannot find
+    (or generates again)."""
+    from bidirpen_ray.config.demos import prepare_demos
+    from bidirpen_ray.tune.runner import run_job
+
+    monkeypatch.chdir(tmp_path)
+    sections = {
+        "stop": {"env_steps": 500},
+        "tune": {"storage_path": str(tmp_path / "ray_results")},
+        "ablation": {"algorithms": ["ppo"], "variants": ["bidirectional"], "seeds": [0]},
+        "tracking": {"enabled": False},
+    }
+    bidirectional = write_experiment(
+        tmp_path / "a.yaml", "a", curriculum={"bidirectional": True}, **sections
+    )
+    made = prepare_demos(load_config(bidirectional))  # the demo file, then moved
+    assert made is not None
+    for suffix in (".h5", ".json"):  # a demo is an .h5 + .json pair
+        made.with_suffix(suffix).rename((tmp_path / "my_demos").with_suffix(suffix))
+    exp = load_config(
+        write_experiment(
+            tmp_path / "b.yaml",
+            "relative-demos",
+            env={**TINY["env"], "demos": "my_demos.h5"},  # type: ignore[dict-item]
+            **sections,
+        )
+    )
+    result = run_job(exp, "ablation")
+    assert [t.status for t in result.trials] == ["done"], result.trials

@@ -24,6 +24,8 @@ QUICKSTART = str(REPO / "tune_configs" / "quickstart.yaml")
 #: Nothing listens on 127.0.0.1:9 (the discard port) on a test machine.
 DEAD = "http://127.0.0.1:9"
 DEAD_GCS = "127.0.0.1:9"
+#: Diffusion Policy on a ManiSkill task (the algorithm's own checks come after the task's).
+DP = ["--env", "PickCube-v1", "--algo", "dp"]
 SBATCH = ["--shared", "{tmp}/shared", "--mlflow-uri", "http://127.0.0.1:5000"]
 
 #: command path -> [(arguments, text the one error message must contain)]. ``{tmp}`` is a
@@ -42,6 +44,13 @@ BAD_INPUTS: dict[str, list[tuple[list[str], str]]] = {
         (["--set", "penalty.omega_f=-1"], "penalty.omega_f = -1"),
         (["--set", "algorithm.rlpd.demo_fraction=1.5"], "demo_fraction"),
         (["--env", "RollBall-v1", "--algo", "rlpd"], "'RollBall-v1'"),
+        (["--algo", "dp"], "has discrete actions: use a ManiSkill task"),
+        ([*DP, "--set", "algorithm.dp.action_horizon=0"], "algorithm.dp.action_horizon = 0"),
+        ([*DP, "--set", "algorithm.dp.obs_horizon=0"], "algorithm.dp.obs_horizon = 0"),
+        ([*DP, "--set", "algorithm.dp.prediction_horizon=10"], "must be divisible by"),
+        ([*DP, "--set", "algorithm.dp.num_inference_steps=101"], "must not exceed"),
+        ([*DP, "--set", "algorithm.dp.self_imitation=false"], "set stop.iterations"),
+        ([*DP, "--set", "env.demos={tmp}/no_demos.h5"], "no_demos.h5"),
         (["--tracking-uri", DEAD], DEAD),
         (["--tracking-uri", "sqlite:///{tmp}/no/such/dir/m.db"], "no/such/dir"),
         (["--tracking-uri", "sqlite://m.db"], "sqlite://m.db"),

@@ -195,3 +195,27 @@ def test_evaluations_during_training_come_at_each_interval(
     last = next(r for r in reports if r.env_steps == 500).metrics
     assert last[metrics.PERIODIC_EVAL_EPISODES] == 7
     assert 0 <= last[metrics.PERIODIC_EVAL_TRAIN_SECONDS] <= run.train_seconds
+
+
+def test_plain_dp_curves_run_over_iterations_and_every_other_run_over_env_steps() -> None:
+    report = training.IterationReport(
+        iteration=3, env_steps=0, episode_return_mean=0.0, success_rate=0.0, seconds=1.0
+    )
+    plain_dp = load_config(
+        None,
+        [
+            "env.name=PushCube-v1",
+            "algorithm.name=dp",
+            "algorithm.dp.self_imitation=false",
+            "stop.iterations=5",
+        ],
+    )
+    self_imitating_dp = load_config(None, ["env.name=PushCube-v1", "algorithm.name=dp"])
+    assert not training.samples_env_steps(plain_dp)
+    assert training.progress_step(plain_dp, report) == 3
+    sampled = training.IterationReport(
+        iteration=3, env_steps=900, episode_return_mean=0.0, success_rate=0.0, seconds=1.0
+    )
+    for exp in (self_imitating_dp, _exp()):
+        assert training.samples_env_steps(exp)
+        assert training.progress_step(exp, sampled) == 900

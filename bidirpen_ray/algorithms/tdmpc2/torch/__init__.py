@@ -1,0 +1,1 @@
+"""TD-MPC2 torch parts: RL module and learner."""

@@ -1,0 +1,76 @@
+"""TD-MPC2's settings (§VI.D): what cannot plan is refused before training, with exit 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from bidirpen_ray.config import ConfigError, load_config
+
+
+def _write(tmp_path: Path, tdmpc2: str) -> Path:
+    path = tmp_path / "tdmpc2.yaml"
+    path.write_text(
+        "env:\n  name: PushCube-v1\n  reward_mode: sparse\n"
+        f"algorithm:\n  name: tdmpc2\n  tdmpc2:\n{tdmpc2}"
+    )
+    return path
+
+
+@pytest.mark.parametrize(
+    ("tdmpc2", "fragment"),
+    [
+        ("    horizon: 0\n", "horizon must be >= 1, got 0"),
+        ("    num_samples: 0\n    num_elites: 0\n", "num_samples must be >= 1, got 0"),
+        ("    num_samples: 8\n    num_elites: 9\n", "num_elites must lie in [1, num_samples = 8]"),
+        ("    latent_dim: 60\n", "latent_dim (60) must be a multiple of simnorm_dim (8)"),
+        ("    utd_ratio: 0\n", "utd_ratio must be > 0"),
+        ("    activation: gelu\n", "activation"),
+    ],
+)
+def test_cli_refuses_settings_that_cannot_plan_with_exit_2(
+    tmp_path: Path, tdmpc2: str, fragment: str
+) -> None:
+    path = _write(tmp_path, tdmpc2)
+    proc = subprocess.run(
+        [sys.executable, "-m", "bidirpen_ray.cli", "train", "--config", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert fragment in proc.stderr
+    assert str(path) in proc.stderr
+    assert "Traceback" not in proc.stderr + proc.stdout
+
+
+def test_discrete_tasks_are_refused_with_what_would_work() -> None:
+    with pytest.raises(ConfigError, match="use a ManiSkill task"):
+        load_config(None, ["algorithm.name=tdmpc2", "env.name=GridMaze-5x5-v0"])
+
+
+def test_demo_seeding_with_a_dense_reward_is_refused() -> None:
+    """The seeded demos carry the sparse reward RLPD's conversion gives them."""
+    base = ["algorithm.name=tdmpc2", "env.name=PushCube-v1", "algorithm.tdmpc2.seed_demos=5"]
+    with pytest.raises(ConfigError, match=r"env\.reward_mode must be 'sparse'"):
+        load_config(None, [*base, "env.reward_mode=dense"])
+    assert load_config(None, [*base, "env.reward_mode=sparse"]).algorithm.tdmpc2.seed_demos == 5
+
+
+def test_defaults_build_the_small_model_and_quarter_mppi() -> None:
+    from bidirpen_ray.algorithms.tdmpc2.builder import tdmpc2_config
+
+    exp = load_config(
+        None, ["algorithm.name=tdmpc2", "env.name=PushCube-v1", "curriculum.bidirectional=true"]
+    )
+    config = tdmpc2_config(exp)
+    assert config.model_sizes["latent_dim"] == 64
+    assert config.model_sizes["activation"] == "silu"
+    assert config.mppi_config.num_samples == 128
+    assert config.mppi_config.horizon == 3
+    assert config.mppi_config.discount == exp.algorithm.gamma
+    assert config.bidirectional
+    assert config.alpha == exp.curriculum.alpha

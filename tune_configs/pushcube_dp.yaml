@@ -1,0 +1,44 @@
+# Diffusion Policy (Chi et al. 2023; §VI.C) on ManiSkill3 PushCube-v1, state observations, CPU
+# simulator, from 90 motion-planning demos (generated on first use, converted to
+# pd_ee_delta_pos as ManiSkill's own state-based DP baseline trains it).
+#   bidirpen train --config tune_configs/pushcube_dp.yaml --set algorithm.dp.self_imitation=false \
+#       --set stop.iterations=70                                # plain DP, the reference row
+#   bidirpen ablate --config tune_configs/pushcube_dp.yaml      # the four configurations
+base: base.yaml
+name: pushcube-dp
+env:
+  name: PushCube-v1
+  control_mode: pd_ee_delta_pos
+  reward_mode: sparse
+  num_envs_per_env_runner: 1
+  num_demos: 100
+  # The motion-planning demos first succeed at step 62 (median of 99, none within 50), and DP
+  # imitates their pace: PushCube's own 50-step limit leaves it no time. 100, as ManiSkill's DP
+  # baseline evaluates it (README "Method": both limits are reported).
+  max_episode_steps: 100
+algorithm:
+  name: dp
+  dp:
+    # ManiSkill's conversion to pd_ee_delta_pos failed for 1 of 100 planned demos here.
+    num_demos: 90
+    # lr 1e-3 and batch 64 instead of Chi et al.'s 1e-4 and ManiSkill's 1024: on 2 cores plain
+    # DP learnt PickCube to 85/100 in 10k steps at these (40/100 at 7k with lr 1e-4, batch 128)
+    # and PushCube to 0.75 (3 seeds) in 800 steps (docs/benchmarks.md, issue 15).
+    lr: 0.001
+    batch_size: 64
+    gradient_steps_per_iteration: 100
+    rollout_steps_per_iteration: 200
+penalty:
+  unused_mode: off_reference
+stop:
+  env_steps: 20000
+  iterations: 70
+evaluation:
+  episodes: 100
+  interval_iterations: 10
+  interval_episodes: 20
+ablation:
+  algorithms: [dp]
+  variants: [baseline, penalty, bidirectional, penalty_bidirectional]
+  seeds: [0, 1, 2]
+  max_concurrent_trials: 1

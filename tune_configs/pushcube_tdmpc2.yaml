@@ -1,0 +1,33 @@
+# TD-MPC2 (Hansen et al. 2024; §VI.D) on ManiSkill3 PushCube-v1, state observations, CPU
+# simulator, the small CPU model (README "Method"). ManiSkill's own TD-MPC2 baseline trains on
+# the dense reward; the penalty shapes whichever reward the task gives.
+#   bidirpen train --config tune_configs/pushcube_tdmpc2.yaml              # one run
+#   bidirpen ablate --config tune_configs/pushcube_tdmpc2.yaml             # the four configurations
+base: base.yaml
+name: pushcube-tdmpc2
+env:
+  name: PushCube-v1
+  control_mode: pd_joint_delta_pos
+  reward_mode: dense
+  num_envs_per_env_runner: 1
+  num_demos: 10
+algorithm:
+  name: tdmpc2
+  gamma: 0.9
+  tdmpc2:
+    utd_ratio: 0.5
+    seed_steps: 2000
+    rollout_steps_per_iteration: 500
+penalty:
+  unused_mode: off_reference
+stop:
+  env_steps: 100000
+evaluation:
+  episodes: 100
+  interval_env_steps: 10000
+  interval_episodes: 20
+ablation:
+  algorithms: [tdmpc2]
+  variants: [baseline, penalty, bidirectional, penalty_bidirectional]
+  seeds: [0, 1, 2]
+  max_concurrent_trials: 1
