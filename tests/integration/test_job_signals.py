@@ -171,10 +171,17 @@ def test_corrupted_latest_checkpoint_resumes_from_the_one_before(
         p for p in (storage / f"ablation-{name}").iterdir() if (p / "result.json").exists()
     ]
     recorded = _results(trial_dir)
-    (stopped_at,) = [int(r["trial_iteration"]) for r in recorded if r["preemption_checkpoint"]]  # type: ignore[call-overload]
-    # The checkpoint Tune resumes from is the signal's (the one its record flags). The trial may
-    # have run on and written a later periodic checkpoint before the stop reached it: Tune never
-    # recorded that one, so it is not the one to corrupt (CI run of stop 22 corrupted it instead).
+    # The checkpoint Tune resumes from is the newest one its record holds: the newest recorded
+    # result that carried a checkpoint, either the signal's (flagged) or a periodic one (every 2nd
+    # iteration). A periodic checkpoint that lands after the request answers it too, so the
+    # flagged one need not exist (CI of stop 22). A checkpoint written after the last recorded
+    # result is not in Tune's record and is not the one to corrupt (CI of the stop before).
+    every = 2
+    stopped_at = max(
+        int(r["trial_iteration"])  # type: ignore[call-overload]
+        for r in recorded
+        if r["preemption_checkpoint"] or int(r["trial_iteration"]) % every == 0  # type: ignore[call-overload]
+    )
     by_iteration = {
         json.loads((c / STATE_FILE).read_text())["iteration"]: c
         for c in trial_dir.glob("checkpoint_*")
