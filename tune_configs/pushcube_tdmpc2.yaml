@@ -1,13 +1,17 @@
 # TD-MPC2 (Hansen et al. 2024; §VI.D) on ManiSkill3 PushCube-v1, state observations, CPU
 # simulator, the small CPU model (README "Method"). ManiSkill's own TD-MPC2 baseline trains on
-# the dense reward; the penalty shapes whichever reward the task gives.
+# the dense reward; the penalty shapes whichever reward the task gives. The end-effector
+# controller: with it TD-MPC2 solved 20-35 % of evaluation episodes after 3000 env steps; with
+# pd_joint_delta_pos its rollouts solved none in 2000 steps and 1 / 20 evaluation episodes after
+# 5000 (docs/benchmarks.md, issue 16): the small world model must first learn how 8-D joint
+# deltas move the hand.
 #   bidirpen train --config tune_configs/pushcube_tdmpc2.yaml              # one run
 #   bidirpen ablate --config tune_configs/pushcube_tdmpc2.yaml             # the four configurations
 base: base.yaml
 name: pushcube-tdmpc2
 env:
   name: PushCube-v1
-  control_mode: pd_joint_delta_pos
+  control_mode: pd_ee_delta_pos
   reward_mode: dense
   num_envs_per_env_runner: 1
   num_demos: 10
