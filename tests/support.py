@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import signal
 import subprocess
 import sys
 import time
 import urllib.request
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -199,3 +200,63 @@ def success_over_seeds(
     for variant, by_seed in rates.items():
         assert sorted(by_seed) == sorted(seeds), (variant, by_seed)
     return rates
+
+
+_TRAIN_SUCCESS = re.compile(r"success rate ([0-9.]+) over (\d+) evaluation episodes")
+
+
+def train_success_over_seeds(
+    config: Path,
+    overrides: Sequence[str],
+    *,
+    seeds: Sequence[int],
+    episodes: int,
+    root: Path,
+    timeout: float,
+    args: Sequence[str] = (),
+) -> dict[int, float]:
+    """Final evaluation success per seed of `bidirpen train --config CONFIG ARGS --no-tracking`,
+    every seed at once in a folder of its own under ``root``, one torch thread each.
+
+    For learning tests whose budget is env steps or gradient steps, not time: a run's result
+    does not depend on how fast it went, so three one-thread runs keep both cores busy to the
+    end. Each run must exit 0 and report ``episodes`` evaluation episodes.
+    """
+    procs = {}
+    for seed in seeds:
+        run_dir = root / f"seed{seed}"
+        run_dir.mkdir(parents=True)
+        sets = [arg for item in overrides for arg in ("--set", item)]
+        # Output to files, not pipes: a pipe nobody reads yet fills and stalls its run.
+        with (run_dir / "out.log").open("w") as out, (run_dir / "err.log").open("w") as err:
+            procs[seed] = subprocess.Popen(
+                [
+                    sys.executable, "-m", "bidirpen_ray.cli", "train", "--config", str(config),
+                    *args, "--seed", str(seed), "--no-tracking", *sets,
+                ],
+                cwd=run_dir,
+                stdout=out,
+                stderr=err,
+                text=True,
+                env={**os.environ, "COLUMNS": "200", "OMP_NUM_THREADS": "1"},
+                start_new_session=True,  # its Ray processes go with it on a kill below
+            )  # fmt: skip
+    deadline = time.monotonic() + timeout
+    try:
+        for proc in procs.values():
+            proc.wait(timeout=max(1.0, deadline - time.monotonic()))
+    finally:  # a run past the deadline (or an interrupted test) leaves none behind
+        for proc in procs.values():
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.wait()
+    success: dict[int, float] = {}
+    for seed, proc in procs.items():
+        out_text = (root / f"seed{seed}" / "out.log").read_text()
+        err_text = (root / f"seed{seed}" / "err.log").read_text()
+        assert proc.returncode == 0, (seed, err_text[-3000:])
+        match = _TRAIN_SUCCESS.search(out_text)
+        assert match is not None, (seed, out_text[-3000:], err_text[-3000:])
+        assert int(match.group(2)) == episodes, (seed, match.group(0))
+        success[seed] = float(match.group(1))
+    return success

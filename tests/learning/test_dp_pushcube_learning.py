@@ -15,13 +15,10 @@ with margin (0.40) and a lower floor per seed (0.15).
 
 from __future__ import annotations
 
-import os
-import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from support import train_success_over_seeds
 
 pytestmark = pytest.mark.learning
 
@@ -51,49 +48,24 @@ def pushcube_demo_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
-def _start(run_dir: Path, demo_dir: Path, seed: int) -> subprocess.Popen[str]:
-    run_dir.mkdir(parents=True)
-    overrides = [
-        f"env.demo_dir={demo_dir}",
-        f"evaluation.episodes={EPISODES}",
-        "evaluation.interval_iterations=null",
-        *CI_SETTINGS,
-    ]
-    return subprocess.Popen(
-        [
-            sys.executable, "-m", "bidirpen_ray.cli", "train",
-            "--config", str(REPO / "tune_configs" / "pushcube_dp.yaml"),
-            "--seed", str(seed),
-            "--no-tracking",
-            *(arg for item in overrides for arg in ("--set", item)),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        cwd=run_dir,
-        # One torch thread per run: the runs share the 2 cores (docs/benchmarks.md, issue 15).
-        env={**os.environ, "COLUMNS": "200", "OMP_NUM_THREADS": "1"},
-    )  # fmt: skip
-
-
-def _success_rate(out: str) -> float:
-    match = re.search(r"success rate ([0-9.]+) over (\d+) evaluation episodes", out)
-    assert match is not None, out[-3000:]
-    assert int(match.group(2)) == EPISODES
-    return float(match.group(1))
-
-
 def test_plain_dp_learns_pushcube_from_twenty_demos(
     tmp_path: Path, pushcube_demo_dir: Path
 ) -> None:
     # All seeds at once: plain DP trains on the demos alone, so nothing in a run waits on
     # another's speed, and three one-thread runs keep both cores busy to the end.
-    runs = {seed: _start(tmp_path / f"seed{seed}", pushcube_demo_dir, seed) for seed in SEEDS}
-    success: dict[int, float] = {}
-    for seed, proc in runs.items():
-        out, _ = proc.communicate(timeout=1800)
-        assert proc.returncode == 0, (seed, out[-3000:])
-        success[seed] = _success_rate(out)
+    success = train_success_over_seeds(
+        REPO / "tune_configs" / "pushcube_dp.yaml",
+        [
+            f"env.demo_dir={pushcube_demo_dir}",
+            f"evaluation.episodes={EPISODES}",
+            "evaluation.interval_iterations=null",
+            *CI_SETTINGS,
+        ],
+        seeds=SEEDS,
+        episodes=EPISODES,
+        root=tmp_path,
+        timeout=1800,
+    )
 
     mean = sum(success.values()) / len(success)
     assert mean >= MEAN_THRESHOLD, f"success per seed {success}, mean {mean:.2f}"

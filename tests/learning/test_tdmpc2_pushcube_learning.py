@@ -17,13 +17,10 @@ CPU does not repeat across processor kinds, so the test asserts the seeds' mean 
 
 from __future__ import annotations
 
-import os
-import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+from support import train_success_over_seeds
 
 pytestmark = pytest.mark.learning
 
@@ -42,43 +39,16 @@ MEAN_THRESHOLD = 0.1
 SEEDS_THAT_SUCCEED = 2
 
 
-def _start(run_dir: Path, seed: int) -> subprocess.Popen[str]:
-    run_dir.mkdir(parents=True)
-    overrides = [f"evaluation.episodes={EPISODES}", *CI_SETTINGS]
-    return subprocess.Popen(
-        [
-            sys.executable, "-m", "bidirpen_ray.cli", "train",
-            "--config", str(REPO / "tune_configs" / "pushcube_tdmpc2.yaml"),
-            "--variant", "baseline",
-            "--seed", str(seed),
-            "--no-tracking",
-            *(arg for item in overrides for arg in ("--set", item)),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        cwd=run_dir,
-        # One torch thread per run: the three runs share the 2 cores.
-        env={**os.environ, "COLUMNS": "200", "OMP_NUM_THREADS": "1"},
-    )  # fmt: skip
-
-
-def _success_rate(out: str) -> float:
-    match = re.search(r"success rate ([0-9.]+) over (\d+) evaluation episodes", out)
-    assert match is not None, out[-3000:]
-    assert int(match.group(2)) == EPISODES
-    return float(match.group(1))
-
-
 def test_tdmpc2_learns_to_push_the_cube_over_seeds(tmp_path: Path) -> None:
-    # All seeds at once: a run's env-step budget does not depend on its speed.
-    runs = {seed: _start(tmp_path / f"seed{seed}", seed) for seed in SEEDS}
-    success: dict[int, float] = {}
-    for seed, proc in runs.items():
-        out, _ = proc.communicate(timeout=2400)
-        assert proc.returncode == 0, (seed, out[-3000:])
-        success[seed] = _success_rate(out)
-
+    success = train_success_over_seeds(
+        REPO / "tune_configs" / "pushcube_tdmpc2.yaml",
+        [f"evaluation.episodes={EPISODES}", *CI_SETTINGS],
+        args=("--variant", "baseline"),
+        seeds=SEEDS,
+        episodes=EPISODES,
+        root=tmp_path,
+        timeout=2400,
+    )
     mean = sum(success.values()) / len(success)
     assert mean >= MEAN_THRESHOLD, f"success per seed {success}, mean {mean:.2f}"
     succeeded = [seed for seed, rate in success.items() if rate > 0]
