@@ -215,8 +215,8 @@ def train(
     )
     stdout.print(table)
     stdout.print(
-        f"success rate {ev.success_rate:.4f} over {ev.episodes} evaluation episodes "
-        f"({result.wall_seconds:.0f} s)"
+        f"success rate {ev.success_rate:.4f} over {ev.episodes} evaluation episodes, "
+        f"mean return {ev.return_mean:.4f} ({result.wall_seconds:.0f} s)"
     )
 
 

@@ -16,7 +16,7 @@ import time
 import urllib.request
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import yaml
 from mlflow.tracking import MlflowClient
@@ -202,7 +202,16 @@ def success_over_seeds(
     return rates
 
 
-_TRAIN_SUCCESS = re.compile(r"success rate ([0-9.]+) over (\d+) evaluation episodes")
+_TRAIN_RESULT = re.compile(
+    r"success rate ([0-9.]+) over (\d+) evaluation episodes, mean return (-?[0-9.]+)"
+)
+
+
+class TrainResult(NamedTuple):
+    """A `bidirpen train` run's final evaluation: success rate and mean (raw) return."""
+
+    success: float
+    return_mean: float
 
 
 def train_success_over_seeds(
@@ -214,8 +223,8 @@ def train_success_over_seeds(
     root: Path,
     timeout: float,
     args: Sequence[str] = (),
-) -> dict[int, float]:
-    """Final evaluation success per seed of `bidirpen train --config CONFIG ARGS --no-tracking`,
+) -> dict[int, TrainResult]:
+    """Final evaluation per seed of `bidirpen train --config CONFIG ARGS --no-tracking`,
     every seed at once in a folder of its own under ``root``, one torch thread each.
 
     For learning tests whose budget is env steps or gradient steps, not time: a run's result
@@ -250,13 +259,13 @@ def train_success_over_seeds(
             if proc.poll() is None:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
-    success: dict[int, float] = {}
+    results: dict[int, TrainResult] = {}
     for seed, proc in procs.items():
         out_text = (root / f"seed{seed}" / "out.log").read_text()
         err_text = (root / f"seed{seed}" / "err.log").read_text()
         assert proc.returncode == 0, (seed, err_text[-3000:])
-        match = _TRAIN_SUCCESS.search(out_text)
+        match = _TRAIN_RESULT.search(out_text)
         assert match is not None, (seed, out_text[-3000:], err_text[-3000:])
         assert int(match.group(2)) == episodes, (seed, match.group(0))
-        success[seed] = float(match.group(1))
-    return success
+        results[seed] = TrainResult(float(match.group(1)), float(match.group(3)))
+    return results

@@ -53,7 +53,7 @@ def test_plain_dp_learns_pushcube_from_twenty_demos(
 ) -> None:
     # All seeds at once: plain DP trains on the demos alone, so nothing in a run waits on
     # another's speed, and three one-thread runs keep both cores busy to the end.
-    success = train_success_over_seeds(
+    results = train_success_over_seeds(
         REPO / "tune_configs" / "pushcube_dp.yaml",
         [
             f"env.demo_dir={pushcube_demo_dir}",
@@ -66,6 +66,7 @@ def test_plain_dp_learns_pushcube_from_twenty_demos(
         root=tmp_path,
         timeout=1800,
     )
+    success = {seed: result.success for seed, result in results.items()}
 
     mean = sum(success.values()) / len(success)
     assert mean >= MEAN_THRESHOLD, f"success per seed {success}, mean {mean:.2f}"

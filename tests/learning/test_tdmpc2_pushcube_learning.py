@@ -6,13 +6,15 @@ The ``baseline`` configuration of ``tune_configs/pushcube_tdmpc2.yaml`` (dense r
 updates per env step, to 3000 env steps; each of three seeds ends with the protocol's
 evaluation (:data:`EPISODES` planned episodes from the task's ordinary initial states, 50 steps).
 
-Threshold from measured runs (docs/benchmarks.md, "Issue 16: the TD-MPC2 learning test"),
-AMD EPYC 2-core, beside the full test suite: final success 0.35 / 0.20 / 0.15 over 20 episodes
-for seeds 0-2 (mean 0.23; return 22.2 / 17.7 / 21.5), where uniform random actions solved 0 of 60
-episodes (return 13.2). The runs' own 10-episode evaluations on the way (1000 / 2000 / 3000 steps:
-0.0 / 0.1 / 0.4, 0.0 / 0.3 / 0.4, 0.7 / 0.3 / 0.1) show how much one seed swings, and training on
-CPU does not repeat across processor kinds, so the test asserts the seeds' mean with margin
-(0.10) and that at least two seeds solve an episode.
+Thresholds from six measured runs (docs/benchmarks.md, "Issue 16: the TD-MPC2 learning test"),
+AMD EPYC 2-core, beside other CPU-bound runs. Success over 20 episodes: 0.35 / 0.20 / 0.15
+(probe, seeds 0-2) and 0.00 / 0.15 / 0.30 (this test); mean return 22.2 / 17.7 / 21.5 and
+29.3 / 25.3 / 21.6. Uniform random actions: 0 of 60 episodes solved, return 13.2 (20-episode
+means 13.0-13.4). One seed in six solved nothing, and training on CPU does not repeat across
+processor kinds, so the test asserts on all seeds together with margin: at least
+:data:`MIN_SOLVED` of the 60 episodes solved (measured 14 and 9), a mean return of at least
+:data:`MEAN_RETURN` (measured 20.5 and 25.4), and :data:`SEEDS_ABOVE_RANDOM` seeds above
+:data:`SEED_RETURN` (measured: all six), so that no single lucky seed carries it.
 """
 
 from __future__ import annotations
@@ -27,20 +29,23 @@ pytestmark = pytest.mark.learning
 REPO = Path(__file__).resolve().parents[2]
 SEEDS = (0, 1, 2)
 EPISODES = 20
-#: The sizes the threshold was measured with.
+#: The sizes the thresholds were measured with.
 CI_SETTINGS = (
     "algorithm.tdmpc2.seed_steps=500",
     "stop.env_steps=3000",
     "evaluation.interval_env_steps=null",
 )
-#: The seeds' mean success must reach this, and at least :data:`SEEDS_THAT_SUCCEED` seeds
-#: must solve at least one evaluation episode.
-MEAN_THRESHOLD = 0.1
-SEEDS_THAT_SUCCEED = 2
+#: Evaluation episodes solved over all seeds together (random actions: 0 of 60).
+MIN_SOLVED = 3
+#: The seeds' mean evaluation return (random actions: 13.2).
+MEAN_RETURN = 17.0
+#: At least this many seeds must each reach :data:`SEED_RETURN`.
+SEEDS_ABOVE_RANDOM = 2
+SEED_RETURN = 15.0
 
 
 def test_tdmpc2_learns_to_push_the_cube_over_seeds(tmp_path: Path) -> None:
-    success = train_success_over_seeds(
+    results = train_success_over_seeds(
         REPO / "tune_configs" / "pushcube_tdmpc2.yaml",
         [f"evaluation.episodes={EPISODES}", *CI_SETTINGS],
         args=("--variant", "baseline"),
@@ -49,7 +54,9 @@ def test_tdmpc2_learns_to_push_the_cube_over_seeds(tmp_path: Path) -> None:
         root=tmp_path,
         timeout=2400,
     )
-    mean = sum(success.values()) / len(success)
-    assert mean >= MEAN_THRESHOLD, f"success per seed {success}, mean {mean:.2f}"
-    succeeded = [seed for seed, rate in success.items() if rate > 0]
-    assert len(succeeded) >= SEEDS_THAT_SUCCEED, f"success per seed {success}"
+    solved = round(sum(r.success for r in results.values()) * EPISODES)
+    assert solved >= MIN_SOLVED, f"{solved} episodes solved; per seed {results}"
+    mean_return = sum(r.return_mean for r in results.values()) / len(results)
+    assert mean_return >= MEAN_RETURN, f"mean return {mean_return:.1f}; per seed {results}"
+    above = [seed for seed, r in results.items() if r.return_mean >= SEED_RETURN]
+    assert len(above) >= SEEDS_ABOVE_RANDOM, f"per seed {results}"
