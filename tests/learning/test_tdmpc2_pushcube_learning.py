@@ -7,14 +7,15 @@ updates per env step, to 3000 env steps; each of three seeds ends with the proto
 evaluation (:data:`EPISODES` planned episodes from the task's ordinary initial states, 50 steps).
 
 Thresholds from six measured runs (docs/benchmarks.md, "Issue 16: the TD-MPC2 learning test"),
-AMD EPYC 2-core, beside other CPU-bound runs. Success over 20 episodes: 0.35 / 0.20 / 0.15
-(probe, seeds 0-2) and 0.00 / 0.15 / 0.30 (this test); mean return 22.2 / 17.7 / 21.5 and
-29.3 / 25.3 / 21.6. Uniform random actions: 0 of 60 episodes solved, return 13.2 (20-episode
-means 13.0-13.4). One seed in six solved nothing, and training on CPU does not repeat across
-processor kinds, so the test asserts on all seeds together with margin: at least
-:data:`MIN_SOLVED` of the 60 episodes solved (measured 14 and 9), a mean return of at least
-:data:`MEAN_RETURN` (measured 20.5 and 25.4), and :data:`SEEDS_ABOVE_RANDOM` seeds above
-:data:`SEED_RETURN` (measured: all six), so that no single lucky seed carries it.
+Intel Xeon 2.60GHz 2-core, beside other CPU-bound runs (no other processor kind measured yet).
+Success over 20 episodes: 0.35 / 0.20 / 0.15 (probe, seeds 0-2) and 0.00 / 0.15 / 0.30
+(this test); mean return 22.2 / 17.7 / 21.5 and 29.3 / 25.3 / 21.6. Uniform random actions:
+0 of 60 episodes solved, return 13.2 (20-episode means 13.0-13.4). One seed in six solved
+nothing, and training on CPU does not repeat across processor kinds, so the test asserts on
+all seeds together with margin: at least :data:`MIN_SOLVED` of the 60 episodes solved
+(measured 14 and 9), a mean return of at least :data:`MEAN_RETURN` (measured 20.5 and 25.4),
+and :data:`SEEDS_ABOVE_RANDOM` seeds above :data:`SEED_RETURN` (measured: all six), so that no
+single lucky seed carries it.
 """
 
 from __future__ import annotations
