@@ -41,7 +41,7 @@ from bidirpen_ray import info_keys, metrics
 from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
-from bidirpen_ray.runtime.env_factory import make_training_env
+from bidirpen_ray.runtime.env_factory import make_single_training_env
 
 logger = logging.getLogger(__name__)
 
@@ -169,7 +169,7 @@ class TrainingRun:
             self.demos = prepare_demos(self.exp)
             self._demos_prepared = True
         if check_env:
-            make_training_env(env_config_for(self.exp)).close()
+            make_single_training_env(env_config_for(self.exp)).close()
 
     def build(self) -> Algorithm:
         """Build the experiment's RLlib algorithm, after :meth:`prepare` (run here if not yet)."""
@@ -369,7 +369,7 @@ def evaluate_module(
     """
     n_episodes = episodes or exp.evaluation.episodes
     env_config = env_config_for(exp, evaluation=True)
-    env = make_training_env(env_config)
+    env = make_single_training_env(env_config)
     rng_seed = exp.evaluation.seed
     # Stateful modules (Diffusion Policy) emit actions themselves and have no distribution.
     dist_cls = None if module.is_stateful() else module.get_inference_action_dist_cls()

@@ -25,6 +25,7 @@ from pydantic import (
 )
 
 from bidirpen_ray import metrics
+from bidirpen_ray.envs.batched import check_batched_backend
 from bidirpen_ray.envs.registry import get_entry, is_known_env, unknown_env_message
 from bidirpen_ray.specs import LagrangianSpec, PenaltySpec
 
@@ -101,7 +102,17 @@ class EnvConfig(_Section):
     observation: Literal["coordinates", "onehot"] = Field(
         "onehot", description="Grid maze observation encoding (see GridMazeEnv)."
     )
-    num_envs_per_env_runner: PositiveInt = Field(8, description="Vectorised envs per EnvRunner.")
+    num_envs_per_env_runner: PositiveInt = Field(
+        8,
+        description="Envs per EnvRunner: RLlib's vector of single envs (vectorize: per_env), or "
+        "the sub-envs of one batched ManiSkill simulator (vectorize: batched).",
+    )
+    vectorize: Literal["per_env", "batched"] = Field(
+        "per_env",
+        description="per_env: RLlib vectorises single envs (gymnasium's SyncVectorEnv); batched: "
+        "one ManiSkill simulator with num_envs_per_env_runner sub-envs behind RLlib's vector "
+        "entry point (the GPU simulator's parallel envs; on the CPU simulator one sub-env).",
+    )
     control_mode: str = Field(
         "pd_joint_delta_pos", description="ManiSkill controller (e.g. pd_ee_delta_pose)."
     )
@@ -131,6 +142,19 @@ class EnvConfig(_Section):
         if not is_known_env(value):
             raise ValueError(unknown_env_message(value))
         return value
+
+    @model_validator(mode="after")
+    def _simulator_fits(self) -> EnvConfig:
+        if self.vectorize == "batched":
+            if get_entry(self.name).family != "maniskill":
+                raise ValueError(
+                    f"env.vectorize: batched runs one ManiSkill simulator with parallel sub-envs; "
+                    f"{self.name!r} is not a ManiSkill task: use env.vectorize: per_env"
+                )
+            check_batched_backend(self.sim_backend, self.num_envs_per_env_runner)
+        elif self.sim_backend == "gpu" and get_entry(self.name).family == "maniskill":
+            check_batched_backend("gpu", 1)
+        return self
 
 
 class SACConfig(_Section):

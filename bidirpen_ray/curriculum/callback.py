@@ -23,8 +23,8 @@ from ray.rllib.callbacks.callbacks import RLlibCallback
 
 from bidirpen_ray import metrics
 from bidirpen_ray.curriculum.forward import ForwardCurriculum
-from bidirpen_ray.curriculum.reset_wrapper import FORWARD, REVERSE, STAGED, build_curricula
 from bidirpen_ray.curriculum.reverse import ReverseCurriculum
+from bidirpen_ray.curriculum.starts import FORWARD, REVERSE, STAGED, build_curricula
 from bidirpen_ray.demos.maniskill_format import load_demos
 from bidirpen_ray.specs import CurriculumSpec
 

@@ -162,6 +162,25 @@ def _scalar(value: Any) -> Any:
     return value
 
 
+#: ManiSkill reset-info entries that say nothing about the state (dropped from the contract).
+_NON_STATE_INFO: Final = frozenset({"reconfigure"})
+
+
+def contract_info(
+    raw: Mapping[str, Any], *, elapsed_steps: int, position: NDArray[np.float64]
+) -> dict[str, Any]:
+    """One env's info under the :mod:`bidirpen_ray.info_keys` contract, from ManiSkill's own
+    (numpy, unbatched) info: its entries as Python scalars, plus ``success``, ``is_reverse``
+    (``False``), ``elapsed_steps`` and φ(s) as ``position``. The single-env adapter and the
+    batched one (:mod:`bidirpen_ray.envs.batched`) both build their infos here."""
+    info = {k: _scalar(v) for k, v in raw.items() if k not in _NON_STATE_INFO}
+    info[info_keys.SUCCESS] = bool(info.get(info_keys.MANISKILL_SUCCESS, False))
+    info[info_keys.IS_REVERSE] = False
+    info[info_keys.ELAPSED_STEPS] = int(elapsed_steps)
+    info[info_keys.POSITION] = position
+    return info
+
+
 def _cuda_available() -> bool:
     import torch
 
@@ -191,6 +210,54 @@ def _maniskill_tasks() -> Mapping[str, Any]:
 def maniskill_task_ids() -> frozenset[str]:
     """Every task id ManiSkill3 registers (imports ManiSkill's tasks)."""
     return frozenset(_maniskill_tasks())
+
+
+def make_task(
+    task_id: str,
+    *,
+    max_episode_steps: int | None,
+    reward_mode: RewardMode,
+    control_mode: str,
+    sim_backend: SimBackend,
+    num_envs: int,
+    render_mode: str | None = None,
+    **maniskill_kwargs: Any,
+) -> tuple[Any, int | None]:
+    """ManiSkill's ``BaseEnv`` for ``task_id`` with ``num_envs`` parallel envs, state
+    observations, and its time limit (the task's registered default when ``None``).
+
+    Raises:
+        ValueError: A task id ManiSkill does not know.
+        VulkanUnavailableError: SAPIEN cannot create a Vulkan device.
+        ManiSkillNotInstalledError: The ``[maniskill]`` extra is not installed.
+    """
+    require_maniskill(f"ManiSkill task {task_id}")
+    registered = _maniskill_tasks()
+    if task_id not in registered:
+        raise ValueError(f"unknown ManiSkill task {task_id!r}; e.g. {sorted(DEVIATION_FEATURES)}")
+    if max_episode_steps is None:
+        max_episode_steps = registered[task_id].max_episode_steps
+    limit = None if max_episode_steps is None else int(max_episode_steps)
+    make_kwargs: dict[str, Any] = {
+        "obs_mode": "state",
+        "control_mode": control_mode,
+        # Sparse reward is read from `success` here; asking ManiSkill for none skips its
+        # reward computation entirely.
+        "reward_mode": "dense" if reward_mode == "dense" else "none",
+        "sim_backend": sim_backend,
+        "render_mode": render_mode,
+        "num_envs": num_envs,
+        **maniskill_kwargs,
+    }
+    if "render_backend" not in maniskill_kwargs and not _cuda_available():
+        # ManiSkill asks for a CUDA render device first and warns on every build when
+        # there is none; lavapipe (software Vulkan) is what renders here anyway.
+        make_kwargs["render_backend"] = "cpu"
+    # Built from ManiSkill's own task table, not through gymnasium's registry: once this
+    # project registers the same ids for this adapter (issue #4), gym.make would recurse.
+    with explain_vulkan_errors():
+        base = registered[task_id].make(**make_kwargs)
+    return base, limit
 
 
 class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
@@ -261,38 +328,18 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.feature_names: tuple[str, ...] = resolve_features(task_id, deviation_features)
         self.render_mode = render_mode
 
-        require_maniskill(f"ManiSkill task {task_id}")
-        registered = _maniskill_tasks()
-        if task_id not in registered:
-            raise ValueError(
-                f"unknown ManiSkill task {task_id!r}; e.g. {sorted(DEVIATION_FEATURES)}"
-            )
+        base, self.max_episode_steps = make_task(
+            task_id,
+            max_episode_steps=max_episode_steps,
+            reward_mode=reward_mode,
+            control_mode=control_mode,
+            sim_backend=sim_backend,
+            num_envs=1,
+            render_mode=render_mode,
+            **maniskill_kwargs,
+        )
         from mani_skill.utils.registration import TimeLimitWrapper
 
-        if max_episode_steps is None:
-            max_episode_steps = registered[task_id].max_episode_steps
-        self.max_episode_steps: int | None = (
-            None if max_episode_steps is None else int(max_episode_steps)
-        )
-        make_kwargs: dict[str, Any] = {
-            "obs_mode": "state",
-            "control_mode": control_mode,
-            # Sparse reward is read from `success` here; asking ManiSkill for none skips its
-            # reward computation entirely.
-            "reward_mode": "dense" if reward_mode == "dense" else "none",
-            "sim_backend": sim_backend,
-            "render_mode": render_mode,
-            "num_envs": 1,
-            **maniskill_kwargs,
-        }
-        if "render_backend" not in maniskill_kwargs and not _cuda_available():
-            # ManiSkill asks for a CUDA render device first and warns on every build when
-            # there is none; lavapipe (software Vulkan) is what renders here anyway.
-            make_kwargs["render_backend"] = "cpu"
-        # Built from ManiSkill's own task table, not through gymnasium's registry: once this
-        # project registers the same ids for this adapter (issue #4), gym.make would recurse.
-        with explain_vulkan_errors():
-            base = registered[task_id].make(**make_kwargs)
         inner: gym.Env[Any, Any] = TimeLimitWrapper(base, self.max_episode_steps)
         if sim_backend == "cpu":
             from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
@@ -372,12 +419,11 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return np.asarray(self._convert(obs), dtype=np.float32).reshape(self._obs_shape)
 
     def _info(self, raw: Mapping[str, Any]) -> dict[str, Any]:
-        info = {k: _scalar(v) for k, v in self._convert(dict(raw)).items()}
-        info[info_keys.SUCCESS] = bool(info.get(info_keys.MANISKILL_SUCCESS, False))
-        info[info_keys.IS_REVERSE] = False
-        info[info_keys.ELAPSED_STEPS] = int(self._base.elapsed_steps.reshape(-1)[0].item())
-        info[info_keys.POSITION] = self.position()
-        return info
+        return contract_info(
+            self._convert(dict(raw)),
+            elapsed_steps=int(self._base.elapsed_steps.reshape(-1)[0].item()),
+            position=self.position(),
+        )
 
     # ------------------------------------------------------------------ gym API
 

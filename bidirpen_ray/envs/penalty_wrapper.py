@@ -13,6 +13,7 @@ curriculum's reset wrapper and ``reference.py``): ``reset``/``step`` infos carry
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any, SupportsFloat
 
 import gymnasium as gym
@@ -24,6 +25,68 @@ from bidirpen_ray.specs import PenaltySpec
 #: ``env_config`` key of the :class:`~bidirpen_ray.specs.PenaltySpec` this wrapper applies
 #: (``None``: no in-env penalty; set by ``bridge.env_config_for``).
 PENALTY_KEY = "penalty"
+
+
+class EpisodePenalty:
+    """The penalty of one env's running episode, step by step (the T = 1 case of
+    :mod:`~bidirpen_ray.penalty_inputs`): what :class:`PenaltyRewardWrapper` applies to one env
+    and :class:`~bidirpen_ray.envs.batched.BatchedManiSkillEnv` to each of its sub-envs.
+
+    Args:
+        penalty: The experiment's :class:`~bidirpen_ray.specs.PenaltySpec`.
+        discrete: Whether the action set is discrete (integer action ids).
+
+    Raises:
+        ValueError: ``penalty.unused_mode: coverage`` with continuous actions.
+    """
+
+    def __init__(self, penalty: PenaltySpec, *, discrete: bool) -> None:
+        if not isinstance(penalty, PenaltySpec):
+            raise TypeError(
+                f"penalty must be a PenaltySpec (ExperimentConfig.penalty_spec()), got "
+                f"{type(penalty).__name__}"
+            )
+        if not discrete and penalty.unused_mode == "coverage":
+            raise ValueError(
+                "penalty.unused_mode 'coverage' needs a discrete action set (§III.D); use "
+                "off_reference or none"
+            )
+        self.penalty = penalty
+        self.discrete = discrete
+        self._reference = np.zeros((1, 1))
+        self._last_info: Mapping[str, Any] = {}
+        self._running = penalty_inputs.RunningDeviation()
+
+    def begin(self, info: Mapping[str, Any]) -> None:
+        """A new episode from the reset ``info`` (checked for what the penalty needs)."""
+        penalty_inputs.check_infos(self.penalty, info, discrete=self.discrete)
+        self._reference = penalty_inputs.reference_of(info)
+        self._last_info = info
+        self._running = penalty_inputs.RunningDeviation()
+
+    def step(
+        self, reward: float, action: Any, info: Mapping[str, Any], *, ends_episode: bool
+    ) -> tuple[float, dict[str, Any]]:
+        """``(r − ρ · p_t, info with the components)`` of the step that produced ``info``."""
+        step = penalty_inputs.step_inputs(
+            self.penalty,
+            self._last_info,
+            info,
+            action,
+            discrete=self.discrete,
+            reference=self._reference,
+            ends_episode=ends_episode,
+        )
+        share = penalty_inputs.step_share(self.penalty, step, self._running)
+        self._last_info = info
+        raw = float(reward)
+        shaped_info = dict(info)
+        shaped_info[info_keys.RAW_REWARD] = raw
+        shaped_info[info_keys.PENALTY_DEV] = share.deviation
+        shaped_info[info_keys.PENALTY_UNUSED] = share.unused
+        shaped_info[info_keys.STEP_PENALTY] = share.penalty
+        shaped = penalties.step_adjusted_reward(raw, share.penalty, rho=self.penalty.rho)
+        return shaped, shaped_info
 
 
 class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
@@ -55,48 +118,18 @@ class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
 
     def __init__(self, env: gym.Env[Any, Any], penalty: PenaltySpec) -> None:
         super().__init__(env)
-        if not isinstance(penalty, PenaltySpec):
-            raise TypeError(
-                f"penalty must be a PenaltySpec (ExperimentConfig.penalty_spec()), got "
-                f"{type(penalty).__name__}"
-            )
+        discrete = isinstance(env.action_space, gym.spaces.Discrete)
+        self._episode = EpisodePenalty(penalty, discrete=discrete)
         self.penalty = penalty
-        self._discrete = isinstance(env.action_space, gym.spaces.Discrete)
-        if not self._discrete and penalty.unused_mode == "coverage":
-            raise ValueError(
-                "penalty.unused_mode 'coverage' needs a discrete action set (§III.D); use "
-                "off_reference or none"
-            )
-        self._reference = np.zeros((1, 1))
-        self._last_info: dict[str, Any] = {}
-        self._running = penalty_inputs.RunningDeviation()
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         obs, info = self.env.reset(**kwargs)
-        penalty_inputs.check_infos(self.penalty, info, discrete=self._discrete)
-        self._reference = penalty_inputs.reference_of(info)
-        self._last_info = info
-        self._running = penalty_inputs.RunningDeviation()
+        self._episode.begin(info)
         return obs, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         obs, reward, terminated, truncated, info = self.env.step(action)
-        step = penalty_inputs.step_inputs(
-            self.penalty,
-            self._last_info,
-            info,
-            action,
-            discrete=self._discrete,
-            reference=self._reference,
-            ends_episode=terminated or truncated,
+        shaped, info = self._episode.step(
+            float(reward), action, info, ends_episode=terminated or truncated
         )
-        share = penalty_inputs.step_share(self.penalty, step, self._running)
-        self._last_info = info
-        raw = float(reward)
-        info = dict(info)
-        info[info_keys.RAW_REWARD] = raw
-        info[info_keys.PENALTY_DEV] = share.deviation
-        info[info_keys.PENALTY_UNUSED] = share.unused
-        info[info_keys.STEP_PENALTY] = share.penalty
-        shaped = penalties.step_adjusted_reward(raw, share.penalty, rho=self.penalty.rho)
         return obs, shaped, terminated, truncated, info

@@ -19,7 +19,7 @@ from bidirpen_ray.config.schema import ENV_PENALTY_ALGORITHMS, ExperimentConfig
 from bidirpen_ray.curriculum.callback import CURRICULUM_KEY, CurriculumCallback
 from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY
 from bidirpen_ray.envs.registry import get_entry, is_known_env
-from bidirpen_ray.runtime.env_factory import make_training_env
+from bidirpen_ray.runtime.env_factory import BATCHED_KEY, make_training_env
 from bidirpen_ray.specs import CurriculumSpec, ForwardCurriculumSpec, ReverseCurriculumSpec
 
 #: Name under which the training env creator is registered with Ray Tune.
@@ -70,6 +70,9 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
         "env_kwargs": env_kwargs,
         PENALTY_KEY: penalty,
         CURRICULUM_KEY: curriculum,
+        # RLlib's vector entry point builds one batched simulator (runtime.batched_env);
+        # evaluation runs single episodes in the driver either way.
+        BATCHED_KEY: exp.env.vectorize == "batched" and not evaluation,
     }
 
 
@@ -130,6 +133,7 @@ def build_algorithm_config(exp: ExperimentConfig) -> AlgorithmConfig:
         .env_runners(
             num_env_runners=exp.algorithm.num_env_runners,
             num_envs_per_env_runner=exp.env.num_envs_per_env_runner,
+            gym_env_vectorize_mode=("vector_entry_point" if env_config[BATCHED_KEY] else "sync"),
         )
         .learners(num_learners=exp.algorithm.num_learners)
         .fault_tolerance(

@@ -18,11 +18,45 @@ from typing import Any
 import gymnasium as gym
 
 from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY, PenaltyRewardWrapper
-from bidirpen_ray.envs.registry import make_env
+from bidirpen_ray.envs.registry import get_entry, make_env
+
+#: ``env_config`` key: RLlib builds the EnvRunner's envs as one batched ManiSkill simulator
+#: (``env.vectorize: batched``), calling :func:`make_training_env` with :data:`NUM_ENVS_KEY`.
+BATCHED_KEY = "batched"
+#: What RLlib's vector entry point adds to ``env_config``: the sub-envs to build.
+NUM_ENVS_KEY = "num_envs"
 
 
-def make_training_env(env_config: Mapping[str, Any]) -> gym.Env[Any, Any]:
-    """The env ``env_config["name"]`` with the curriculum and penalty wrappers it needs."""
+def make_training_env(env_config: Mapping[str, Any]) -> Any:
+    """The env ``env_config["name"]`` with the curriculum and penalty wrappers it needs; through
+    RLlib's vector entry point (``num_envs`` set, ``batched`` on) the
+    :class:`~bidirpen_ray.runtime.batched_env.BatchedManiSkillEnv` of that many sub-envs."""
+    if env_config.get(BATCHED_KEY) and env_config.get(NUM_ENVS_KEY) is not None:
+        return make_training_vector_env(env_config, int(env_config[NUM_ENVS_KEY]))
+    return make_single_training_env(env_config)
+
+
+def make_training_vector_env(env_config: Mapping[str, Any], num_envs: int) -> Any:
+    """One batched ManiSkill simulator of ``num_envs`` sub-envs, curriculum and penalty per
+    sub-env (``env.vectorize: batched``)."""
+    from bidirpen_ray.runtime.batched_env import make_batched_env
+
+    entry = get_entry(env_config["name"])
+    if entry.family != "maniskill":
+        raise ValueError(
+            f"env.vectorize: batched needs a ManiSkill task, got {env_config['name']!r}"
+        )
+    kwargs = {**entry.kwargs, **dict(env_config.get("env_kwargs") or {})}
+    return make_batched_env(
+        kwargs,
+        num_envs,
+        curriculum=env_config.get("curriculum"),
+        penalty=env_config.get(PENALTY_KEY),
+    )
+
+
+def make_single_training_env(env_config: Mapping[str, Any]) -> gym.Env[Any, Any]:
+    """One env of ``env_config`` (``env.vectorize: per_env``, and evaluation)."""
     env = make_env(env_config["name"], **dict(env_config.get("env_kwargs") or {}))
     curriculum = env_config.get("curriculum")
     if curriculum:
