@@ -40,6 +40,8 @@ from ray.rllib.core.rl_module.rl_module import RLModule
 from bidirpen_ray import info_keys, metrics
 from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.envs.batched import require_cuda
+from bidirpen_ray.envs.registry import get_entry
 from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
 from bidirpen_ray.runtime.env_factory import make_single_training_env
 
@@ -163,8 +165,10 @@ class TrainingRun:
         Raises:
             DemoFileError: The configured demo file is missing or invalid.
             DemoGenerationError: Making the default demos failed.
-            ValueError: The env cannot be built as configured (``check_env``).
+            ValueError: The env cannot be built as configured (``check_env``), or the config
+                asks for a GPU this machine lacks.
         """
+        require_devices(self.exp)
         if not self._demos_prepared:
             self.demos = prepare_demos(self.exp)
             self._demos_prepared = True
@@ -353,6 +357,20 @@ def iteration_report(iteration: int, result: dict[str, Any], seconds: float) -> 
         seconds=seconds,
         metrics=flat,
     )
+
+
+def require_devices(exp: ExperimentConfig) -> None:
+    """Refuse, before anything is built, a run that asks for CUDA where torch sees none: the
+    GPU simulator of a ManiSkill task, or a GPU learner (checked on the machine that runs the
+    trial, so a cluster's GPU config still validates on a laptop).
+
+    Raises:
+        ValueError: naming the field and the CPU setting that works.
+    """
+    if exp.env.sim_backend == "gpu" and get_entry(exp.env.name).family == "maniskill":
+        require_cuda("env.sim_backend: gpu")
+    if exp.algorithm.num_gpus_per_learner > 0:
+        require_cuda(f"algorithm.num_gpus_per_learner: {exp.algorithm.num_gpus_per_learner:g}")
 
 
 def evaluate_module(

@@ -25,7 +25,7 @@ from pydantic import (
 )
 
 from bidirpen_ray import metrics
-from bidirpen_ray.envs.batched import check_batched_backend
+from bidirpen_ray.envs.batched import check_batched_layout
 from bidirpen_ray.envs.registry import get_entry, is_known_env, unknown_env_message
 from bidirpen_ray.specs import LagrangianSpec, PenaltySpec
 
@@ -151,9 +151,7 @@ class EnvConfig(_Section):
                     f"env.vectorize: batched runs one ManiSkill simulator with parallel sub-envs; "
                     f"{self.name!r} is not a ManiSkill task: use env.vectorize: per_env"
                 )
-            check_batched_backend(self.sim_backend, self.num_envs_per_env_runner)
-        elif self.sim_backend == "gpu" and get_entry(self.name).family == "maniskill":
-            check_batched_backend("gpu", 1)
+            check_batched_layout(self.sim_backend, self.num_envs_per_env_runner)
         return self
 
 
@@ -452,6 +450,11 @@ class AlgorithmSettings(_Section):
     num_learners: Annotated[int, Field(ge=0)] = Field(
         0,
         description="Remote Learner actors (1 CPU each); 0 updates in the trial's own process.",
+    )
+    num_gpus_per_learner: NonNegative = Field(
+        0.0,
+        description="GPUs for each Learner (the local one when num_learners is 0); > 0 needs "
+        "CUDA. With env.sim_backend: gpu the simulator shares the card.",
     )
     env_runner_restart_delay_s: NonNegative = Field(
         5.0,

@@ -137,7 +137,9 @@ class ManiSkillBatchSource:
         deviation_features: Sequence[str] | None = None,
         **maniskill_kwargs: Any,
     ) -> None:
-        check_batched_backend(sim_backend, num_envs)
+        check_batched_layout(sim_backend, num_envs)
+        if sim_backend == "gpu":
+            require_cuda("env.sim_backend: gpu")
         self.num_envs = int(num_envs)
         self.task_id = task_id
         self.control_mode = control_mode
@@ -437,12 +439,17 @@ def _float32_box(space: Any) -> spaces.Box:
     )
 
 
-def check_batched_backend(sim_backend: str, num_envs: int) -> None:
-    """Refuse what ManiSkill would: several sub-envs on the CPU simulator, or the GPU one
-    without CUDA -- each with the setting that works.
+def cuda_available() -> bool:
+    """Whether torch sees a CUDA device (imports torch)."""
+    return _cuda_available()
+
+
+def check_batched_layout(sim_backend: str, num_envs: int) -> None:
+    """Refuse what ManiSkill would, from the config alone: several sub-envs on the CPU
+    simulator (it runs one env per process), with the setting that works.
 
     Raises:
-        ValueError: naming ``sim_backend: gpu`` or RLlib's ``num_envs_per_env_runner``.
+        ValueError: naming ``env.sim_backend: gpu`` and RLlib's ``num_envs_per_env_runner``.
     """
     if int(num_envs) < 1:
         raise ValueError(f"num_envs must be at least 1, got {num_envs}")
@@ -453,10 +460,21 @@ def check_batched_backend(sim_backend: str, num_envs: int) -> None:
             "env.vectorize: per_env, where RLlib's num_envs_per_env_runner "
             "(env.num_envs_per_env_runner) builds one CPU env each"
         )
-    if sim_backend == "gpu" and not _cuda_available():
+
+
+def require_cuda(what: str) -> None:
+    """Refuse the GPU simulator (or a GPU learner) where torch sees no CUDA device. Checked where
+    the run starts, not in the config: a config for a cluster's GPU nodes may be written and
+    validated on a laptop.
+
+    Raises:
+        ValueError: saying what needs CUDA and the CPU setting that works.
+    """
+    if not _cuda_available():
         raise ValueError(
-            "env.sim_backend: gpu needs CUDA (torch.cuda.is_available() is False here); use "
-            "env.sim_backend: cpu with env.vectorize: per_env"
+            f"{what} needs CUDA (torch.cuda.is_available() is False here); on this machine use "
+            "env.sim_backend: cpu with env.vectorize: per_env, and "
+            "algorithm.num_gpus_per_learner: 0"
         )
 
 
@@ -465,5 +483,7 @@ __all__ = [
     "ManiSkillBatchSource",
     "SubEnvStep",
     "SyncVectorSource",
-    "check_batched_backend",
+    "check_batched_layout",
+    "cuda_available",
+    "require_cuda",
 ]

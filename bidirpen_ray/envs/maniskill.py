@@ -320,7 +320,10 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             if fixed in maniskill_kwargs:
                 raise ValueError(f"{fixed!r} is fixed by ManiSkillEnv and cannot be passed")
         if sim_backend == "gpu" and not _cuda_available():
-            raise ValueError("sim_backend='gpu' needs CUDA (torch.cuda.is_available()); use 'cpu'")
+            raise ValueError(
+                "env.sim_backend: gpu needs CUDA (torch.cuda.is_available() is False here); use "
+                "env.sim_backend: cpu"
+            )
         self.task_id = task_id
         self.reward_mode: RewardMode = reward_mode
         self.control_mode = control_mode

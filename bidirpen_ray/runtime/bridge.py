@@ -135,7 +135,10 @@ def build_algorithm_config(exp: ExperimentConfig) -> AlgorithmConfig:
             num_envs_per_env_runner=exp.env.num_envs_per_env_runner,
             gym_env_vectorize_mode=("vector_entry_point" if env_config[BATCHED_KEY] else "sync"),
         )
-        .learners(num_learners=exp.algorithm.num_learners)
+        .learners(
+            num_learners=exp.algorithm.num_learners,
+            num_gpus_per_learner=exp.algorithm.num_gpus_per_learner,
+        )
         .fault_tolerance(
             restart_failed_env_runners=True,
             delay_between_env_runner_restarts_s=exp.algorithm.env_runner_restart_delay_s,

@@ -30,18 +30,8 @@ def test_several_sub_envs_on_the_cpu_simulator_name_the_gpu_backend_and_per_env(
 
 
 def test_batched_needs_a_maniskill_task() -> None:
-    with pytest.raises(ConfigError, match="not a ManiSkill task: use env.vectorize: per_env"):
+    with pytest.raises(ConfigError, match=r"not a ManiSkill task: use env\.vectorize: per_env"):
         load_config(None, ["env.name=GridMaze-5x5-v0", "env.vectorize=batched"])
-
-
-@pytest.mark.skipif(not NO_CUDA, reason="checks the refusal on a machine without CUDA")
-@pytest.mark.parametrize("vectorize", ["batched", "per_env"])
-def test_gpu_backend_without_cuda_is_refused(vectorize: str) -> None:
-    with pytest.raises(ConfigError, match=r"needs CUDA \(torch.cuda.is_available\(\) is False"):
-        load_config(
-            None,
-            ["env.name=PickCube-v1", "env.sim_backend=gpu", f"env.vectorize={vectorize}"],
-        )
 
 
 def test_one_cpu_sub_env_goes_through_rllibs_vector_entry_point() -> None:
@@ -56,7 +46,7 @@ def test_one_cpu_sub_env_goes_through_rllibs_vector_entry_point() -> None:
 
 
 def test_an_unknown_vectorize_value_lists_the_allowed_ones() -> None:
-    with pytest.raises(ConfigError, match="per_env.*batched"):
+    with pytest.raises(ConfigError, match=r"per_env.*batched"):
         load_config(None, ["env.vectorize=gpu"])
 
 
@@ -83,3 +73,41 @@ def test_cli_exits_2_before_training(tmp_path: Path) -> None:
     assert "env.sim_backend: gpu" in proc.stderr
     assert "Traceback" not in proc.stderr + proc.stdout
     assert not (tmp_path / "mlflow.db").exists()
+
+
+def test_the_gpu_config_validates_without_a_gpu() -> None:
+    """A cluster's GPU config is written and checked anywhere; CUDA is required where it runs."""
+    path = Path(__file__).resolve().parents[2] / "tune_configs" / "pickcube_ppo_gpu.yaml"
+    exp = load_config(path)
+    assert (exp.env.sim_backend, exp.env.vectorize) == ("gpu", "batched")
+    assert exp.algorithm.num_gpus_per_learner == 1
+
+
+@pytest.mark.skipif(not NO_CUDA, reason="checks the refusal on a machine without CUDA")
+@pytest.mark.parametrize(
+    ("overrides", "field"),
+    [
+        (["env.name=PickCube-v1", "env.sim_backend=gpu"], "env.sim_backend: gpu"),
+        (
+            ["env.name=PickCube-v1", "env.sim_backend=gpu", "env.vectorize=batched"],
+            "env.sim_backend: gpu",
+        ),
+        (["algorithm.num_gpus_per_learner=1"], "algorithm.num_gpus_per_learner: 1"),
+    ],
+)
+def test_a_gpu_run_without_cuda_exits_2_before_anything_is_built(
+    tmp_path: Path, overrides: list[str], field: str
+) -> None:
+    sets = [arg for override in overrides for arg in ("--set", override)]
+    proc = subprocess.run(
+        [sys.executable, "-m", "bidirpen_ray.cli", "train", *sets],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 2, proc.stderr
+    assert f"{field} needs CUDA" in proc.stderr
+    assert "env.sim_backend: cpu" in proc.stderr
+    assert "Traceback" not in proc.stderr + proc.stdout
+    assert not (tmp_path / ".bidirpen").exists()  # no demos made, nothing trained
