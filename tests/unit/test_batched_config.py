@@ -111,3 +111,13 @@ def test_a_gpu_run_without_cuda_exits_2_before_anything_is_built(
     assert "env.sim_backend: cpu" in proc.stderr
     assert "Traceback" not in proc.stderr + proc.stdout
     assert not (tmp_path / ".bidirpen").exists()  # no demos made, nothing trained
+
+
+def test_a_gpu_learner_reserves_its_gpu_in_the_trials_own_bundle() -> None:
+    """Where a Tune trial of the GPU simulator gets its GPU: Ray hides the card from a process
+    that reserved none, and the local EnvRunner's simulator runs in the trial's process."""
+    from bidirpen_ray.runtime.bridge import trial_resources
+
+    exp = load_config(None, ["algorithm.num_gpus_per_learner=1"])
+    assert trial_resources(exp).bundles[0] == {"CPU": 1.0, "GPU": 1.0}
+    assert "GPU" not in trial_resources(load_config(None, [])).bundles[0]
