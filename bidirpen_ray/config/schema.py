@@ -119,6 +119,13 @@ class EnvConfig(_Section):
     reward_mode: Literal["sparse", "dense"] = Field(
         "sparse", description="ManiSkill: 1 on success (sparse) or the task's dense reward."
     )
+    terminate_on_success: bool = Field(
+        True,
+        description="ManiSkill training episodes end on success (default); false: they run to "
+        "the time limit (ManiSkill's convention for its dense reward, whose success step pays the "
+        "most per step: with termination and a discount, hovering beside the goal can pay more). "
+        "The protocol's evaluation always ends on success.",
+    )
     sim_backend: Literal["cpu", "gpu"] = Field(
         "cpu", description="ManiSkill simulator; 'gpu' needs CUDA."
     )

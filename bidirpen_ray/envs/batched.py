@@ -42,6 +42,7 @@ from bidirpen_ray.envs.maniskill import (
     feature_table,
     make_task,
     resolve_features,
+    success_terminates,
 )
 
 logger = logging.getLogger(__name__)
@@ -118,6 +119,7 @@ class ManiSkillBatchSource:
         control_mode: ManiSkill controller.
         sim_backend: ``"gpu"`` (needs CUDA) or ``"cpu"`` (``num_envs`` 1).
         deviation_features: φ(s) names, as for :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv`.
+        terminate_on_success: As for :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv`.
         **maniskill_kwargs: Further kwargs for the ManiSkill task.
 
     Raises:
@@ -135,6 +137,7 @@ class ManiSkillBatchSource:
         control_mode: str = "pd_joint_delta_pos",
         sim_backend: SimBackend = "gpu",
         deviation_features: Sequence[str] | None = None,
+        terminate_on_success: bool = True,
         **maniskill_kwargs: Any,
     ) -> None:
         check_batched_layout(sim_backend, num_envs)
@@ -144,6 +147,7 @@ class ManiSkillBatchSource:
         self.task_id = task_id
         self.control_mode = control_mode
         self.reward_mode = reward_mode
+        self.terminate_on_success = bool(terminate_on_success)
         self.feature_names = resolve_features(task_id, deviation_features)
         self._getters = [feature_table(task_id)[n] for n in self.feature_names]
         base, self.max_episode_steps = make_task(
@@ -242,7 +246,14 @@ class ManiSkillBatchSource:
         return SubEnvStep(
             obs=host["obs"].astype(np.float32),
             rewards=rewards,
-            terminated=host["terminated"].astype(bool) | success,
+            terminated=np.asarray(
+                success_terminates(
+                    host["terminated"].astype(bool) | success,
+                    {"fail": host["info/fail"].astype(bool)} if "info/fail" in host else {},
+                    terminate_on_success=self.terminate_on_success,
+                ),
+                dtype=bool,
+            ),
             truncated=host["truncated"].astype(bool),
             infos=infos,
         )

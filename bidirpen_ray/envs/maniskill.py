@@ -20,7 +20,10 @@ Rewards: ``reward_mode="sparse"`` gives ``1.0`` on a success step and ``0.0`` ot
 itself is then asked for no reward at all, so nothing dense is computed); ``"dense"`` passes
 ManiSkill's dense reward through. Episodes terminate on success (and on ManiSkill's ``fail`` for
 tasks that define one) and truncate at ``max_episode_steps`` (the task's registered default when
-``None``).
+``None``). With ``terminate_on_success=False`` only ``fail`` terminates: the episode runs to its
+time limit (ManiSkill's ``ignore_terminations`` convention for its dense reward, whose success
+step pays the most *per step*: with termination on success and a discount, hovering next to the
+goal can be worth more than reaching it; :func:`success_terminates`).
 
 ManiSkill needs a Vulkan device even for state observations; on a machine without a GPU that is
 software Vulkan (lavapipe, Mesa >= 23). Construction turns SAPIEN's Vulkan error into a
@@ -181,6 +184,19 @@ def contract_info(
     return info
 
 
+def success_terminates(
+    terminated: Any, info: Mapping[str, Any], *, terminate_on_success: bool
+) -> Any:
+    """The episode's termination flag(s): ManiSkill's own (success or fail) with
+    ``terminate_on_success``, else ``fail`` alone. Works on numpy or torch, scalar or batched."""
+    if terminate_on_success:
+        return terminated
+    fail = info.get("fail")
+    if fail is None:
+        return terminated & False
+    return fail
+
+
 def _cuda_available() -> bool:
     import torch
 
@@ -277,6 +293,8 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         deviation_features: Names from :func:`feature_table` reported, concatenated, as
             ``info["position"]``; ``None`` gives :data:`DEFAULT_DEVIATION_FEATURES`.
         render_mode: Passed to ManiSkill (``None``: no rendering).
+        terminate_on_success: End the episode on success (default); ``False``: only ManiSkill's
+            ``fail`` ends it before the time limit (:func:`success_terminates`).
         **maniskill_kwargs: Further kwargs for ``gymnasium.make(task_id, ...)`` (e.g.
             ``robot_uids``); ``obs_mode`` is always ``"state"`` and ``num_envs`` always 1.
 
@@ -308,6 +326,7 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         sim_backend: SimBackend = "cpu",
         deviation_features: Sequence[str] | None = None,
         render_mode: str | None = None,
+        terminate_on_success: bool = True,
         **maniskill_kwargs: Any,
     ) -> None:
         if reward_mode not in REWARD_MODES:
@@ -330,6 +349,7 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self.sim_backend: SimBackend = sim_backend
         self.feature_names: tuple[str, ...] = resolve_features(task_id, deviation_features)
         self.render_mode = render_mode
+        self.terminate_on_success = bool(terminate_on_success)
 
         base, self.max_episode_steps = make_task(
             task_id,
@@ -465,7 +485,13 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             rew = 1.0 if success else 0.0
         else:
             rew = float(np.asarray(self._convert(reward)).reshape(-1)[0])
-        term = bool(np.asarray(self._convert(terminated)).reshape(-1)[0]) or success
+        term = bool(
+            success_terminates(
+                np.asarray(self._convert(terminated)).reshape(-1)[0] or success,
+                info,
+                terminate_on_success=self.terminate_on_success,
+            )
+        )
         trunc = bool(np.asarray(self._convert(truncated)).reshape(-1)[0])
         return self._obs(obs), rew, term, trunc, info
 

@@ -53,6 +53,8 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
             reward_mode=exp.env.reward_mode,
             sim_backend=exp.env.sim_backend,
             deviation_features=exp.env.deviation_features,
+            # The protocol's evaluation is the task's own episode: it ends on success.
+            terminate_on_success=exp.env.terminate_on_success or evaluation,
         )
     else:
         env_kwargs.update(

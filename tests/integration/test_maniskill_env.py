@@ -10,6 +10,7 @@ from __future__ import annotations
 import re
 import warnings
 from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -147,3 +148,43 @@ def test_truncation_and_dense_reward() -> None:
         assert any(r != 0.0 for r in rewards)  # dense: reaching reward is positive
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("terminate_on_success", [True, False])
+def test_success_ends_the_episode_only_when_asked(
+    pickcube_demos: Path, terminate_on_success: bool
+) -> None:
+    """From a demo's solved final state, standing still stays solved: the episode ends there by
+    default and runs on with ``terminate_on_success=False``; on the batched source alike."""
+    from bidirpen_ray.demos.maniskill_format import load_demos
+    from bidirpen_ray.envs.batched import ManiSkillBatchSource
+
+    demo = load_demos(pickcube_demos).trajectories[0]
+    env = ManiSkillEnv("PickCube-v1", terminate_on_success=terminate_on_success)
+    batch = ManiSkillBatchSource(
+        "PickCube-v1", num_envs=1, sim_backend="cpu", terminate_on_success=terminate_on_success
+    )
+    try:
+        _, info = env.reset_to_state(demo.seed, demo.env_state(demo.length))
+        batch.reset([0], [demo.seed], [demo.env_state(demo.length)])
+        assert info[info_keys.SUCCESS] is True
+        still = np.zeros(env.action_space.shape, dtype=np.float32)
+        _, reward, terminated, truncated, info = env.step(still)
+        stepped = batch.step(still[None], held=np.zeros(1, dtype=bool))
+        assert info[info_keys.SUCCESS] is True
+        assert reward == 1.0
+        assert (terminated, truncated) == (terminate_on_success, False)
+        assert bool(stepped.terminated[0]) is terminate_on_success
+        assert stepped.infos[0][info_keys.SUCCESS] is True
+    finally:
+        env.close()
+        batch.close()
+
+
+def test_the_evaluation_env_ends_on_success_whatever_training_does() -> None:
+    from bidirpen_ray.config import load_config
+    from bidirpen_ray.runtime.bridge import env_config_for
+
+    exp = load_config(None, ["env.name=PickCube-v1", "env.terminate_on_success=false"])
+    assert env_config_for(exp)["env_kwargs"]["terminate_on_success"] is False
+    assert env_config_for(exp, evaluation=True)["env_kwargs"]["terminate_on_success"] is True
