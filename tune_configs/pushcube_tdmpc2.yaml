@@ -8,7 +8,8 @@
 # Episodes end on success here (the default), and with the dense reward and γ 0.9 that makes
 # standing just outside the goal worth more than entering it: 100-episode success fell from
 # 0.87 at 10k env steps to 0.20 at 30k (docs/benchmarks.md, issue 16). env.terminate_on_success:
-# false (ManiSkill's own convention for its dense reward) is the candidate fix, not yet measured.
+# false (episodes run to the time limit, as ManiSkill's ignore_terminations) is the candidate
+# fix, not yet measured.
 #   bidirpen train --config tune_configs/pushcube_tdmpc2.yaml              # one run
 #   bidirpen ablate --config tune_configs/pushcube_tdmpc2.yaml             # the four configurations
 base: base.yaml

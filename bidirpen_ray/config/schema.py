@@ -122,8 +122,8 @@ class EnvConfig(_Section):
     terminate_on_success: bool = Field(
         True,
         description="ManiSkill training episodes end on success (default); false: they run to "
-        "the time limit (ManiSkill's convention for its dense reward, whose success step pays the "
-        "most per step: with termination and a discount, hovering beside the goal can pay more). "
+        "the time limit (ManiSkill's ignore_terminations). Its dense reward pays the most per step "
+        "on success, so with termination and a discount, staying beside the goal can pay more. "
         "The protocol's evaluation always ends on success.",
     )
     sim_backend: Literal["cpu", "gpu"] = Field(

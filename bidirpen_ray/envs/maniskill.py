@@ -21,9 +21,10 @@ itself is then asked for no reward at all, so nothing dense is computed); ``"den
 ManiSkill's dense reward through. Episodes terminate on success (and on ManiSkill's ``fail`` for
 tasks that define one) and truncate at ``max_episode_steps`` (the task's registered default when
 ``None``). With ``terminate_on_success=False`` only ``fail`` terminates: the episode runs to its
-time limit (ManiSkill's ``ignore_terminations`` convention for its dense reward, whose success
-step pays the most *per step*: with termination on success and a discount, hovering next to the
-goal can be worth more than reaching it; :func:`success_terminates`).
+time limit (the infinite-horizon reading ManiSkill's vector env offers as
+``ignore_terminations``). Why: ManiSkill's dense reward pays the most *per step* on a success
+step, so with termination on success and a discount, staying next to the goal can be worth more
+than reaching it (:func:`success_terminates`).
 
 ManiSkill needs a Vulkan device even for state observations; on a machine without a GPU that is
 software Vulkan (lavapipe, Mesa >= 23). Construction turns SAPIEN's Vulkan error into a
