@@ -134,7 +134,7 @@ def test_rllib_records_the_per_env_episodes_step_for_step(
 
 
 def test_a_batched_run_trains_and_the_curriculum_callback_reaches_its_sub_envs(
-    pickcube_demos: Path, tmp_path: Path
+    ray_local: None, pickcube_demos: Path
 ) -> None:
     exp = load_config(
         None,
