@@ -21,6 +21,7 @@ sub-env. Two sources:
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -94,6 +95,14 @@ class BatchSource(Protocol):
         ...
 
     def close(self) -> None: ...
+
+
+@functools.cache
+def _numpy_dtype(dtype: Any) -> np.dtype[Any]:
+    """numpy's dtype for a torch dtype (looked up once per dtype, not per step)."""
+    import torch
+
+    return torch.empty((), dtype=dtype).numpy().dtype
 
 
 def _stack_states(states: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -192,8 +201,7 @@ class ManiSkillBatchSource:
         for name, width, dtype, dim in layout:
             block = host[:, col : col + width]
             col += width
-            np_dtype = torch.empty((), dtype=dtype).numpy().dtype
-            value = block.astype(np_dtype)
+            value = block.astype(_numpy_dtype(dtype))
             out[name] = value if dim > 1 else value[:, 0]
         return out
 
