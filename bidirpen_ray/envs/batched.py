@@ -458,11 +458,6 @@ def _float32_box(space: Any) -> spaces.Box:
     )
 
 
-def cuda_available() -> bool:
-    """Whether torch sees a CUDA device (imports torch)."""
-    return _cuda_available()
-
-
 def check_batched_layout(sim_backend: str, num_envs: int) -> None:
     """Refuse what ManiSkill would, from the config alone: several sub-envs on the CPU
     simulator (it runs one env per process), with the setting that works.
@@ -503,6 +498,5 @@ __all__ = [
     "SubEnvStep",
     "SyncVectorSource",
     "check_batched_layout",
-    "cuda_available",
     "require_cuda",
 ]
