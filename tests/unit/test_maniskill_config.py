@@ -23,6 +23,8 @@ def test_pickcube_config_routes_maniskill_settings() -> None:
         "reward_mode": "sparse",
         "sim_backend": "cpu",
         "deviation_features": None,
+        # Training episodes end on success unless the config says otherwise (#16).
+        "terminate_on_success": True,
     }
     curriculum = cfg["curriculum"]
     assert isinstance(curriculum, CurriculumSpec)
