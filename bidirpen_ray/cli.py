@@ -379,7 +379,13 @@ def _run_job(
     from bidirpen_ray.tracking.tune_runs import TrackingOutageError
     from bidirpen_ray.training import ensure_ray
     from bidirpen_ray.tune.preemption import PREEMPTED_EXIT
-    from bidirpen_ray.tune.runner import can_resume, experiment_path, run_job
+    from bidirpen_ray.tune.runner import (
+        ResumeStoreError,
+        can_resume,
+        check_resume_store,
+        experiment_path,
+        run_job,
+    )
 
     if job == "ablation":
         ab = exp.ablation
@@ -395,6 +401,11 @@ def _run_job(
             f"nothing to resume at {saved}: no Tune experiment state there (same --config, --set "
             "name=... and tune.storage_path as the run to continue?)"
         )
+    if resume:
+        try:
+            check_resume_store(exp, job)  # type: ignore[arg-type]
+        except ResumeStoreError as err:
+            raise _user_error(str(err)) from None
     _quiet_libraries(
         "ray.rllib", "ray.tune", "optuna", *(["mlflow"] if exp.tracking.enabled else [])
     )

@@ -194,6 +194,8 @@ def success_terminates(
         return terminated
     fail = info.get("fail")
     if fail is None:
+        # A task without a fail condition never terminates: False in ``terminated``'s own
+        # type and shape (a numpy / torch bool array, or a bool).
         return terminated & False
     return fail
 

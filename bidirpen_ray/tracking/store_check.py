@@ -45,6 +45,32 @@ def file_store_path(uri: str) -> Path | None:
     return None
 
 
+def absolute_tracking_uri(uri: str, base: Path | None = None) -> str:
+    """``uri`` with a relative SQLite file or file-store folder resolved against ``base`` (this
+    process's working folder by default); other URIs unchanged.
+
+    A resumed Tune job records through the MLflow recorder pickled with its first run, so a
+    relative ``sqlite:///mlflow.db`` named whatever ``mlflow.db`` the *resuming* process's folder
+    held: a job resumed from another folder wrote its trials into a second store, silently.
+    Stored absolute, the URI names the one store wherever the job goes on.
+
+    >>> absolute_tracking_uri("sqlite:///runs/mlflow.db", Path("/work"))
+    'sqlite:////work/runs/mlflow.db'
+    >>> absolute_tracking_uri("http://127.0.0.1:5000", Path("/work"))
+    'http://127.0.0.1:5000'
+    """
+    root = Path.cwd() if base is None else base
+    db = sqlite_path(uri)
+    if db is not None:
+        if str(db) == ":memory:" or db.is_absolute():
+            return uri
+        return f"sqlite:///{(root / db).resolve()}"
+    folder = file_store_path(uri)
+    if folder is not None and not folder.is_absolute():
+        return str((root / folder).resolve())
+    return uri
+
+
 def check_server(uri: str, timeout: float = HEALTH_TIMEOUT_S) -> None:
     """Raise :class:`TrackingStoreError` unless the MLflow server at ``uri`` answers ``/health``."""
     import requests

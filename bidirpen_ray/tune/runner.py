@@ -13,6 +13,7 @@ checkpoints) and record into MLflow through
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import signal
@@ -30,6 +31,7 @@ from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.runtime.bridge import trial_resources
 from bidirpen_ray.tracking import tune_runs
+from bidirpen_ray.tracking.store_check import absolute_tracking_uri
 from bidirpen_ray.tune.preemption import REQUEST_KEY, PreemptionGuard, request_path
 from bidirpen_ray.tune.search_space import VARIANT_KEY, experiment_for, to_tune_space
 from bidirpen_ray.tune.trainable import (
@@ -43,6 +45,14 @@ from bidirpen_ray.tune.trainable import (
 logger = logging.getLogger(__name__)
 
 Job = Literal["tune", "ablation"]
+
+#: The file in a job's experiment folder naming the MLflow store its trials record to (``null``:
+#: tracking off), written when the job starts and compared when it is resumed.
+TRACKING_STORE_FILE = "bidirpen_tracking_store.json"
+
+
+class ResumeStoreError(ValueError):
+    """A resume would record to another MLflow store than the job's (message names both)."""
 
 
 @dataclass(frozen=True)
@@ -197,7 +207,12 @@ def run_job(
     """
     _silence_tune_console()
     exp = with_absolute_demo_paths(exp)  # the trials' working folders are not the driver's
+    exp = with_absolute_tracking_uri(exp)
     path = experiment_path(exp, job)
+    if resume:
+        check_resume_store(exp, job)
+    else:
+        record_tracking_store(exp, path)
     prepare_job_demos(exp, job)
     parent_id = _open_parent_run(exp, job, path, resume)
     guard = PreemptionGuard(request_path(path), exp.tune.preempt_grace_s)
@@ -222,6 +237,54 @@ def run_job(
             )
     best_params = None if best is None else best.params
     return JobResult(job, exp.name, str(path), parent_id, trials, best_params, best_path, pareto)
+
+
+def with_absolute_tracking_uri(exp: ExperimentConfig) -> ExperimentConfig:
+    """``exp`` with a relative SQLite / file-store tracking URI resolved against this process's
+    working folder (:func:`~bidirpen_ray.tracking.store_check.absolute_tracking_uri`)."""
+    uri = absolute_tracking_uri(exp.tracking.tracking_uri)
+    tracking = exp.tracking.model_copy(update={"tracking_uri": uri})
+    return exp.model_copy(update={"tracking": tracking})
+
+
+def _job_store(exp: ExperimentConfig) -> str | None:
+    return absolute_tracking_uri(exp.tracking.tracking_uri) if exp.tracking.enabled else None
+
+
+def record_tracking_store(exp: ExperimentConfig, path: Path) -> None:
+    """Write :data:`TRACKING_STORE_FILE` into the job's experiment folder ``path``."""
+    path.mkdir(parents=True, exist_ok=True)
+    (path / TRACKING_STORE_FILE).write_text(json.dumps({"tracking_uri": _job_store(exp)}) + "\n")
+
+
+def check_resume_store(exp: ExperimentConfig, job: Job) -> None:
+    """Refuse a resume that would record elsewhere than the job's MLflow store.
+
+    A restored Tuner records through the recorder pickled with the job's first run, so the job's
+    trials go on writing to *its* store whatever this resume names; the parent run, though, is
+    looked up in the store named now. A resume naming another store (another ``--tracking-uri``,
+    a relative ``sqlite:///`` URI from another folder, tracking switched on or off) would split
+    the job's records between two stores, so it is refused before anything starts. Jobs started
+    before the store was written down are not checked.
+
+    Raises:
+        ResumeStoreError: The stores differ (the message says which ``--tracking-uri`` to pass).
+    """
+    marker = experiment_path(exp, job) / TRACKING_STORE_FILE
+    if not marker.exists():
+        return
+    stored = json.loads(marker.read_text())["tracking_uri"]
+    current = _job_store(exp)
+    if stored == current:
+        return
+    command = "bidirpen tune" if job == "tune" else "bidirpen ablate"
+    was = "with --no-tracking" if stored is None else f"recording to the MLflow store {stored}"
+    now = "with tracking off" if current is None else f"would record to {current}"
+    fix = "--no-tracking" if stored is None else f"--tracking-uri {stored}"
+    raise ResumeStoreError(
+        f"{job} {exp.name} was started {was} ({marker}); this resume {now}. Resume it with "
+        f"`{command} ... --resume {fix}`, so that its records stay in one store"
+    )
 
 
 def can_resume(exp: ExperimentConfig, job: Job) -> bool:

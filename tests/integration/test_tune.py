@@ -196,6 +196,16 @@ def test_failing_trial_is_retried_and_report_regenerates(
         )
     )
     assert len(list(markers.iterdir())) == 1, "the trial failed once"
+    # A resume from another folder with the default (relative) store would write the job's
+    # records elsewhere: refused before Ray starts, naming the store to pass; nothing created.
+    other = tmp_path / "other"
+    other.mkdir()
+    refused = bidirpen("ablate", "--config", str(config), "--resume", cwd=other)
+    _, err = refused.communicate(timeout=120)
+    assert refused.returncode == 2, err[-3000:]
+    assert f"--tracking-uri {mlflow_server}" in err
+    assert "Traceback" not in err
+    assert not (other / "mlflow.db").exists()
     client = MlflowClient(tracking_uri=mlflow_server)
     _, children = job_runs(client, "bidirpen-tests", "ablation")
     mine = [c for c in children if parent_name(client, c) == name]
