@@ -5,11 +5,12 @@
 # pd_joint_delta_pos its rollouts solved none in 2000 steps and 1 / 20 evaluation episodes after
 # 5000 (docs/benchmarks.md, issue 16): the small world model must first learn how 8-D joint
 # deltas move the hand.
-# Episodes end on success here (the default), and with the dense reward and γ 0.9 that makes
-# standing just outside the goal worth more than entering it: 100-episode success fell from
-# 0.87 at 10k env steps to 0.20 at 30k (docs/benchmarks.md, issue 16). env.terminate_on_success:
-# false (episodes run to the time limit, as ManiSkill's ignore_terminations) is the candidate
-# fix, not yet measured.
+# Training episodes run to the time limit (env.terminate_on_success: false, as ManiSkill's
+# ignore_terminations); evaluation still ends an episode on success. Ending training episodes on
+# success made standing just outside the goal worth more than entering it (dense reward, γ 0.9):
+# 100-episode success fell from 0.87 at 10k env steps to 0.20 at 30k. Running them to the limit,
+# three seeds reached 0.83 / 0.94 / 0.88 at 30k (final 0.86 / 0.87 / 0.85; docs/benchmarks.md,
+# issue 16).
 #   bidirpen train --config tune_configs/pushcube_tdmpc2.yaml              # one run
 #   bidirpen ablate --config tune_configs/pushcube_tdmpc2.yaml             # the four configurations
 base: base.yaml
@@ -18,6 +19,7 @@ env:
   name: PushCube-v1
   control_mode: pd_ee_delta_pos
   reward_mode: dense
+  terminate_on_success: false
   num_envs_per_env_runner: 1
   num_demos: 10
 algorithm:
