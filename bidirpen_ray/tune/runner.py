@@ -273,7 +273,13 @@ def check_resume_store(exp: ExperimentConfig, job: Job) -> None:
     marker = experiment_path(exp, job) / TRACKING_STORE_FILE
     if not marker.exists():
         return
-    stored = json.loads(marker.read_text())["tracking_uri"]
+    try:
+        stored = json.loads(marker.read_text())["tracking_uri"]
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ResumeStoreError(
+            f"{marker} cannot be read ({type(err).__name__}: {err}); it names the MLflow store "
+            "this job records to. Put it back, or delete it to resume without this check"
+        ) from None
     current = _job_store(exp)
     if stored == current:
         return

@@ -101,3 +101,15 @@ def test_jobs_started_before_the_store_was_written_down_are_not_checked(
     exp = _ablation(tmp_path)
     experiment_path(exp, "ablation").mkdir(parents=True)  # type: ignore[arg-type]
     check_resume_store(exp, "ablation")  # type: ignore[arg-type]
+
+
+def test_an_unreadable_store_file_is_an_error_naming_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    exp = _ablation(tmp_path)
+    path = experiment_path(exp, "ablation")  # type: ignore[arg-type]
+    path.mkdir(parents=True)
+    (path / TRACKING_STORE_FILE).write_text("{not json")
+    with pytest.raises(ResumeStoreError, match=TRACKING_STORE_FILE):
+        check_resume_store(exp, "ablation")  # type: ignore[arg-type]
