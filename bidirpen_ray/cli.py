@@ -373,6 +373,7 @@ def _run_job(
     auto_resume: bool,
     config: Path | None,
     best_out: Path | None = None,
+    continue_from: tuple[Path, ...] = (),
 ) -> Any:
     from bidirpen_ray.cli_progress import TrialProgress
     from bidirpen_ray.demos.motion_planning import DemoGenerationError
@@ -406,6 +407,8 @@ def _run_job(
             check_resume_store(exp, job)  # type: ignore[arg-type]
         except ResumeStoreError as err:
             raise _user_error(str(err)) from None
+    if continue_from:
+        _check_continuation(exp, job, resume, continue_from)
     _quiet_libraries(
         "ray.rllib", "ray.tune", "optuna", *(["mlflow"] if exp.tracking.enabled else [])
     )
@@ -417,6 +420,7 @@ def _run_job(
             resume=resume,
             best_config_out=best_out,
             progress=None if resume else TrialProgress(total, f"{job} {exp.name}"),
+            continue_from=continue_from,
         )
     except (ValueError, DemoGenerationError) as err:
         raise _user_error(str(err)) from None
@@ -434,6 +438,34 @@ def _run_job(
         )
         raise click.exceptions.Exit(PREEMPTED_EXIT)
     return result
+
+
+def _check_continuation(
+    exp: ExperimentConfig, job: str, resume: bool, folders: tuple[Path, ...]
+) -> None:
+    """``--continue-from`` checked before Ray starts (``tune/continuation.py``): a new job's
+    trials must each match a trial of the folders; a resumed job goes on from its own record."""
+    from bidirpen_ray.config.demos import with_absolute_demo_paths
+    from bidirpen_ray.tune.continuation import (
+        ContinuationError,
+        continuation_sources,
+        read_sources,
+    )
+    from bidirpen_ray.tune.runner import experiment_path
+
+    try:
+        if resume:
+            started = read_sources(experiment_path(exp, job))  # type: ignore[arg-type]
+            if not started:
+                raise ContinuationError(
+                    f"--continue-from: the job {exp.name} being resumed did not start from "
+                    "another job's trials; resume it without --continue-from"
+                )
+            logger.info("resuming: the trials go on from their own checkpoints")
+            return
+        continuation_sources(with_absolute_demo_paths(exp), folders)
+    except ContinuationError as err:
+        raise _user_error(str(err)) from None
 
 
 def _print_trials(result: Any) -> None:
@@ -492,6 +524,17 @@ def tune_command(
 
 @main.command("ablate")
 @_job_options
+@click.option(
+    "--continue-from",
+    "continue_from",
+    multiple=True,
+    type=click.Path(path_type=Path),
+    metavar="DIR",
+    help="Start each trial from the newest checkpoint of the same algorithm, variant and seed "
+    "in this earlier ablation folder (<tune.storage_path>/ablation-<name>; repeatable): a "
+    "finished job given a larger stop.env_steps. Only stop, evaluation, tune, ablation, tracking "
+    "and name may differ from it.",
+)
 def ablate_command(
     config: Path | None,
     overrides: tuple[str, ...],
@@ -499,6 +542,7 @@ def ablate_command(
     auto_resume: bool,
     tracking_uri: str | None,
     no_tracking: bool,
+    continue_from: tuple[Path, ...],
 ) -> None:
     """Run algorithms x {baseline, penalty, bidirectional, penalty_bidirectional} x seeds.
 
@@ -506,7 +550,7 @@ def ablate_command(
     Then prints Table I (from MLflow, as `bidirpen report` does).
     """
     exp = _load_job_config(config, overrides, tracking_uri, no_tracking)
-    result = _run_job(exp, "ablation", resume, auto_resume, config)
+    result = _run_job(exp, "ablation", resume, auto_resume, config, continue_from=continue_from)
     _print_trials(result)
     if exp.tracking.enabled:
         _print_report(exp.tracking.tracking_uri, exp.tracking.experiment_name, exp.name, None)

@@ -229,6 +229,12 @@ class TrialRunRecorder(tune.Callback):
             "seed": str(exp.seed),
             "trial_name": trial.name,
         }
+        # The checkpoint an `ablate --continue-from` trial starts from; the key is
+        # tune/continuation.py's grid_point_key, written out here (tracking sits below tune).
+        sources = trial.config.get("continue_from") or {}
+        source = sources.get(json.dumps(dict(trial.config.get("params") or {}), sort_keys=True))
+        if source:
+            tags["continued_from"] = str(source)
         run = self.client.create_run(experiment_id, tags=tags, run_name=trial.name)
         run_id = str(run.info.run_id)
         params = [

@@ -32,6 +32,12 @@ from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.runtime.bridge import trial_resources
 from bidirpen_ray.tracking import tune_runs
 from bidirpen_ray.tracking.store_check import absolute_tracking_uri
+from bidirpen_ray.tune.continuation import (
+    CONTINUE_FROM_KEY,
+    continuation_sources,
+    read_sources,
+    write_sources,
+)
 from bidirpen_ray.tune.preemption import REQUEST_KEY, PreemptionGuard, request_path
 from bidirpen_ray.tune.search_space import VARIANT_KEY, experiment_for, to_tune_space
 from bidirpen_ray.tune.trainable import (
@@ -99,7 +105,9 @@ def _trainable(exp: ExperimentConfig) -> Any:
     return tune.with_resources(run_trial, resources)
 
 
-def _param_space(exp: ExperimentConfig, job: Job) -> dict[str, Any]:
+def _param_space(
+    exp: ExperimentConfig, job: Job, sources: dict[str, str] | None = None
+) -> dict[str, Any]:
     base = exp.model_dump(mode="json")
     results = str(experiment_path(exp, job) / "final_results")
     request = str(request_path(experiment_path(exp, job)))
@@ -115,6 +123,7 @@ def _param_space(exp: ExperimentConfig, job: Job) -> dict[str, Any]:
         EXPERIMENT_KEY: base,
         FINAL_RESULTS_KEY: results,
         REQUEST_KEY: request,
+        CONTINUE_FROM_KEY: dict(sources or {}),
         PARAMS_KEY: {
             "algorithm.name": tune.grid_search(list(ab.algorithms)),
             VARIANT_KEY: tune.grid_search(list(ab.variants)),
@@ -183,6 +192,7 @@ def run_job(
     resume: bool = False,
     best_config_out: Path | None = None,
     progress: Any | None = None,
+    continue_from: Sequence[Path] = (),
 ) -> JobResult:
     """Run (or resume) the tune or ablation job of ``exp`` to the end.
 
@@ -201,23 +211,32 @@ def run_job(
         resume: Continue the interrupted job at :func:`experiment_path` (``Tuner.restore``).
         best_config_out: Where the tune job writes the best experiment's YAML.
         progress: Extra Tune callback (the CLI's live progress).
+        continue_from: Ablation folders of earlier jobs whose trials this job's trials continue
+            (``tune/continuation.py``); on ``resume`` the job's own record of them is used.
 
     Raises:
-        ValueError: ``resume`` without a restorable experiment at the path.
+        ValueError: ``resume`` without a restorable experiment at the path;
+            :class:`~bidirpen_ray.tune.continuation.ContinuationError` for ``continue_from``.
     """
     _silence_tune_console()
     exp = with_absolute_demo_paths(exp)  # the trials' working folders are not the driver's
     exp = with_absolute_tracking_uri(exp)
     path = experiment_path(exp, job)
+    if continue_from and job != "ablation":
+        raise ValueError("--continue-from continues ablation trials; a tune job has none to match")
     if resume:
         check_resume_store(exp, job)
+        sources = read_sources(path)
     else:
+        sources = continuation_sources(exp, continue_from) if continue_from else {}
         record_tracking_store(exp, path)
+        if sources:
+            write_sources(path, sources)
     prepare_job_demos(exp, job)
     parent_id = _open_parent_run(exp, job, path, resume)
     guard = PreemptionGuard(request_path(path), exp.tune.preempt_grace_s)
     callbacks = [*_recorders(exp, job, parent_id), *([] if progress is None else [progress]), guard]
-    tuner = _build_tuner(exp, job, path, callbacks, resume)
+    tuner = _build_tuner(exp, job, path, callbacks, resume, sources)
     grid, guard = _fit(tuner, guard, exp, parent_id)
     trials = summarize_trials(grid)
     if guard.interrupted:
@@ -350,9 +369,15 @@ def _recorders(exp: ExperimentConfig, job: Job, parent_id: str | None) -> list[A
 
 
 def _build_tuner(
-    exp: ExperimentConfig, job: Job, path: Path, callbacks: list[Any], resume: bool
+    exp: ExperimentConfig,
+    job: Job,
+    path: Path,
+    callbacks: list[Any],
+    resume: bool,
+    sources: dict[str, str] | None = None,
 ) -> tune.Tuner:
-    """A new Tuner for the job, or the interrupted one at ``path`` restored (``resume``)."""
+    """A new Tuner for the job, or the interrupted one at ``path`` restored (``resume``);
+    ``sources``: the checkpoints its trials continue from (``tune/continuation.py``)."""
     if resume:
         if not tune.Tuner.can_restore(str(path)):
             raise ValueError(f"nothing to resume at {path}: no Tune experiment state there")
@@ -363,7 +388,7 @@ def _build_tuner(
             trainable=_trainable(exp),
             resume_unfinished=True,
             resume_errored=True,
-            param_space=_param_space(exp, job),
+            param_space=_param_space(exp, job, sources),
         )
     run_config = tune.RunConfig(
         name=path.name,
@@ -374,7 +399,7 @@ def _build_tuner(
     )
     return tune.Tuner(
         _trainable(exp),
-        param_space=_param_space(exp, job),
+        param_space=_param_space(exp, job, sources),
         tune_config=_tune_config(exp, job),
         run_config=run_config,
     )

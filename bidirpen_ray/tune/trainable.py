@@ -10,9 +10,10 @@ requested checkpoints (``tune/preemption.py``) and, at the end, the final result
 Checkpoints (every ``tune.checkpoint_every`` iterations and at the end) hold the RLlib algorithm
 and the trial's progress (:meth:`TrainingRun.save`), so ``Tuner.restore`` and ``FailureConfig``
 retries resume a trial where it stopped instead of starting it over; a truncated or corrupted
-latest checkpoint falls back to the one before it (:func:`restore_latest_readable`). The job's
-driver made the demos before the trials started (``tune/runner.py``), so a trial's own
-preparation step only validates the file.
+latest checkpoint falls back to the one before it (:func:`restore_latest_readable`). A trial of
+``bidirpen ablate --continue-from`` first starts from the matching trial's checkpoint of an
+earlier job (``tune/continuation.py``). The job's driver made the demos before the trials started
+(``tune/runner.py``), so a trial's own preparation step only validates the file.
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from bidirpen_ray.training import (
     progress_step,
     samples_env_steps,
 )
+from bidirpen_ray.tune.continuation import source_checkpoint
 from bidirpen_ray.tune.preemption import REQUEST_KEY, checkpoint_requested
 from bidirpen_ray.tune.search_space import experiment_for
 
@@ -220,9 +222,14 @@ def run_trial(config: dict[str, Any]) -> None:
     request = Path(config[REQUEST_KEY]) if config.get(REQUEST_KEY) else None
     answered: set[str] = set()
     checkpoint = tune.get_checkpoint()
+    source = source_checkpoint(config)
     with TrainingRun(exp) as run:
         if checkpoint is not None:
             restore_latest_readable(run, checkpoint)
+        elif source is not None:
+            # First start of a trial of `ablate --continue-from`: the earlier job's trial.
+            started = restore_latest_readable(run, tune.Checkpoint.from_directory(str(source)))
+            logger.info("%s continues %s", context.get_trial_name(), started)
         for report in run.iterations():
             values = iteration_values(report, run.algorithm, exp)
             if report.last:

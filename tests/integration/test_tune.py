@@ -246,6 +246,66 @@ def test_failing_trial_is_retried_and_report_regenerates(
     assert "report/summary.md" in artifacts
 
 
+def test_a_finished_ablation_is_continued_to_a_larger_budget(
+    mlflow_server: str, tmp_path: Path
+) -> None:
+    """`ablate --continue-from`: Tune never reruns a finished trial, so a longer budget is a new
+    job whose trial starts from the finished one's last checkpoint (env steps, iteration and
+    training seconds carry on) and says so in MLflow; a mismatched config is refused first."""
+    ablation = {"algorithms": ["ppo"], "variants": ["baseline"], "seeds": [0]}
+    storage = tmp_path / "ray_results"
+    short = write_experiment(
+        tmp_path / "short.yaml",
+        "cont-short",
+        stop={"env_steps": 1000},
+        tune={"storage_path": str(storage)},
+        ablation=ablation,
+    )
+    finish(
+        bidirpen("ablate", "--config", str(short), "--tracking-uri", mlflow_server, cwd=tmp_path)
+    )
+    source = storage / "ablation-cont-short"
+    last = max((source).glob("run_trial_*/checkpoint_*"))
+
+    def longer(*overrides: str) -> subprocess.Popen[str]:
+        return bidirpen(
+            "ablate",
+            "--config",
+            str(short),
+            "--set",
+            "name=cont-long",
+            "--set",
+            "stop.env_steps=2000",
+            *(a for o in overrides for a in ("--set", o)),
+            "--tracking-uri",
+            mlflow_server,
+            "--continue-from",
+            str(source),
+            cwd=tmp_path,
+        )
+
+    refused = longer("penalty.rho=0.5")
+    _, err = refused.communicate(timeout=120)
+    assert refused.returncode == 2, err[-3000:]
+    assert "penalty.rho (was" in err
+    assert "Traceback" not in err
+    assert not (storage / "ablation-cont-long").exists(), "refused before the job started"
+
+    finish(longer())
+    client = MlflowClient(tracking_uri=mlflow_server)
+    _, children = job_runs(client, EXPERIMENT, "ablation")
+    mine = [c for c in children if parent_name(client, c) == "cont-long"]
+    assert len(mine) == 1
+    child = mine[0]
+    assert child.info.status == "FINISHED"
+    assert child.data.tags["continued_from"] == str(last)
+    steps = [m.step for m in client.get_metric_history(child.info.run_id, "score")]
+    assert steps
+    assert min(steps) > 1000, steps  # it went on from the short job's 1000 steps
+    assert max(steps) >= 2000
+    assert "evaluation/success_rate" in child.data.metrics
+
+
 def test_mlflow_server_stopped_and_restarted_mid_job_loses_no_record(tmp_path: Path) -> None:
     """The tracking server goes away while both trials run and comes back on the same port: the
     driver keeps the trials' records (tracking/tune_runs.py: buffer, retry), the job ends 0, and
