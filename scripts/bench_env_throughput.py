@@ -17,6 +17,7 @@ Target (issue #4): curriculum wrapper + RLlib sampling ≥ 85 % of the raw rate 
 
 Usage:
     python scripts/bench_env_throughput.py [--steps 3000] [--rounds 3] [--demos 5]
+        [--layouts 1x1,1x4,2x4]
 """
 
 from __future__ import annotations
@@ -138,7 +139,13 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=3, help="Alternating rounds.")
     parser.add_argument("--demos", type=int, default=5, help="Demos generated for the rate.")
     parser.add_argument("--json", type=Path, help="Also write the results here.")
+    parser.add_argument(
+        "--layouts",
+        default=",".join(f"{r}x{e}" for r, e in RLLIB_LAYOUTS),
+        help="RLlib layouts RxE (R EnvRunners of E envs), comma-separated.",
+    )
     args = parser.parse_args()
+    layouts = [tuple(int(n) for n in item.split("x")) for item in args.layouts.split(",")]
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     import torch
 
@@ -166,7 +173,7 @@ def main() -> None:
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
         logging.getLogger("ray.rllib").setLevel(logging.ERROR)
         try:
-            for runners, envs in RLLIB_LAYOUTS:
+            for runners, envs in layouts:
                 rates[f"rllib_{runners}x{envs}"] = rllib_rate(
                     demos, runners, envs, args.steps, args.rounds
                 )

@@ -235,7 +235,8 @@ def test_mppi_actions_lie_in_bounds_and_its_plan_beats_its_initial_samples() -> 
         MPPIConfig(horizon=3, iterations=6, num_samples=128, num_elites=16, num_pi_trajs=8), ACT
     )
     z = torch.zeros(4, ACT)
-    plan = planner.plan(QuadraticModel(goal), z, explore=True)
+    plan = planner.plan(QuadraticModel(goal), z, explore=True, with_value=True)
+    assert plan.value is not None
     assert plan.action.shape == (4, ACT)
     assert plan.mean.shape == (4, 3, ACT)
     assert bool((plan.action.abs() <= 1).all())
@@ -249,11 +250,13 @@ def test_mppi_plans_with_the_world_model_in_bounds(activation: str) -> None:
     model = _model(activation=activation).eval()
     planner = MPPIPlanner(MPPIConfig(), ACT)
     z = model.encode(torch.randn(3, OBS))
-    first = planner.plan(model, z)
-    second = planner.plan(model, z, warm_start=first.mean, explore=False)
+    first = planner.plan(model, z, with_value=True)
+    second = planner.plan(model, z, warm_start=first.mean, explore=False, with_value=True)
     for plan in (first, second):
         assert bool((plan.action.abs() <= 1).all())
+        assert plan.value is not None
         assert bool(torch.isfinite(plan.value).all())
+    assert planner.plan(model, z).value is None  # acting skips the extra rollout
 
 
 def test_the_warm_start_is_the_plan_one_step_on() -> None:

@@ -84,14 +84,16 @@ class Plan(NamedTuple):
     Attributes:
         action: ``[B, A]`` in [−1, 1]: what the env does now.
         mean: ``[B, H, A]``: the final μ (the next call's warm start, shifted).
-        value: ``[B]``: the latent return of the mean sequence ``μ``.
         initial_value: ``[B]``: the mean latent return of the first iteration's samples.
+        value: ``[B]``: the latent return of the mean sequence ``μ``; ``None`` unless the call
+            asked for it (``with_value``: one more rollout, ~6 % of a call, that acting never
+            needs).
     """
 
     action: torch.Tensor
     mean: torch.Tensor
-    value: torch.Tensor
     initial_value: torch.Tensor
+    value: torch.Tensor | None = None
 
 
 def shift_plan(mean: torch.Tensor) -> torch.Tensor:
@@ -145,9 +147,11 @@ class MPPIPlanner:
         warm_start: torch.Tensor | None = None,
         explore: bool = True,
         alpha: float = 1.0,
+        with_value: bool = False,
     ) -> Plan:
         """Plan from latents ``z [B, L]``; ``warm_start [B, H, A]`` is the previous call's
-        ``mean`` (shifted here), ``None`` at an episode's first step."""
+        ``mean`` (shifted here), ``None`` at an episode's first step; ``with_value`` also scores
+        the final mean sequence (:attr:`Plan.value`)."""
         c = self.config
         batch, a_dim = z.shape[0], self.action_dim
         mean = (
@@ -186,5 +190,8 @@ class MPPIPlanner:
         action = elite_actions[torch.arange(batch), chosen, 0]
         if explore:
             action = action + std[:, 0] * torch.randn_like(action)
+        plan = Plan(action.clamp(-1, 1), mean, initial_value)
+        if not with_value:
+            return plan
         value = latent_return(model, z_samples, mean.unsqueeze(1), c.discount, alpha).squeeze(1)
-        return Plan(action.clamp(-1, 1), mean, value, initial_value)
+        return plan._replace(value=value)

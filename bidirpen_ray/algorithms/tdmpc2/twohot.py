@@ -43,12 +43,23 @@ class TwoHot:
         self.num_bins = num_bins
         self.vmin, self.vmax = float(vmin), float(vmax)
         self.bin_size = (self.vmax - self.vmin) / (num_bins - 1)
+        #: The support per (device, dtype), made once: a planning call decodes ~50 times.
+        self._supports: dict[tuple[torch.device, torch.dtype], torch.Tensor] = {}
 
     def support(self, like: torch.Tensor) -> torch.Tensor:
         """The bin values (symlog space), ``[num_bins]``, on ``like``'s device and dtype."""
-        return torch.linspace(
-            self.vmin, self.vmax, self.num_bins, device=like.device, dtype=like.dtype
-        )
+        key = (like.device, like.dtype)
+        found = self._supports.get(key)
+        if found is None:
+            found = torch.linspace(
+                self.vmin, self.vmax, self.num_bins, device=like.device, dtype=like.dtype
+            )
+            self._supports[key] = found
+        return found
+
+    def __getstate__(self) -> dict[str, object]:
+        # Pickled with a module (RLlib ships it to EnvRunners): the cache is made again there.
+        return {**self.__dict__, "_supports": {}}
 
     def encode(self, x: torch.Tensor) -> torch.Tensor:
         """``[..., 1]`` scalars → ``[..., num_bins]`` two-hot vectors (rows sum to 1)."""
