@@ -384,7 +384,27 @@ def evaluate_module(
     emits itself (Diffusion Policy: chunked execution, its state reset at every episode start).
     Success is read from
     the last step's ``info_keys.SUCCESS`` info (success-at-end).
+
+    The module's own randomness (MPPI's samples and elite draw, a stochastic policy's actions)
+    comes from torch's RNG seeded with ``exp.evaluation.seed`` inside a fork of it: evaluating
+    one policy twice gives one result, and the training's RNG stream is left as it was (before,
+    a planner's evaluation drew from it, so how often a run evaluated changed how it trained).
     """
+    with torch.random.fork_rng(devices=_cuda_devices(module)):
+        torch.manual_seed(exp.evaluation.seed)
+        return _evaluate_module(module, exp, episodes)
+
+
+def _cuda_devices(module: RLModule) -> list[int]:
+    """The CUDA devices ``module``'s parameters are on (whose RNG the evaluation forks too)."""
+    if not isinstance(module, torch.nn.Module):
+        return []
+    return sorted({p.device.index or 0 for p in module.parameters() if p.device.type == "cuda"})
+
+
+def _evaluate_module(
+    module: RLModule, exp: ExperimentConfig, episodes: int | None
+) -> EvaluationResult:
     n_episodes = episodes or exp.evaluation.episodes
     env_config = env_config_for(exp, evaluation=True)
     env = make_single_training_env(env_config)

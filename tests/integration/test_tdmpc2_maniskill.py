@@ -134,6 +134,41 @@ def test_checkpoint_restores_model_target_switch_and_replay(
         )
 
 
+def test_evaluation_of_a_planner_repeats_and_leaves_the_training_rng_alone(
+    ray_local: None, pickcube_demos: Path
+) -> None:
+    """MPPI samples at evaluation too: seeded by ``evaluation.seed`` in a fork of torch's RNG,
+    the same policy evaluates the same twice, and training's RNG stream does not move."""
+    exp = tiny_tdmpc2(pickcube_demos, "baseline", "env.reward_mode=dense")
+    algo = build_algorithm_config(exp).build_algo()
+    try:
+        algo.train()  # the seed phase and the pre-training updates: planning from here on
+        module = algo.get_module()
+        assert module is not None
+        assert float(module.planning) == 1.0  # type: ignore[attr-defined]
+        torch.manual_seed(123)
+        before = torch.get_rng_state()
+        first = training.evaluate_module(module, exp, episodes=2)
+        assert torch.equal(torch.get_rng_state(), before)
+        second = training.evaluate_module(module, exp, episodes=2)
+        # Dense returns over 2 x 50 planned steps: equal only if every action was.
+        assert first == second
+        reseeded = training.evaluate_module(
+            module,
+            exp.model_copy(
+                update={
+                    "evaluation": exp.evaluation.model_copy(
+                        update={"seed": exp.evaluation.seed + 1}
+                    )
+                }
+            ),
+            episodes=2,
+        )
+        assert reseeded.return_mean != first.return_mean
+    finally:
+        algo.stop()
+
+
 def test_remote_env_runner_plans_with_the_learners_weights(
     ray_local: None, pickcube_demos: Path
 ) -> None:
