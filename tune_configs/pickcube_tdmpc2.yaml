@@ -1,0 +1,17 @@
+# TD-MPC2 (Hansen et al. 2024; §VI.D) on ManiSkill3 PickCube-v1, state observations, CPU
+# simulator, the small CPU model (README "Method"); issue 16 asks for PickCube reported at 200k
+# env steps. The settings PushCube-v1 was measured with (tune_configs/pushcube_tdmpc2.yaml): the
+# end-effector controller, the dense reward, γ 0.9, UTD 0.5, and training episodes run to the
+# time limit (env.terminate_on_success: false; evaluation still ends an episode on success).
+# Not measured on PickCube yet (docs/benchmarks.md, issue 16): a 200k-step trial is ~8 hours of
+# one core here, so it runs across sessions with `--resume`.
+#   bidirpen train --config tune_configs/pickcube_tdmpc2.yaml              # one run
+#   bidirpen ablate --config tune_configs/pickcube_tdmpc2.yaml             # the four configurations
+base: pushcube_tdmpc2.yaml
+name: pickcube-tdmpc2
+env:
+  name: PickCube-v1
+stop:
+  env_steps: 200000
+evaluation:
+  interval_env_steps: 20000
