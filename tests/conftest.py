@@ -19,6 +19,25 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
                 item.add_marker(getattr(pytest.mark, tier))
 
 
+#: Ray's auth settings: `bidirpen submit` / `jobs` set RAY_AUTH_MODE=token for their process
+#: (a CLI talks to a token-auth cluster, cluster/jobs.py), which in-process CLI tests share.
+_RAY_AUTH_ENV = ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH")
+
+
+@pytest.fixture(autouse=True)
+def _ray_auth_env_restored() -> Iterator[None]:
+    """Put Ray's auth variables back after every test: carried over, a later test's local
+    ``ray.init`` starts a GCS that refuses its own unauthenticated client ("Failed to start
+    GCS ... InvalidAuthToken"), as `pytest tests/unit tests/integration` did."""
+    saved = {name: os.environ.get(name) for name in _RAY_AUTH_ENV}
+    yield
+    for name, value in saved.items():
+        if value is None:
+            os.environ.pop(name, None)
+        else:
+            os.environ[name] = value
+
+
 @pytest.fixture(scope="module")
 def mlflow_server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
     """A real MLflow tracking server on 127.0.0.1 (sqlite store), one per test module."""
