@@ -804,14 +804,6 @@ class ExperimentConfig(_Section):
                 f"{self.env.name!r} has discrete actions: use a ManiSkill task (e.g. "
                 "PushCube-v1, PickCube-v1), or ppo, sac or rlpd on the grid maze"
             )
-        if self.algorithm.tdmpc2.seed_demos > 0 and self.env.reward_mode != "sparse":
-            # The demos are read through RLPD's conversion, which relabels them with the task's
-            # sparse reward: beside dense online rewards the replay would mix two reward scales.
-            raise ValueError(
-                "algorithm.tdmpc2.seed_demos > 0 adds demos relabelled with the task's sparse "
-                f"reward, so env.reward_mode must be 'sparse' (got {self.env.reward_mode!r}); or "
-                "set algorithm.tdmpc2.seed_demos: 0"
-            )
 
     def _diffusion_policy_fits(self) -> None:
         if get_entry(self.env.name).family != "maniskill":

@@ -108,3 +108,54 @@ def test_demos_of_another_controller_are_refused_by_the_real_env(pickcube_demo_d
         env.close()
     with pytest.raises(DemoFileError, match=r"'pd_joint_pos', but the training env's controller"):
         demo_episodes_for(demos, 1, None, *spaces, config)
+
+
+def _dense_config(terminate_on_success: bool) -> dict[str, Any]:
+    kwargs = {
+        "control_mode": CONTROLLER,
+        "reward_mode": "dense",
+        "terminate_on_success": terminate_on_success,
+    }
+    return {"name": "PushCube-v1", "env_kwargs": kwargs}
+
+
+@pytest.mark.parametrize("terminate_on_success", [True, False])
+def test_dense_demo_rewards_and_ends_are_the_envs_own(
+    pushcube_demos: Path, terminate_on_success: bool
+) -> None:
+    """With the dense reward each demo transition keeps the env's own reward (stepped from
+    the recorded state); the episode ends where the env would: at the first success, or at the
+    demo's end (truncated) when the env does not terminate on success."""
+    demos = load_demos(pushcube_demos, env_id="PushCube-v1")
+    config = _dense_config(terminate_on_success)
+    env = env_creator(config)
+    try:
+        spaces = (env.observation_space, env.action_space)
+    finally:
+        env.close()
+    episodes = sorted(
+        demo_episodes_for(demos, 2, None, *spaces, config),
+        key=lambda e: e.get_infos(0)[info_keys.DEMO_ID],
+    )
+    trajectories = demos.trajectories[:2]
+    if terminate_on_success:
+        first_success = [int(np.flatnonzero(np.asarray(t.success))[0]) for t in trajectories]
+        assert [len(e) for e in episodes] == [k + 1 for k in first_success]
+        assert all(e.is_terminated for e in episodes)
+    else:
+        assert [len(e) for e in episodes] == [t.length for t in trajectories]
+        assert all(e.is_truncated and not e.is_terminated for e in episodes)
+    # Replayed in file order from a fresh env (the recording's history, see the test above),
+    # the env's dense rewards are the episodes' (the sparse relabelling would give 0 / 1).
+    fresh = env_creator(
+        {**config, "env_kwargs": {**config["env_kwargs"], "max_episode_steps": 500}}
+    )
+    try:
+        for episode, traj in zip(episodes, trajectories, strict=False):
+            rewards = np.asarray(episode.get_rewards(), dtype=np.float64)
+            assert not np.isin(rewards, [0.0, 1.0]).all()
+            fresh.reset(seed=traj.seed)
+            replayed = [float(fresh.step(a)[1]) for a in episode.get_actions()]
+            np.testing.assert_allclose(rewards, replayed, rtol=0, atol=1e-3)
+    finally:
+        fresh.close()

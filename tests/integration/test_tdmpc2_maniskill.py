@@ -134,6 +134,35 @@ def test_checkpoint_restores_model_target_switch_and_replay(
         )
 
 
+def test_demos_seed_the_replay_with_the_envs_dense_reward(
+    ray_local: None, pickcube_demos: Path
+) -> None:
+    """``seed_demos`` with the dense reward and training episodes to the time limit: whole
+    demos in the replay before any env step, their rewards the env's dense ones; then it trains."""
+    from bidirpen_ray.demos.maniskill_format import load_demos
+
+    exp = tiny_tdmpc2(
+        pickcube_demos,
+        "baseline",
+        "env.reward_mode=dense",
+        "env.terminate_on_success=false",
+        "algorithm.tdmpc2.seed_demos=2",
+    )
+    demos = load_demos(pickcube_demos, env_id="PickCube-v1").trajectories[:2]
+    algo = build_algorithm_config(exp).build_algo()
+    try:
+        assert len(algo.buffer) == sum(t.length for t in demos)
+        stored = list(algo.buffer._episodes.values())
+        assert [e.length for e in stored] == [t.length for t in demos]
+        assert not any(e.terminated for e in stored)
+        rewards = np.concatenate([e.rewards for e in stored])
+        assert not np.isin(rewards, [0.0, 1.0]).all()  # dense, not the sparse relabelling
+        algo.train()
+        assert len(algo.buffer) >= sum(t.length for t in demos) + ROLLOUT
+    finally:
+        algo.stop()
+
+
 def test_evaluation_of_a_planner_repeats_and_leaves_the_training_rng_alone(
     ray_local: None, pickcube_demos: Path
 ) -> None:

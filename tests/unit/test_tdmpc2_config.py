@@ -52,12 +52,12 @@ def test_discrete_tasks_are_refused_with_what_would_work() -> None:
         load_config(None, ["algorithm.name=tdmpc2", "env.name=GridMaze-5x5-v0"])
 
 
-def test_demo_seeding_with_a_dense_reward_is_refused() -> None:
-    """The seeded demos carry the sparse reward RLPD's conversion gives them."""
+def test_demo_seeding_takes_either_reward() -> None:
+    """The seeded demos are relabelled with the training env's reward, sparse or dense."""
     base = ["algorithm.name=tdmpc2", "env.name=PushCube-v1", "algorithm.tdmpc2.seed_demos=5"]
-    with pytest.raises(ConfigError, match=r"env\.reward_mode must be 'sparse'"):
-        load_config(None, [*base, "env.reward_mode=dense"])
-    assert load_config(None, [*base, "env.reward_mode=sparse"]).algorithm.tdmpc2.seed_demos == 5
+    for mode in ("dense", "sparse"):
+        exp = load_config(None, [*base, f"env.reward_mode={mode}"])
+        assert exp.algorithm.tdmpc2.seed_demos == 5
 
 
 def test_defaults_build_the_small_model_and_quarter_mppi() -> None:

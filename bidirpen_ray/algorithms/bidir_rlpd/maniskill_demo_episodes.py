@@ -1,4 +1,4 @@
-"""ManiSkill demonstrations as RLPD's offline episodes: continuous actions, sparse reward (§VI.B).
+"""ManiSkill demonstrations as RLPD's offline episodes: continuous actions, the env's reward (§VI.B).
 
 RLPD's offline half (Ball et al. 2023; the RFCL recipe, README "Method") on a ManiSkill task
 (PickCube-v1, PushCube-v1, StackCube-v1, PegInsertionSide-v1, ... ; state observations). Each
@@ -27,16 +27,22 @@ would have recorded had its policy played the demo's actions from the demo's res
 * **Actions** must belong to the training env's controller (``trajectories' control_mode``, the
   env's ``control_mode``) and lie inside its action Box; otherwise :class:`DemoFileError` names
   the file, both controllers and the conversion command.
-* **Rewards** are relabelled with the task's sparse reward exactly as ``ManiSkillEnv.step``
-  computes it for ``reward_mode: sparse``: r_t = 1.0 if ``success`` after step t, else 0.0 (the
-  file's ``success [T]``). The env terminates on success (and on ManiSkill's own termination,
-  the file's ``terminated [T]``), so the episode is **cut after the first such step** and ends
-  terminated; a motion-planning demo that keeps moving after success loses those steps
-  (measured on 10 demos each: PushCube 6–10 steps, PickCube 3–7; PickCube's seed 8 succeeds
-  after its first step, so it keeps one). A demo that never succeeds ends truncated with
-  rewards 0. The demo is not cut at the env's time limit (PickCube's 50 steps; the plans take
-  ~74): a time limit only truncates, and SAC bootstraps through a truncation, so every demo
-  transition is a valid target.
+* **Rewards** are relabelled with the training env's reward. ``reward_mode: sparse`` (RLPD's):
+  exactly as ``ManiSkillEnv.step`` computes it, r_t = 1.0 if ``success`` after step t, else
+  0.0 (the file's ``success [T]``). ``reward_mode: dense`` (TD-MPC2's PushCube config): each
+  transition is stepped in the env from its recorded state
+  (:meth:`~bidirpen_ray.envs.maniskill.ManiSkillEnv.demo_transitions`: reset with the demo's
+  seed, restore ``env_states[t]``, step ``actions[t]``) and keeps the env's dense reward and
+  termination, so demo and online rewards share one scale. When the env terminates on success
+  (``env.terminate_on_success``, the default; and on ManiSkill's own termination, the file's
+  ``terminated [T]``) the episode is **cut after the first such step** and ends terminated; a
+  motion-planning demo that keeps moving after success loses those steps (measured on 10 demos
+  each: PushCube 6–10 steps, PickCube 3–7; PickCube's seed 8 succeeds after its first step, so
+  it keeps one). With ``terminate_on_success: false`` the whole demo is kept and ends truncated
+  (sparse: rewards 1.0 on every step after which it is at the goal). A demo that never
+  succeeds ends truncated with rewards 0 (sparse). The demo is not cut at the env's time limit
+  (PickCube's 50 steps; the plans take ~74): a time limit only truncates, and SAC and TD-MPC2
+  bootstrap through a truncation, so every demo transition is a valid target.
 * **Infos** follow the info contract (:mod:`bidirpen_ray.info_keys`) of a forward episode of
   the curriculum wrapper from the demo's seed: ``position`` φ(s_k), ``reference`` τ* (the whole
   demo's φ rows: the demo is its own reference), ``reference_action`` a*_k (the demo's own
@@ -76,8 +82,10 @@ from bidirpen_ray.specs import PenaltySpec
 
 logger = logging.getLogger(__name__)
 
-#: The reward the demos are relabelled with; the training env must use it too.
+#: RLPD's reward (the RFCL recipe): the success flag of each step.
 SPARSE_REWARD_MODE = "sparse"
+#: The training env's reward modes the demos can be relabelled with.
+RELABEL_REWARD_MODES = (SPARSE_REWARD_MODE, "dense")
 #: Largest |env obs − recorded obs[1]| accepted after a demo's first action (float32 round trip).
 FIRST_STEP_ATOL = 1e-5
 
@@ -162,6 +170,29 @@ def sparse_episode_end(traj: DemoTrajectory) -> tuple[int, bool]:
     return int(hits[0]) + 1, True
 
 
+def episode_end(
+    traj: DemoTrajectory,
+    *,
+    terminate_on_success: bool = True,
+    env_terminated: np.ndarray | None = None,
+) -> tuple[int, bool]:
+    """``(T', terminated)`` of the training env's episode along ``traj``.
+
+    ``env_terminated`` (the env's own flags per transition, from
+    :meth:`~bidirpen_ray.envs.maniskill.ManiSkillEnv.demo_transitions`) decides where given: the
+    episode ends after its first set flag. Otherwise the file decides:
+    :func:`sparse_episode_end` when the env terminates on success, else the whole demo,
+    truncated (ManiSkill's file ``terminated`` also marks success, and motion-planning demos
+    do not fail).
+    """
+    if env_terminated is not None:
+        hits = np.flatnonzero(np.asarray(env_terminated, dtype=bool))
+        return (int(hits[0]) + 1, True) if hits.size else (traj.length, False)
+    if terminate_on_success:
+        return sparse_episode_end(traj)
+    return traj.length, False
+
+
 def sparse_rewards(traj: DemoTrajectory, length: int) -> np.ndarray:
     """r_t = 1.0 where ``success`` after step t, else 0.0, for t < ``length`` (``float64``):
     ``ManiSkillEnv.step`` with ``reward_mode: sparse``."""
@@ -210,9 +241,12 @@ def maniskill_demo_episode(
     *,
     demo_id: int = 0,
     reset_obs: np.ndarray | None = None,
+    terminate_on_success: bool = True,
+    env_transitions: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> SingleAgentEpisode:
-    """One finished episode of ``traj``: cut at its first success, sparse rewards shaped by
-    ``penalty`` (None: left sparse); see the module docstring.
+    """One finished episode of ``traj``: cut at its first success (where the env ends on
+    success), rewards shaped by ``penalty`` (None: left as relabelled); see the module
+    docstring.
 
     Args:
         traj: A demo that passed :func:`check_spaces` and :func:`check_controller`.
@@ -222,6 +256,9 @@ def maniskill_demo_episode(
         demo_id: The demo's index in its file.
         reset_obs: The env's reset observation for the demo's seed, used as its first
             observation (None: the recorded ``obs[0]``).
+        terminate_on_success: The training env's ``terminate_on_success``.
+        env_transitions: The env's own ``(rewards [T], terminated [T])`` of the demo's
+            transitions (dense reward); None: the sparse reward from the file's ``success``.
 
     Raises:
         DemoFileError: ``features`` does not have one row per state, or ``reset_obs`` has
@@ -235,7 +272,15 @@ def maniskill_demo_episode(
             f"trajectory {traj.episode_id}: φ(s) of {features.shape[0]} states given, the demo "
             f"has {traj.length + 1}"
         )
-    length, terminated = sparse_episode_end(traj)
+    length, terminated = episode_end(
+        traj,
+        terminate_on_success=terminate_on_success,
+        env_terminated=None if env_transitions is None else env_transitions[1],
+    )
+    if env_transitions is None:
+        rewards = sparse_rewards(traj, length)
+    else:
+        rewards = np.asarray(env_transitions[0][:length], dtype=np.float64)
     observations = np.array(traj.obs[: length + 1], dtype=np.float32)
     if reset_obs is not None:
         if np.shape(reset_obs) != observations.shape[1:]:
@@ -244,9 +289,9 @@ def maniskill_demo_episode(
                 f"{np.shape(reset_obs)}, the demo's are {observations.shape[1:]}"
             )
         observations[0] = reset_obs
-    if not terminated:
+    if not terminated and not traj.succeeded:
         logger.warning(
-            "RLPD demo %d (seed %d) never succeeds: kept as a truncated episode with reward 0",
+            "RLPD demo %d (seed %d) never succeeds: kept as a truncated episode",
             traj.episode_id,
             traj.seed,
         )
@@ -254,7 +299,7 @@ def maniskill_demo_episode(
         list(observations),
         maniskill_demo_infos(traj, features, length, demo_id),
         list(np.asarray(traj.actions[:length], dtype=np.float32)),
-        sparse_rewards(traj, length),
+        rewards,
         penalty,
         observation_space,
         action_space,
@@ -271,15 +316,22 @@ class EnvReadings:
         reset_obs: Per demo, the env's reset observation for its seed, ``float32[D]``.
         features: Per demo, φ(s_k) of its ``T + 1`` states, ``float64[T + 1, F]``.
         first_step_error: Per demo, max |env obs − recorded obs[1]| after its first action.
+        transitions: Per demo, the env's ``(rewards [T], terminated [T])`` of its transitions,
+            or None when not read (the sparse reward comes from the file).
     """
 
     reset_obs: list[np.ndarray]
     features: list[np.ndarray]
     first_step_error: list[float]
+    transitions: list[tuple[np.ndarray, np.ndarray]] | None = None
 
 
 def read_from_env(
-    env: Any, demos: DemoDataset, trajectories: Sequence[DemoTrajectory]
+    env: Any,
+    demos: DemoDataset,
+    trajectories: Sequence[DemoTrajectory],
+    *,
+    transitions: bool = False,
 ) -> EnvReadings:
     """Reset observations, φ(s) and a first-step check of every trajectory, from ``env``.
 
@@ -289,6 +341,8 @@ def read_from_env(
     ``is_grasped``, from the last simulation step). Then each demo's first action is replayed
     from its reset and the observation compared with the recorded ``obs[1]``; the first step of a
     motion-planning demo touches nothing, so it is exact in the recording's env (measured 0.0).
+    With ``transitions`` the env's own reward and termination of every transition are read last
+    (:meth:`~bidirpen_ray.envs.maniskill.ManiSkillEnv.demo_transitions`).
 
     Raises:
         DemoFileError: A first step that does not reproduce the recorded observation (the demos
@@ -317,7 +371,12 @@ def read_from_env(
                 "env"
             )
         errors.append(error)
-    return EnvReadings(reset_obs, features, errors)
+    stepped = None
+    if transitions:
+        stepped = [
+            base.demo_transitions(traj.seed, traj.states(), traj.actions) for traj in trajectories
+        ]
+    return EnvReadings(reset_obs, features, errors, stepped)
 
 
 def maniskill_episodes_for(
@@ -335,7 +394,7 @@ def maniskill_episodes_for(
     Args:
         demos: The experiment's demo dataset.
         num_demos: How many of its demos (``algorithm.rlpd.num_demos``).
-        penalty: The experiment's penalty, or None (rewards left sparse).
+        penalty: The experiment's penalty, or None (rewards left as relabelled).
         observation_space / action_space: The RL module's spaces (Box, Box).
         env_config: The trial's RLlib ``env_config`` (``{"name", "env_kwargs", ...}``); one env
             is built from it (:func:`~bidirpen_ray.envs.registry.env_creator`, no wrappers)
@@ -344,7 +403,8 @@ def maniskill_episodes_for(
     Raises:
         DemoFileError: Too few demos; demos of another task or controller; observations,
             actions or success flags that do not fit the env (see :func:`check_spaces`).
-        ValueError: Spaces that are not Boxes, or a training env whose reward is not sparse.
+        ValueError: Spaces that are not Boxes, or a training env whose reward mode is neither
+            sparse nor dense.
     """
     if not isinstance(action_space, gym.spaces.Box) or not isinstance(
         observation_space, gym.spaces.Box
@@ -367,14 +427,17 @@ def maniskill_episodes_for(
         base: Any = env.unwrapped
         check_controller(demos, trajectories, str(base.control_mode))
         reward_mode = getattr(base, "reward_mode", None)
-        if reward_mode != SPARSE_REWARD_MODE:
+        if reward_mode not in RELABEL_REWARD_MODES:
             raise ValueError(
-                f"RLPD relabels its demos with the task's sparse reward, but the training env "
-                f"uses env.reward_mode {reward_mode!r}; allowed: {SPARSE_REWARD_MODE!r}"
+                f"the demos are relabelled with the training env's reward, but its "
+                f"env.reward_mode {reward_mode!r} is not one of {RELABEL_REWARD_MODES}"
             )
+        terminate_on_success = bool(getattr(base, "terminate_on_success", True))
         # After the controller: actions of another controller are also outside the Box.
         check_spaces(demos, trajectories, observation_space, action_space)
-        readings = read_from_env(env, demos, trajectories)
+        readings = read_from_env(
+            env, demos, trajectories, transitions=reward_mode != SPARSE_REWARD_MODE
+        )
     finally:
         env.close()
     logger.info(
@@ -395,6 +458,8 @@ def maniskill_episodes_for(
             action_space,
             demo_id=i,
             reset_obs=readings.reset_obs[i],
+            terminate_on_success=terminate_on_success,
+            env_transitions=None if readings.transitions is None else readings.transitions[i],
         )
         for i, traj in enumerate(trajectories)
     ]
