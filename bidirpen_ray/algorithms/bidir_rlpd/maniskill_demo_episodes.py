@@ -1,4 +1,4 @@
-"""ManiSkill demonstrations as RLPD's offline episodes: continuous actions, the env's reward (§VI.B).
+"""ManiSkill demonstrations as offline episodes: continuous actions, the env's reward (§VI.B).
 
 RLPD's offline half (Ball et al. 2023; the RFCL recipe, README "Method") on a ManiSkill task
 (PickCube-v1, PushCube-v1, StackCube-v1, PegInsertionSide-v1, ... ; state observations). Each
