@@ -338,10 +338,14 @@ def test_missing_success_flags_are_refused(fake_env: Any) -> None:
         _episodes(demos, 1)
 
 
-def test_a_dense_training_reward_is_refused(fake_env: Any) -> None:
+def test_a_training_reward_neither_sparse_nor_dense_is_refused(fake_env: Any) -> None:
+    """The demos are relabelled with the env's sparse or dense reward (the dense path, which
+    steps the real simulator, is tested in tests/integration/test_rlpd_maniskill_demos.py)."""
     demos = _dataset(_traj(0))
-    fake_env(demos, reward_mode="dense")
-    with pytest.raises(ValueError, match=r"env.reward_mode 'dense'; allowed: 'sparse'"):
+    fake_env(demos, reward_mode="normalized_dense")
+    with pytest.raises(
+        ValueError, match=r"env.reward_mode 'normalized_dense' is not one of \('sparse', 'dense'\)"
+    ):
         _episodes(demos, 1)
 
 
