@@ -532,26 +532,25 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             rows.append(self.position())
         return np.stack(rows) if rows else np.zeros((0, sum(self.feature_dims)))
 
-    def demo_transitions(
+    def demo_rewards(
         self, seed: int, states: Sequence[Mapping[str, Any]], actions: NDArray[np.float32]
-    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        """This env's own reward and termination of each demo transition (s*_k, a*_k, s*_k+1).
+    ) -> NDArray[np.float64]:
+        """This env's own reward (its ``reward_mode``) of each demo transition
+        (s*_k, a*_k, s*_k+1), ``float64[T]``.
 
         For every k < T: reset with the demo's ``seed`` (scene, goal), restore ``states[k]``
         (:meth:`reset_to_state`) and step ``actions[k]``, so the simulator computes the
         transition's contacts (PickCube's grasp); then restore the recorded ``states[k + 1]`` and
-        evaluate the reward (this env's ``reward_mode``) and termination (its
-        ``terminate_on_success``) there. Reading them on the recorded next state rather than on
-        the stepped one keeps them consistent with the file: a step from a restored state can
-        land on the other side of the goal's boundary (measured on a PushCube demo: success one
-        step before the recording's). Returns ``(float64[T], bool[T])``.
+        evaluate the reward there. Reading it on the recorded next state rather than on the
+        stepped one keeps it consistent with the file's ``success``: a step from a restored
+        state can land on the other side of the goal's boundary (measured on a PushCube demo:
+        success one step before the recording's).
         """
         import torch
         from mani_skill.utils import common
 
         base = self._base
         rewards = np.zeros(len(actions), dtype=np.float64)
-        terminated = np.zeros(len(actions), dtype=np.bool_)
         for k, action in enumerate(actions):
             self.reset_to_state(seed, states[k])
             self.step(action)
@@ -560,16 +559,7 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
             act = torch.as_tensor(np.asarray(action, dtype=np.float32)[None], device=base.device)
             reward = base.get_reward(obs=base.get_obs(info), action=act, info=info)
             rewards[k] = float(np.asarray(_to_numpy(reward)).reshape(-1)[0])
-            success = bool(np.asarray(_to_numpy(info["success"])).reshape(-1)[0])
-            fail = None if "fail" not in info else bool(_to_numpy(info["fail"]).reshape(-1)[0])
-            # ManiSkill's own termination (success or fail), then this env's rule.
-            ended = success_terminates(
-                success or bool(fail),
-                {} if fail is None else {"fail": fail},
-                terminate_on_success=self.terminate_on_success,
-            )
-            terminated[k] = bool(ended)
-        return rewards, terminated
+        return rewards
 
     def render(self) -> Any:
         return self._convert(self._env.render())

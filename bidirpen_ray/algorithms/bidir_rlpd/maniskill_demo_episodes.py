@@ -29,11 +29,11 @@ would have recorded had its policy played the demo's actions from the demo's res
   the file, both controllers and the conversion command.
 * **Rewards** are relabelled with the training env's reward. ``reward_mode: sparse`` (RLPD's):
   exactly as ``ManiSkillEnv.step`` computes it, r_t = 1.0 if ``success`` after step t, else
-  0.0 (the file's ``success [T]``). ``reward_mode: dense`` (TD-MPC2's PushCube config): each
-  transition is stepped in the env from its recorded state
-  (:meth:`~bidirpen_ray.envs.maniskill.ManiSkillEnv.demo_transitions`: reset with the demo's
-  seed, restore ``env_states[t]``, step ``actions[t]``) and keeps the env's dense reward and
-  termination, so demo and online rewards share one scale. When the env terminates on success
+  0.0 (the file's ``success [T]``). ``reward_mode: dense`` (TD-MPC2's PushCube config): the
+  env's own dense reward of each transition, evaluated on the recorded next state
+  (:meth:`~bidirpen_ray.envs.maniskill.ManiSkillEnv.demo_rewards`), so demo and online rewards
+  share one scale. Where the episode ends comes from the file in both modes. When the env
+  terminates on success
   (``env.terminate_on_success``, the default; and on ManiSkill's own termination, the file's
   ``terminated [T]``) the episode is **cut after the first such step** and ends terminated; a
   motion-planning demo that keeps moving after success loses those steps (measured on 10 demos
@@ -170,27 +170,12 @@ def sparse_episode_end(traj: DemoTrajectory) -> tuple[int, bool]:
     return int(hits[0]) + 1, True
 
 
-def episode_end(
-    traj: DemoTrajectory,
-    *,
-    terminate_on_success: bool = True,
-    env_terminated: np.ndarray | None = None,
-) -> tuple[int, bool]:
-    """``(T', terminated)`` of the training env's episode along ``traj``.
-
-    ``env_terminated`` (the env's own flags per transition, from
-    :meth:`~bidirpen_ray.envs.maniskill.ManiSkillEnv.demo_transitions`) decides where given: the
-    episode ends after its first set flag. Otherwise the file decides:
+def episode_end(traj: DemoTrajectory, terminate_on_success: bool = True) -> tuple[int, bool]:
+    """``(T', terminated)`` of the training env's episode along ``traj``:
     :func:`sparse_episode_end` when the env terminates on success, else the whole demo,
-    truncated (ManiSkill's file ``terminated`` also marks success, and motion-planning demos
-    do not fail).
-    """
-    if env_terminated is not None:
-        hits = np.flatnonzero(np.asarray(env_terminated, dtype=bool))
-        return (int(hits[0]) + 1, True) if hits.size else (traj.length, False)
-    if terminate_on_success:
-        return sparse_episode_end(traj)
-    return traj.length, False
+    truncated (the file's ``terminated`` also marks success, and motion-planning demos do not
+    fail)."""
+    return sparse_episode_end(traj) if terminate_on_success else (traj.length, False)
 
 
 def sparse_rewards(traj: DemoTrajectory, length: int) -> np.ndarray:
@@ -242,7 +227,7 @@ def maniskill_demo_episode(
     demo_id: int = 0,
     reset_obs: np.ndarray | None = None,
     terminate_on_success: bool = True,
-    env_transitions: tuple[np.ndarray, np.ndarray] | None = None,
+    env_rewards: np.ndarray | None = None,
 ) -> SingleAgentEpisode:
     """One finished episode of ``traj``: cut at its first success (where the env ends on
     success), rewards shaped by ``penalty`` (None: left as relabelled); see the module
@@ -257,8 +242,8 @@ def maniskill_demo_episode(
         reset_obs: The env's reset observation for the demo's seed, used as its first
             observation (None: the recorded ``obs[0]``).
         terminate_on_success: The training env's ``terminate_on_success``.
-        env_transitions: The env's own ``(rewards [T], terminated [T])`` of the demo's
-            transitions (dense reward); None: the sparse reward from the file's ``success``.
+        env_rewards: The env's own reward of each of the demo's transitions, ``[T]`` (dense
+            reward); None: the sparse reward from the file's ``success``.
 
     Raises:
         DemoFileError: ``features`` does not have one row per state, or ``reset_obs`` has
@@ -272,15 +257,11 @@ def maniskill_demo_episode(
             f"trajectory {traj.episode_id}: φ(s) of {features.shape[0]} states given, the demo "
             f"has {traj.length + 1}"
         )
-    length, terminated = episode_end(
-        traj,
-        terminate_on_success=terminate_on_success,
-        env_terminated=None if env_transitions is None else env_transitions[1],
-    )
-    if env_transitions is None:
+    length, terminated = episode_end(traj, terminate_on_success)
+    if env_rewards is None:
         rewards = sparse_rewards(traj, length)
     else:
-        rewards = np.asarray(env_transitions[0][:length], dtype=np.float64)
+        rewards = np.asarray(env_rewards[:length], dtype=np.float64)
     observations = np.array(traj.obs[: length + 1], dtype=np.float32)
     if reset_obs is not None:
         if np.shape(reset_obs) != observations.shape[1:]:
@@ -316,14 +297,14 @@ class EnvReadings:
         reset_obs: Per demo, the env's reset observation for its seed, ``float32[D]``.
         features: Per demo, φ(s_k) of its ``T + 1`` states, ``float64[T + 1, F]``.
         first_step_error: Per demo, max |env obs − recorded obs[1]| after its first action.
-        transitions: Per demo, the env's ``(rewards [T], terminated [T])`` of its transitions,
-            or None when not read (the sparse reward comes from the file).
+        rewards: Per demo, the env's reward of each transition ``[T]``, or None when not read
+            (the sparse reward comes from the file).
     """
 
     reset_obs: list[np.ndarray]
     features: list[np.ndarray]
     first_step_error: list[float]
-    transitions: list[tuple[np.ndarray, np.ndarray]] | None = None
+    rewards: list[np.ndarray] | None = None
 
 
 def read_from_env(
@@ -331,7 +312,7 @@ def read_from_env(
     demos: DemoDataset,
     trajectories: Sequence[DemoTrajectory],
     *,
-    transitions: bool = False,
+    rewards: bool = False,
 ) -> EnvReadings:
     """Reset observations, φ(s) and a first-step check of every trajectory, from ``env``.
 
@@ -341,8 +322,8 @@ def read_from_env(
     ``is_grasped``, from the last simulation step). Then each demo's first action is replayed
     from its reset and the observation compared with the recorded ``obs[1]``; the first step of a
     motion-planning demo touches nothing, so it is exact in the recording's env (measured 0.0).
-    With ``transitions`` the env's own reward and termination of every transition are read last
-    (:meth:`~bidirpen_ray.envs.maniskill.ManiSkillEnv.demo_transitions`).
+    With ``rewards`` the env's own reward of every transition is read last
+    (:meth:`~bidirpen_ray.envs.maniskill.ManiSkillEnv.demo_rewards`).
 
     Raises:
         DemoFileError: A first step that does not reproduce the recorded observation (the demos
@@ -371,12 +352,12 @@ def read_from_env(
                 "env"
             )
         errors.append(error)
-    stepped = None
-    if transitions:
-        stepped = [
-            base.demo_transitions(traj.seed, traj.states(), traj.actions) for traj in trajectories
+    env_rewards = None
+    if rewards:
+        env_rewards = [
+            base.demo_rewards(traj.seed, traj.states(), traj.actions) for traj in trajectories
         ]
-    return EnvReadings(reset_obs, features, errors, stepped)
+    return EnvReadings(reset_obs, features, errors, env_rewards)
 
 
 def maniskill_episodes_for(
@@ -436,7 +417,7 @@ def maniskill_episodes_for(
         # After the controller: actions of another controller are also outside the Box.
         check_spaces(demos, trajectories, observation_space, action_space)
         readings = read_from_env(
-            env, demos, trajectories, transitions=reward_mode != SPARSE_REWARD_MODE
+            env, demos, trajectories, rewards=reward_mode != SPARSE_REWARD_MODE
         )
     finally:
         env.close()
@@ -459,7 +440,7 @@ def maniskill_episodes_for(
             demo_id=i,
             reset_obs=readings.reset_obs[i],
             terminate_on_success=terminate_on_success,
-            env_transitions=None if readings.transitions is None else readings.transitions[i],
+            env_rewards=None if readings.rewards is None else readings.rewards[i],
         )
         for i, traj in enumerate(trajectories)
     ]
