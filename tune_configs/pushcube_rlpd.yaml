@@ -9,18 +9,23 @@ base: base.yaml
 name: pushcube-rlpd
 env:
   name: PushCube-v1
-  control_mode: pd_joint_delta_pos
+  # The end-effector controller, not the issue's pd_joint_delta_pos: an action is a hand
+  # displacement (4-D) instead of eight joint deltas. penalty_bidirectional, seeds 0 / 1, 50k env
+  # steps: first 20-episode evaluation >= 90 % at 35k / 35k steps, final 89 / 96 of 100; with the
+  # joint controller 21 / 25 / 8 of 100 at 24k-30k steps (docs/benchmarks.md, "Issue 13: the
+  # end-effector controller").
+  control_mode: pd_ee_delta_pos
   reward_mode: sparse
   num_envs_per_env_runner: 4
   num_demos: 5
 algorithm:
   name: rlpd
   gamma: 0.9
-  # [256]x2 and UTD 1 instead of RFCL's [256]x3 and UTD 0.5: over seeds 0-2 the reverse
-  # frontier at ~20k env steps was 0.448 / 0.320 / 0.541, against 0.541 / 0.599 (seeds 0-1) for
-  # the latter; final success 21 / 25 / 8 % at 24k / 30k / 30k steps. And an update costs
-  # 26.6 ms instead of 64.8 (obs 35, batch 256, E = 2), so an env step's updates cost 27 ms
-  # instead of 32 (docs/benchmarks.md, "UTD and network").
+  # [256]x2 and UTD 1 instead of RFCL's [256]x3 and UTD 0.5, measured with the joint controller:
+  # over seeds 0-2 the reverse frontier at ~20k env steps was 0.448 / 0.320 / 0.541, against
+  # 0.541 / 0.599 (seeds 0-1) for the latter; final success 21 / 25 / 8 % at 24k / 30k / 30k
+  # steps. And an update costs 26.6 ms instead of 64.8 (obs 35, batch 256, E = 2), so an env
+  # step's updates cost 27 ms instead of 32 (docs/benchmarks.md, "UTD and network").
   hidden_sizes: [256, 256]
   sac:
     actor_lr: 3.0e-4

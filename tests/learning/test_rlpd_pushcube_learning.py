@@ -35,9 +35,13 @@ SEEDS = (0, 1, 2)
 ENV_STEPS = 6000
 #: How far (in t_i / T_i) the trained seeds' mean must end behind the never-updated control.
 MARGIN = 0.04
-#: The sizes the threshold was measured with (the config has since moved to UTD 1 and [256]x2;
-#: this test was not re-measured with those).
-MEASURED_WITH = ("algorithm.rlpd.utd_ratio=0.5", "algorithm.hidden_sizes=[256,256,256]")
+#: The controller and sizes the threshold was measured with (the config has since moved to the
+#: end-effector controller, UTD 1 and [256]x2; this test was not re-measured with those).
+MEASURED_WITH = (
+    "env.control_mode=pd_joint_delta_pos",
+    "algorithm.rlpd.utd_ratio=0.5",
+    "algorithm.hidden_sizes=[256,256,256]",
+)
 
 
 @pytest.fixture(scope="module")
