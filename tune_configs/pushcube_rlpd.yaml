@@ -10,10 +10,10 @@ name: pushcube-rlpd
 env:
   name: PushCube-v1
   # The end-effector controller, not the issue's pd_joint_delta_pos: an action is a hand
-  # displacement (4-D) instead of eight joint deltas. penalty_bidirectional, seeds 0 / 1, 50k env
-  # steps: first 20-episode evaluation >= 90 % at 35k / 35k steps, final 89 / 96 of 100; with the
-  # joint controller 21 / 25 / 8 of 100 at 24k-30k steps (docs/benchmarks.md, "Issue 13: the
-  # end-effector controller").
+  # displacement (4-D) instead of eight joint deltas. penalty_bidirectional, seeds 0-2, 50k env
+  # steps: first 20-episode evaluation >= 90 % at 35k steps on every seed, final 89 / 96 / 94 of
+  # 100; with the joint controller 21 / 25 / 8 of 100 at 24k-30k steps (docs/benchmarks.md,
+  # "Issue 13: the end-effector controller").
   control_mode: pd_ee_delta_pos
   reward_mode: sparse
   num_envs_per_env_runner: 4

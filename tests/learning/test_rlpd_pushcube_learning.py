@@ -4,8 +4,8 @@ What is learned in a CI budget is the reverse curriculum (§III.C, RFCL): a star
 back only after ``success_streak`` successes in a row from it, so how far the frontier gets is how
 far back along the demos the policy solves the task. Random pushes get it some way too (a reverse
 start restores the cube's velocity, and the last steps of a push finish by themselves), so the
-test trains three seeds of ``tune_configs/pushcube_rlpd.yaml`` (at the sizes it was measured
-with, :data:`MEASURED_WITH`) side by side with a control run of
+test trains three seeds of ``tune_configs/pushcube_rlpd.yaml`` (with the controller and sizes it
+was measured with, :data:`MEASURED_WITH`) side by side with a control run of
 the same config that never updates (``learning_starts`` beyond the budget), and asserts that the
 seeds' mean frontier ends ``MARGIN`` behind the control's and that every seed ends behind it.
 
