@@ -40,6 +40,7 @@ from ray.rllib.core.rl_module.rl_module import RLModule
 from bidirpen_ray import info_keys, metrics
 from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.curriculum.callback import curriculum_callback
 from bidirpen_ray.envs.batched import require_cuda
 from bidirpen_ray.envs.registry import get_entry
 from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
@@ -47,10 +48,13 @@ from bidirpen_ray.runtime.env_factory import make_single_training_env
 
 logger = logging.getLogger(__name__)
 
-#: A checkpoint of a run (:meth:`TrainingRun.save`): the RLlib algorithm's folder and the run's
-#: own progress (a JSON file with the iteration count).
+#: A checkpoint of a run (:meth:`TrainingRun.save`): the RLlib algorithm's folder (weights,
+#: optimizers and, for the off-policy algorithms, the replay) and the run's own progress (a JSON
+#: file: iteration count, training seconds, next evaluation and the curricula's state).
 ALGORITHM_DIR = "algorithm"
 STATE_FILE = "bidirpen_trial.json"
+#: Key of the curricula's state in ``STATE_FILE`` (None for a run without a curriculum).
+CURRICULUM_STATE = "curriculum"
 
 
 @dataclass(frozen=True)
@@ -209,25 +213,44 @@ class TrainingRun:
         self.stop()
 
     def save(self, folder: Path) -> None:
-        """Write a checkpoint of the algorithm and the iteration count into ``folder``."""
+        """Write a checkpoint into ``folder``: the algorithm, the iteration count and the
+        curricula's state (the driver's reverse pointers t_i and PLR scores, §III.C)."""
         self.algorithm.save_to_path(str(folder / ALGORITHM_DIR))
+        callback = curriculum_callback(self.algorithm)
         (folder / STATE_FILE).write_text(
             json.dumps(
                 {
                     "iteration": self.iteration,
                     "train_seconds": self.train_seconds,
                     "next_evaluation": self.next_evaluation,
+                    CURRICULUM_STATE: None if callback is None else callback.state_dict(),
                 }
             )
         )
 
     def restore(self, folder: Path) -> None:
-        """Continue from a checkpoint :meth:`save` wrote into ``folder``."""
+        """Continue from a checkpoint :meth:`save` wrote into ``folder``.
+
+        Raises:
+            ValueError: The checkpoint's curriculum state does not fit this run's curricula
+                (other demos or forward seeds).
+        """
         state = json.loads((folder / STATE_FILE).read_text())
         self.algorithm.restore_from_path(str(folder / ALGORITHM_DIR))
         self.iteration = int(state["iteration"])
         self.train_seconds = float(state.get("train_seconds", 0.0))
         self.next_evaluation = int(state.get("next_evaluation", self.next_evaluation))
+        callback = curriculum_callback(self.algorithm)
+        curriculum = state.get(CURRICULUM_STATE)
+        if callback is not None and curriculum is not None:
+            callback.load_state_dict(curriculum, self.algorithm.env_runner_group)
+        elif callback is not None:
+            logger.warning(
+                "%s: checkpoint %s holds no curriculum state (written before curricula were "
+                "checkpointed); the curricula restart from the demos' ends",
+                self.exp.name,
+                folder,
+            )
         logger.info("%s resumed at iteration %d", self.exp.name, self.iteration)
 
     def iterations(self) -> Iterator[IterationReport]:

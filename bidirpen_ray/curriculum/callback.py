@@ -11,6 +11,10 @@ The driver holds the master :class:`~bidirpen_ray.curriculum.reverse.ReverseCurr
 3. pushes the new state to every EnvRunner (``foreach_env_runner``), and again to recreated
    EnvRunners (``on_env_runners_recreated``), so a restarted runner resumes from the frontier;
 4. writes the progress into the result under ``env_runners/curriculum/...``.
+
+The master state also goes into the run's checkpoints (:meth:`CurriculumCallback.state_dict`,
+written by ``training.TrainingRun.save``), so a resumed trial goes on from the frontier it had
+reached instead of restarting every t_i at the demo's end.
 """
 
 from __future__ import annotations
@@ -52,6 +56,23 @@ def _load_state(env_runner: Any, state: Mapping[str, Any]) -> None:
     env = _vector_env(env_runner)
     if env is not None:
         env.call("load_curriculum_state", dict(state))
+
+
+#: Key of the episode count in :meth:`CurriculumCallback.state_dict`.
+_EPISODES_RECORDED = "episodes_recorded"
+
+
+def curriculum_callback(algorithm: Any) -> CurriculumCallback | None:
+    """The algorithm's :class:`CurriculumCallback` on the driver (None without a curriculum).
+
+    RLlib keeps one callback object or a list of them (``AlgorithmConfig.callbacks`` given a
+    list); the curriculum's is the one whose curricula were built (``on_algorithm_init``).
+    """
+    callbacks = algorithm.callbacks
+    for callback in callbacks if isinstance(callbacks, list) else [callbacks]:
+        if isinstance(callback, CurriculumCallback) and callback.reverse is not None:
+            return callback
+    return None
 
 
 class CurriculumCallback(RLlibCallback):
@@ -143,6 +164,26 @@ class CurriculumCallback(RLlibCallback):
             metrics.CURRICULUM_EPISODES_RECORDED: float(self.episodes_recorded),
             metrics.CURRICULUM_STAGE: float(self.stage),
         }
+
+    def state_dict(self) -> dict[str, Any]:
+        """The master curricula for a checkpoint: reverse pointers t_i, streaks, solved flags,
+        PLR windows, both rngs and the episode count (plain JSON-able values)."""
+        return {**self._state(), _EPISODES_RECORDED: self.episodes_recorded}
+
+    def load_state_dict(self, state: Mapping[str, Any], env_runner_group: Any) -> None:
+        """Continue from a :meth:`state_dict` and push it to every EnvRunner, so the episodes
+        sampled next start from the restored frontier.
+
+        Raises:
+            ValueError: The callback has no curricula (a run without one), or the state is of
+                other demos (lengths) or forward seeds than this run's curricula.
+        """
+        if self.reverse is None or self.forward is None:
+            raise ValueError("this run has no curriculum to restore a curriculum state into")
+        self.reverse.load_state_dict(dict(state[REVERSE]))
+        self.forward.load_state_dict(dict(state[FORWARD]))
+        self.episodes_recorded = int(state.get(_EPISODES_RECORDED, 0))
+        self._broadcast(env_runner_group)
 
     def _state(self) -> dict[str, Any]:
         assert self.reverse is not None

@@ -4,7 +4,8 @@
   history holds the EnvRunner and the learner metrics (losses, penalty terms, demo share).
 * The penalty reaches the learner through the replay buffer: the learner connector's columns
   of replayed transitions are compared with the infos the env wrote.
-* Checkpoints restore to identical deterministic actions (and, for RLPD, the critic ensemble).
+* Checkpoints restore to identical deterministic actions (and, for RLPD, the critic ensemble),
+  and a resumed run continues the curricula and the replay.
 """
 
 from __future__ import annotations
@@ -22,11 +23,13 @@ from ray.rllib.core.columns import Columns
 from ray.rllib.core.rl_module.rl_module import RLModule
 
 from bidirpen_ray import metrics, training
+from bidirpen_ray.algorithms.bidir_rlpd.bidir_rlpd import BidirRLPD
 from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
 from bidirpen_ray.config import VARIANTS, ExperimentConfig, load_config
 from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors.add_info_column_to_batch import IS_REVERSE
 from bidirpen_ray.connectors.add_transition_penalty_to_batch import OPTIMAL_ACTIONS, STEP_PENALTY
+from bidirpen_ray.curriculum.callback import CurriculumCallback, curriculum_callback
 from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
 from bidirpen_ray.runtime.env_factory import make_training_env
 
@@ -224,3 +227,81 @@ def test_checkpoint_restores_identical_deterministic_actions(
         assert any(key.startswith("target_qf_ensemble.weights.") for key in weights)
     for key, value in weights.items():
         np.testing.assert_array_equal(np.asarray(restored_weights[key]), np.asarray(value))
+
+
+def _runner_pointers(run: training.TrainingRun) -> list[list[int]]:
+    """Every sub-env's reverse pointers t_i, as the EnvRunners' curriculum wrappers hold them."""
+    gathered = run.algorithm.env_runner_group.foreach_env_runner(
+        lambda er: [
+            s["reverse"]["start_pointers"] for s in er.env.unwrapped.call("curriculum_state")
+        ],
+        local_env_runner=True,
+    )
+    return [pointers for runner in gathered for pointers in runner]
+
+
+def _curriculum(run: training.TrainingRun) -> CurriculumCallback:
+    callback = curriculum_callback(run.algorithm)
+    assert callback is not None
+    return callback
+
+
+def _replay_rows(algo: Algorithm) -> dict[str, np.ndarray]:
+    """What the algorithm replays from: RLPD's online table, SAC's episode buffer (its count)."""
+    if isinstance(algo, BidirRLPD):
+        return algo.online_table.sample_all()
+    assert algo.local_replay_buffer is not None
+    return {"timesteps": np.array([algo.local_replay_buffer.get_num_timesteps()])}
+
+
+def _demo_rows(algo: Algorithm) -> dict[str, np.ndarray]:
+    """RLPD's offline table (SAC has none)."""
+    if isinstance(algo, BidirRLPD) and algo.demo_table is not None:
+        return algo.demo_table.sample_all()
+    return {}
+
+
+@pytest.mark.parametrize("algorithm", ALGORITHMS)
+def test_resumed_run_continues_the_curriculum_and_the_replay(
+    ray_local: None, tmp_path: Path, algorithm: str
+) -> None:
+    """A checkpoint carries the driver's curricula (pushed to the EnvRunners on restore) and the
+    replay: without them a resumed trial restarts every t_i at its demo's end and learns from an
+    empty buffer (RLlib's new API stack checkpoints neither)."""
+    exp = tiny_experiment(
+        algorithm,
+        "penalty_bidirectional",
+        "stop.env_steps=400",
+        "curriculum.reverse.success_streak=1",
+    )
+    fresh = training.TrainingRun(exp)
+    with fresh:
+        initial = _curriculum(fresh).state_dict()
+        for _ in fresh.iterations():
+            pass
+        saved = _curriculum(fresh).state_dict()
+        rows = _replay_rows(fresh.algorithm)
+        demo_rows = _demo_rows(fresh.algorithm)
+        fresh.save(tmp_path)
+    # The run moved the frontier, so a restart from the demos' ends would be caught.
+    assert saved["episodes_recorded"] > 0
+    assert saved["reverse"]["start_pointers"] != initial["reverse"]["start_pointers"]
+    assert len(next(iter(rows.values()))) > 0
+
+    resumed = training.TrainingRun(exp)
+    with resumed:
+        resumed.restore(tmp_path)
+        assert _curriculum(resumed).state_dict() == saved
+        assert resumed.iteration == fresh.iteration
+        pointers = saved["reverse"]["start_pointers"]
+        assert _runner_pointers(resumed) == [pointers] * len(_runner_pointers(resumed))
+        restored_rows = _replay_rows(resumed.algorithm)
+        assert restored_rows.keys() == rows.keys()
+        for column, values in rows.items():
+            np.testing.assert_array_equal(restored_rows[column], values)
+        restored_demo = _demo_rows(resumed.algorithm)
+        assert restored_demo.keys() == demo_rows.keys()
+        for column, values in demo_rows.items():
+            np.testing.assert_array_equal(restored_demo[column], values)
+        # And it goes on from there: one more iteration trains on the restored replay.
+        next(resumed.iterations())

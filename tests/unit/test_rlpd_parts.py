@@ -183,6 +183,22 @@ def test_transition_table_wraps_and_samples_what_it_holds() -> None:
     np.testing.assert_array_equal(table.sample_all()["x"], [2.0, 3.0, 4.0, 5.0])
 
 
+def test_transition_table_state_round_trip_samples_the_same_rows() -> None:
+    table = TransitionTable(6, seed=3)
+    table.add({"x": np.arange(5.0), "y": np.arange(5)})
+    table.sample(7)  # the rng has moved: its state must travel too
+    restored = TransitionTable.from_state(table.get_state())
+    assert (len(restored), restored.capacity, restored.added) == (5, 6, 5)
+    np.testing.assert_array_equal(restored.sample(50)["x"], table.sample(50)["x"])
+    # Across a wrap the rows come back oldest first; the next added row replaces the oldest.
+    table.add({"x": np.arange(5.0, 8.0), "y": np.arange(5, 8)})
+    restored = TransitionTable.from_state(table.get_state())
+    np.testing.assert_array_equal(restored.sample_all()["x"], [2.0, 3.0, 4.0, 5.0, 6.0, 7.0])
+    restored.add({"x": np.array([8.0]), "y": np.array([8])})
+    np.testing.assert_array_equal(restored.sample_all()["x"], [3.0, 4.0, 5.0, 6.0, 7.0, 8.0])
+    assert len(TransitionTable.from_state(TransitionTable(3).get_state())) == 0
+
+
 class _Algo:
     """The two tables and settings ``BidirRLPD.symmetric_batch`` reads."""
 

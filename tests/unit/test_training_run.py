@@ -19,9 +19,11 @@ from bidirpen_ray.config import load_config
 
 
 class FakeAlgorithm:
-    """What TrainingRun uses of an RLlib Algorithm: train, save/restore, stop, get_module."""
+    """What TrainingRun uses of an RLlib Algorithm: train, save/restore, stop, get_module and
+    the callbacks (none here: no curriculum)."""
 
     def __init__(self, steps_per_iteration: int) -> None:
+        self.callbacks: list[Any] = []
         self.steps_per_iteration = steps_per_iteration
         self.sampled = 0
         self.stopped = False
@@ -127,6 +129,7 @@ def test_restored_run_continues_the_iteration_count(calls: list[str], tmp_path: 
     assert state["iteration"] == 2
     assert state["train_seconds"] == pytest.approx(first.train_seconds)
     assert state["next_evaluation"] == 0  # no evaluation during training configured
+    assert state[training.CURRICULUM_STATE] is None  # a run without a curriculum
     with training.TrainingRun(_exp()) as second:
         second.restore(tmp_path)
         reports = list(second.iterations())

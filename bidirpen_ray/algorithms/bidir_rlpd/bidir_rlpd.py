@@ -64,10 +64,10 @@ from bidirpen_ray.algorithms.bidir_rlpd.transition_table import (
     TransitionTable,
     transition_columns,
 )
-from bidirpen_ray.algorithms.bidir_sac.bidir_sac import BidirSAC, BidirSACConfig
+from bidirpen_ray.algorithms.bidir_sac.bidir_sac import REPLAY_STATE, BidirSAC, BidirSACConfig
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import policy_penalty_is_active
 from bidirpen_ray.config.learner import learner_spec
-from bidirpen_ray.curriculum.callback import CurriculumCallback
+from bidirpen_ray.curriculum.callback import CurriculumCallback, curriculum_callback
 from bidirpen_ray.demos.maniskill_format import load_demos
 from bidirpen_ray.specs import DemoSpec
 
@@ -276,10 +276,42 @@ class BidirRLPD(BidirSAC):
                 len(self.demo_table),
             )
 
+    @override(BidirSAC)
+    def get_state(
+        self,
+        components: Any = None,
+        *,
+        not_components: Any = None,
+        **kwargs: Any,
+    ) -> dict[str, Any]:
+        """RLlib's state plus both transition tables, the stage and the UTD credit (see
+        :meth:`BidirSAC.get_state`): a resumed run samples the same online and offline rows --
+        after RFCL's stage switch, the stage-1 replay among the offline ones."""
+        state = super().get_state(components, not_components=not_components, **kwargs)
+        if components is None:
+            state[REPLAY_STATE] = {
+                "online": self.online_table.get_state(),
+                "demo": None if self.demo_table is None else self.demo_table.get_state(),
+                "stage_two": self._stage_two,
+                "update_credit": self._update_credit,
+            }
+        return state
+
+    @override(BidirSAC)
+    def set_state(self, state: dict[str, Any]) -> None:
+        replay = state.get(REPLAY_STATE)
+        super().set_state({k: v for k, v in state.items() if k != REPLAY_STATE})
+        if replay is None:
+            return
+        self.online_table = TransitionTable.from_state(replay["online"])
+        if replay["demo"] is not None:
+            self.demo_table = TransitionTable.from_state(replay["demo"])
+        self._stage_two = bool(replay["stage_two"])
+        self._update_credit = float(replay["update_credit"])
+
     def curriculum_callback(self) -> CurriculumCallback | None:
         """The driver's curriculum callback (None without a curriculum)."""
-        callbacks = self.callbacks if isinstance(self.callbacks, list) else [self.callbacks]
-        return next((c for c in callbacks if isinstance(c, CurriculumCallback)), None)
+        return curriculum_callback(self)
 
     def maybe_enter_stage_two(self) -> bool:
         """RFCL's switch (``curriculum.schedule: staged``): when the reverse stage is done, the

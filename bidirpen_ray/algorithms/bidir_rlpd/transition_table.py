@@ -164,3 +164,23 @@ class TransitionTable:
             else np.arange(self._size)
         )
         return {name: values[order] for name, values in self._columns.items()}
+
+    def get_state(self) -> dict[str, Any]:
+        """Everything a checkpoint needs to go on: the rows held (oldest first), the capacity,
+        the count added and the sampling rng's state."""
+        return {
+            "capacity": self.capacity,
+            "columns": self.sample_all(),
+            "added": self.added,
+            "rng": self.rng.bit_generator.state,
+        }
+
+    @classmethod
+    def from_state(cls, state: Mapping[str, Any]) -> TransitionTable:
+        """A table holding :meth:`get_state`'s rows (in their order, so a table that had not
+        wrapped around samples the same rows as before for the same rng state)."""
+        table = cls(int(state["capacity"]))
+        table.add(state["columns"])
+        table.added = int(state["added"])
+        table.rng.bit_generator.state = state["rng"]
+        return table

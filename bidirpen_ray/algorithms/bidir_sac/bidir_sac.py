@@ -35,6 +35,9 @@ from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY
 
 logger = logging.getLogger(__name__)
 
+#: Key of the replay buffer's contents in :meth:`BidirSAC.get_state`.
+REPLAY_STATE = "bidirpen_replay"
+
 #: RLlib's name of the uniform episode buffer (keeps the infos of sampled transitions).
 EPISODE_REPLAY_BUFFER = "EpisodeReplayBuffer"
 
@@ -147,6 +150,33 @@ class BidirSAC(SAC):
                 buffer_config, self.config.metrics_num_episodes_for_smoothing
             )
         return super()._create_local_replay_buffer_if_necessary(config)
+
+    @override(SAC)
+    def get_state(
+        self,
+        components: Any = None,
+        *,
+        not_components: Any = None,
+        **kwargs: Any,
+    ) -> dict[str, Any]:
+        """RLlib's state plus the replay buffer's contents.
+
+        RLlib 2.x's new API stack leaves the replay out of an algorithm's state (only its old
+        stack had ``store_buffer_in_checkpoints``), so a resumed trial would go on learning from
+        an empty buffer: an off-policy run restarted, not continued. The whole-state request
+        (``components=None``, what ``save_to_path`` makes) carries it; requests for named
+        components do not.
+        """
+        state = super().get_state(components, not_components=not_components, **kwargs)
+        if components is None and self.local_replay_buffer is not None:
+            state[REPLAY_STATE] = self.local_replay_buffer.get_state()
+        return state
+
+    @override(SAC)
+    def set_state(self, state: dict[str, Any]) -> None:
+        super().set_state(state)
+        if REPLAY_STATE in state and self.local_replay_buffer is not None:
+            self.local_replay_buffer.set_state(state[REPLAY_STATE])
 
 
 def make_transition_buffer(
