@@ -670,6 +670,12 @@ class TuneConfig(_Section):
     checkpoint_every: PositiveInt = Field(
         5, description="Trial checkpoint every n iterations (and at the end), for --resume."
     )
+    checkpoints_to_keep: Annotated[int, Field(ge=2)] | None = Field(
+        3,
+        description="Newest checkpoints kept per trial (older ones are deleted; null keeps "
+        "all). At least 2, so a checkpoint cut short falls back to the one before; off-policy "
+        "checkpoints hold the replay (tens of MB each on ManiSkill).",
+    )
     storage_path: str = Field(
         "ray_results", description="Tune experiment folder (shared storage on clusters)."
     )

@@ -394,6 +394,7 @@ def _build_tuner(
         name=path.name,
         storage_path=str(path.parent),
         failure_config=tune.FailureConfig(max_failures=exp.tune.max_failures),
+        checkpoint_config=tune.CheckpointConfig(num_to_keep=exp.tune.checkpoints_to_keep),
         callbacks=callbacks,
         verbose=0,
     )

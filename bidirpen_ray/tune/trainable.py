@@ -160,7 +160,7 @@ class CheckpointsUnreadableError(RuntimeError):
 
 def _earlier_checkpoints(checkpoint: tune.Checkpoint) -> list[Path]:
     """The trial's other ``checkpoint_<n>`` folders before ``checkpoint``, newest first (Tune
-    keeps every one: the job sets no ``num_to_keep``). Local or shared file systems only."""
+    keeps the newest ``tune.checkpoints_to_keep``). Local or shared file systems only."""
     here = Path(checkpoint.path)
     if type(checkpoint.filesystem).__name__ != "LocalFileSystem" or not here.parent.is_dir():
         return []

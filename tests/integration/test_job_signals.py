@@ -206,6 +206,13 @@ def test_corrupted_latest_checkpoint_resumes_from_the_one_before(
     # before the corrupted one to the end.
     assert iterations[: len(recorded)] == list(range(1, len(recorded) + 1)), iterations
     assert iterations[len(recorded) :] == list(range(before_iteration + 1, 13)), iterations
+    # Tune keeps the trial's newest `tune.checkpoints_to_keep` (default 3) checkpoints.
+    kept = sorted(
+        json.loads((c / STATE_FILE).read_text())["iteration"]
+        for c in trial_dir.glob("checkpoint_*")
+        if (c / STATE_FILE).is_file()
+    )
+    assert kept == [8, 10, 12], kept
 
 
 def test_signal_handlers_are_the_callers_again_after_the_job(

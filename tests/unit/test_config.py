@@ -84,6 +84,10 @@ def test_resolved_yaml_round_trips(tmp_path: Path) -> None:
         ("penalty:\n  norm: l3\n", ["penalty.norm = 'l3'", "'squared' or 'l2'"]),
         ("bogus: 1\n", ["bogus is not a known key", "allowed keys in the top level"]),
         (
+            "tune:\n  checkpoints_to_keep: 1\n",
+            ["tune.checkpoints_to_keep = 1", "greater than or equal to 2"],
+        ),
+        (
             "algorithm:\n  train_batch_size: 32\n  minibatch_size: 64\n",
             ["minibatch_size (64) must not exceed train_batch_size (32)"],
         ),
