@@ -294,7 +294,9 @@ def test_resumed_run_continues_the_curriculum_and_the_replay(
         assert _curriculum(resumed).state_dict() == saved
         assert resumed.iteration == fresh.iteration
         pointers = saved["reverse"]["start_pointers"]
-        assert _runner_pointers(resumed) == [pointers] * len(_runner_pointers(resumed))
+        runner_pointers = _runner_pointers(resumed)
+        assert runner_pointers  # every sub-env's wrapper answered
+        assert runner_pointers == [pointers] * len(runner_pointers)
         restored_rows = _replay_rows(resumed.algorithm)
         assert restored_rows.keys() == rows.keys()
         for column, values in rows.items():

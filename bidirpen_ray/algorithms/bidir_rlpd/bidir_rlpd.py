@@ -64,7 +64,7 @@ from bidirpen_ray.algorithms.bidir_rlpd.transition_table import (
     TransitionTable,
     transition_columns,
 )
-from bidirpen_ray.algorithms.bidir_sac.bidir_sac import REPLAY_STATE, BidirSAC, BidirSACConfig
+from bidirpen_ray.algorithms.bidir_sac.bidir_sac import BidirSAC, BidirSACConfig
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import policy_penalty_is_active
 from bidirpen_ray.config.learner import learner_spec
 from bidirpen_ray.curriculum.callback import CurriculumCallback, curriculum_callback
@@ -277,32 +277,19 @@ class BidirRLPD(BidirSAC):
             )
 
     @override(BidirSAC)
-    def get_state(
-        self,
-        components: Any = None,
-        *,
-        not_components: Any = None,
-        **kwargs: Any,
-    ) -> dict[str, Any]:
-        """RLlib's state plus both transition tables, the stage and the UTD credit (see
-        :meth:`BidirSAC.get_state`): a resumed run samples the same online and offline rows --
-        after RFCL's stage switch, the stage-1 replay among the offline ones."""
-        state = super().get_state(components, not_components=not_components, **kwargs)
-        if components is None:
-            state[REPLAY_STATE] = {
-                "online": self.online_table.get_state(),
-                "demo": None if self.demo_table is None else self.demo_table.get_state(),
-                "stage_two": self._stage_two,
-                "update_credit": self._update_credit,
-            }
-        return state
+    def replay_state(self) -> dict[str, Any]:
+        """Both transition tables, the stage and the UTD credit (see :meth:`BidirSAC.get_state`):
+        a resumed run samples the same online and offline rows -- after RFCL's stage switch,
+        the stage-1 replay among the offline ones."""
+        return {
+            "online": self.online_table.get_state(),
+            "demo": None if self.demo_table is None else self.demo_table.get_state(),
+            "stage_two": self._stage_two,
+            "update_credit": self._update_credit,
+        }
 
     @override(BidirSAC)
-    def set_state(self, state: dict[str, Any]) -> None:
-        replay = state.get(REPLAY_STATE)
-        super().set_state({k: v for k, v in state.items() if k != REPLAY_STATE})
-        if replay is None:
-            return
+    def load_replay_state(self, replay: dict[str, Any]) -> None:
         self.online_table = TransitionTable.from_state(replay["online"])
         if replay["demo"] is not None:
             self.demo_table = TransitionTable.from_state(replay["demo"])

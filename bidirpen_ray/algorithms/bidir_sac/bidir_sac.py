@@ -168,15 +168,26 @@ class BidirSAC(SAC):
         components do not.
         """
         state = super().get_state(components, not_components=not_components, **kwargs)
-        if components is None and self.local_replay_buffer is not None:
-            state[REPLAY_STATE] = self.local_replay_buffer.get_state()
+        if components is None:
+            replay = self.replay_state()
+            if replay is not None:
+                state[REPLAY_STATE] = replay
         return state
 
     @override(SAC)
     def set_state(self, state: dict[str, Any]) -> None:
         super().set_state(state)
-        if REPLAY_STATE in state and self.local_replay_buffer is not None:
-            self.local_replay_buffer.set_state(state[REPLAY_STATE])
+        if REPLAY_STATE in state:
+            self.load_replay_state(state[REPLAY_STATE])
+
+    def replay_state(self) -> Any:
+        """What this algorithm replays from, for a checkpoint (None: nothing to keep)."""
+        return None if self.local_replay_buffer is None else self.local_replay_buffer.get_state()
+
+    def load_replay_state(self, replay: Any) -> None:
+        """Restore :meth:`replay_state`'s value."""
+        if self.local_replay_buffer is not None:
+            self.local_replay_buffer.set_state(replay)
 
 
 def make_transition_buffer(
