@@ -8,16 +8,18 @@ hit every layer alike:
 * ``adapter``: :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv` (numpy, info contract, φ(s));
 * ``curriculum``: the adapter under :class:`CurriculumResetWrapper` with λ = 0.5 (reverse resets
   to demo states, forward PLR seeds, references and tags in every info);
-* ``rllib_RxE``: ``EnvRunner.sample`` of a PPO config on the curriculum env with R remote
-  EnvRunners of E envs each (policy forward pass and RLlib's connectors included; each runner is
-  one process, so per core = total / R).
+* ``PATH_RxE``: ``EnvRunner.sample`` of the ``penalty_bidirectional`` PPO config on the
+  curriculum env through the connector path PATH (``rllib``: RLlib's default pipelines;
+  ``lean``: :mod:`bidirpen_ray.runtime.sampling_path`), with R remote EnvRunners of E envs
+  each, or R = 0: the local EnvRunner, sampling in this process beside the rows above (policy
+  forward pass and connectors included; each runner is one process, so per core = total / R).
 
 Plus demo generation by motion planning (demos per minute, planning + recording).
-Target (issue #4): curriculum wrapper + RLlib sampling ≥ 85 % of the raw rate per core.
+Targets: curriculum wrapper + RLlib sampling ≥ 85 % of the raw rate per core (issues #4, #17).
 
 Usage:
     python scripts/bench_env_throughput.py [--steps 3000] [--rounds 3] [--demos 5]
-        [--layouts 1x1,1x4,2x4]
+        [--layouts 0x1,0x4,0x8,2x4] [--paths rllib,lean]
 """
 
 from __future__ import annotations
@@ -38,8 +40,8 @@ import numpy as np
 logger = logging.getLogger("bench_env_throughput")
 
 TASK = "PickCube-v1"
-#: (EnvRunners, envs per EnvRunner) of the RLlib measurements.
-RLLIB_LAYOUTS = ((1, 1), (1, 4), (2, 4))
+#: (remote EnvRunners, envs per EnvRunner) of the RLlib measurements; 0 runners: the local one.
+RLLIB_LAYOUTS = ((0, 1), (0, 4), (0, 8), (2, 4))
 CONTROL_MODE = "pd_joint_delta_pos"
 
 
@@ -95,8 +97,13 @@ def make_curriculum(demos: Path) -> Any:
     return CurriculumResetWrapper(make_adapter(), curriculum_settings(demos))
 
 
-def rllib_rate(demos: Path, runners: int, envs: int, steps: int, rounds: int) -> list[float]:
-    """Env steps per second of ``EnvRunner.sample`` summed over ``runners`` remote runners."""
+def build_sampler(demos: Path, runners: int, envs: int, path: str) -> Any:
+    """The ``penalty_bidirectional`` PPO algorithm of one RLlib row, its runners warmed up.
+
+    ``runners`` 0 samples in this process (the driver's local EnvRunner, so the row shares the
+    raw rows' process and core); R > 0 builds R remote EnvRunners. ``path``: the
+    ``algorithm.sampling_connectors`` value (``rllib`` default pipelines or ``lean``).
+    """
     from bidirpen_ray.config import load_config
     from bidirpen_ray.runtime.bridge import build_algorithm_config
 
@@ -105,32 +112,35 @@ def rllib_rate(demos: Path, runners: int, envs: int, steps: int, rounds: int) ->
         [
             f"env.name={TASK}",
             f"env.demos={demos}",
+            f"env.control_mode={CONTROL_MODE}",
             f"env.num_envs_per_env_runner={envs}",
             "penalty.enabled=true",
             "curriculum.bidirectional=true",
             f"algorithm.num_env_runners={runners}",
+            f"algorithm.sampling_connectors={path}",
             "algorithm.initial_log_std=-1.6",
             "tracking.enabled=false",
         ],
     )
     algo = build_algorithm_config(exp).build_algo()
-    per_runner = steps // runners
-    try:
-        group = algo.env_runner_group
-        group.foreach_env_runner(
-            lambda er: len(er.sample(num_timesteps=200)), local_env_runner=False
-        )
-        rates = []
-        for _ in range(rounds):
-            tick = time.perf_counter()
-            counts = group.foreach_env_runner(
+    sample_steps(algo, runners, 200)
+    return algo
+
+
+def sample_steps(algo: Any, runners: int, steps: int) -> float:
+    """Env steps per second of one ``EnvRunner.sample`` of ``steps`` (summed over runners)."""
+    tick = time.perf_counter()
+    if runners == 0:
+        count = sum(len(e) for e in algo.env_runner.sample(num_timesteps=steps))
+    else:
+        per_runner = steps // runners
+        count = sum(
+            algo.env_runner_group.foreach_env_runner(
                 lambda er: sum(len(e) for e in er.sample(num_timesteps=per_runner)),
                 local_env_runner=False,
             )
-            rates.append(sum(counts) / (time.perf_counter() - tick))
-        return rates
-    finally:
-        algo.stop()
+        )
+    return count / (time.perf_counter() - tick)
 
 
 def main() -> None:
@@ -142,7 +152,13 @@ def main() -> None:
     parser.add_argument(
         "--layouts",
         default=",".join(f"{r}x{e}" for r, e in RLLIB_LAYOUTS),
-        help="RLlib layouts RxE (R EnvRunners of E envs), comma-separated.",
+        help="RLlib layouts RxE (R remote EnvRunners of E envs; R = 0: sampled in this "
+        "process), comma-separated.",
+    )
+    parser.add_argument(
+        "--paths",
+        default="rllib,lean",
+        help="algorithm.sampling_connectors values measured per layout: rllib, lean.",
     )
     args = parser.parse_args()
     layouts = [tuple(int(n) for n in item.split("x")) for item in args.layouts.split(",")]
@@ -159,33 +175,40 @@ def main() -> None:
         demos = report.converted_path
         assert demos is not None
 
-        envs = {"raw": make_raw(), "adapter": make_adapter(), "curriculum": make_curriculum(demos)}
-        rates: dict[str, list[float]] = {name: [] for name in envs}
-        for r in range(args.rounds):
-            for name, env in envs.items():
-                rates[name].append(_run_random(env, args.steps, seed=r))
-        for env in envs.values():
-            env.close()
-
         import ray
 
         os.environ.setdefault("RAY_TMPDIR", "/tmp")
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
         logging.getLogger("ray.rllib").setLevel(logging.ERROR)
+        envs = {"raw": make_raw(), "adapter": make_adapter(), "curriculum": make_curriculum(demos)}
+        samplers = {
+            f"{path}_{runners}x{count}": (runners, build_sampler(demos, runners, count, path))
+            for runners, count in layouts
+            for path in args.paths.split(",")
+        }
+        rates: dict[str, list[float]] = {name: [] for name in [*envs, *samplers]}
+        for env in envs.values():
+            _run_random(env, 200, seed=1000)  # warm-up, as build_sampler does for its rows
         try:
-            for runners, envs in layouts:
-                rates[f"rllib_{runners}x{envs}"] = rllib_rate(
-                    demos, runners, envs, args.steps, args.rounds
-                )
+            # Every round measures every row once, so load changes hit them alike.
+            for r in range(args.rounds):
+                for name, env in envs.items():
+                    rates[name].append(_run_random(env, args.steps, seed=r))
+                for name, (runners, algo) in samplers.items():
+                    rates[name].append(sample_steps(algo, runners, args.steps))
         finally:
+            for env in envs.values():
+                env.close()
+            for _, algo in samplers.values():
+                algo.stop()
             ray.shutdown()
 
     medians = {name: statistics.median(values) for name, values in rates.items()}
     raw = medians["raw"]
 
     def per_core(name: str) -> float:
-        runners = int(name.split("_")[1].split("x")[0]) if name.startswith("rllib_") else 1
-        return medians[name] / (runners * raw)
+        runners = int(name.split("_")[1].split("x")[0]) if "_" in name else 1
+        return medians[name] / (max(runners, 1) * raw)
 
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
@@ -206,7 +229,10 @@ def main() -> None:
     logger.info("%-12s %12s %14s", "layer", "steps/s", "ratio to raw")
     for name, value in medians.items():
         logger.info("%-12s %12.1f %13.1f%%", name, value, 100 * per_core(name))
-    logger.info("(rllib_RxE: R EnvRunners x E envs each, steps/s summed; ratio per core)")
+    logger.info(
+        "(PATH_RxE: connector path, R remote EnvRunners (0: in this process) x E envs each, "
+        "steps/s summed; ratio per core)"
+    )
     gen = result["demo_generation"]
     logger.info(
         "demo generation: %d demos, %d failed plans, %.1f demos/min planning, %.1f with conversion",

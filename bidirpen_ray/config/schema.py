@@ -52,6 +52,12 @@ OFF_POLICY_ALGORITHMS: frozenset[str] = frozenset({"sac", "rlpd", "rllib_sac"})
 #: off-policy ones, Diffusion Policy (its self-imitation weights read P_total from there) and
 #: TD-MPC2 (its replay stores the env's shaped reward r' = r − ρ·p_t).
 ENV_PENALTY_ALGORITHMS: frozenset[str] = OFF_POLICY_ALGORITHMS | {"dp", "tdmpc2"}
+#: Algorithms whose RLModules carry a state from step to step on the EnvRunner (TD-MPC2's
+#: warm-started plan, Diffusion Policy's action chunk): they sample through RLlib's default
+#: connector pipelines, which move ``STATE_IN``/``STATE_OUT``; the others take the lean path.
+STATEFUL_ALGORITHMS: frozenset[str] = frozenset({"dp", "tdmpc2"})
+#: ``algorithm.sampling_connectors`` values (README "Method", sampling).
+SAMPLING_CONNECTORS: tuple[str, ...] = ("auto", "lean", "rllib")
 #: RLlib's stock algorithms, kept as reference rows: no penalty, no curriculum.
 STOCK_ALGORITHMS: frozenset[str] = frozenset({"rllib_sac"})
 
@@ -463,6 +469,13 @@ class AlgorithmSettings(_Section):
         description="GPUs for each Learner (the local one when num_learners is 0); > 0 needs "
         "CUDA. With env.sim_backend: gpu the simulator shares the card.",
     )
+    sampling_connectors: Literal["auto", "lean", "rllib"] = Field(
+        "auto",
+        description="EnvRunner connector pipelines. lean: one piece each way (newest "
+        "observations to a tensor; sample, unsquash) for stateless modules, the same episodes "
+        "as RLlib's defaults with less per-step overhead; rllib: RLlib's default pipelines; "
+        f"auto: lean except for the stateful {', '.join(sorted(STATEFUL_ALGORITHMS))}.",
+    )
     env_runner_restart_delay_s: NonNegative = Field(
         5.0,
         description="A remote EnvRunner that died (its env raised, its process or node died) is "
@@ -482,6 +495,16 @@ class AlgorithmSettings(_Section):
         if value not in ALGORITHM_NAMES:
             raise ValueError(f"unknown algorithm {value!r}; allowed: {', '.join(ALGORITHM_NAMES)}")
         return value
+
+    @model_validator(mode="after")
+    def _sampling_path_fits(self) -> AlgorithmSettings:
+        if self.sampling_connectors == "lean" and self.name in STATEFUL_ALGORITHMS:
+            raise ValueError(
+                f"sampling_connectors: lean serves stateless RLModules; {self.name} carries a "
+                "state between env steps (STATE_IN/STATE_OUT), which only RLlib's default "
+                "pipelines move: use sampling_connectors: auto or rllib"
+            )
+        return self
 
     @model_validator(mode="after")
     def _minibatch_fits(self) -> AlgorithmSettings:

@@ -20,6 +20,7 @@ from bidirpen_ray.curriculum.callback import CURRICULUM_KEY, CurriculumCallback
 from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY
 from bidirpen_ray.envs.registry import get_entry, is_known_env
 from bidirpen_ray.runtime.env_factory import BATCHED_KEY, make_training_env
+from bidirpen_ray.runtime.sampling_path import apply_sampling_path
 from bidirpen_ray.specs import CurriculumSpec, ForwardCurriculumSpec, ReverseCurriculumSpec
 
 #: Name under which the training env creator is registered with Ray Tune.
@@ -129,7 +130,7 @@ def build_algorithm_config(exp: ExperimentConfig) -> AlgorithmConfig:
     callbacks: list[type] = [EpisodeOutcomeCallback]
     if env_config[CURRICULUM_KEY]:
         callbacks.append(CurriculumCallback)
-    return (
+    config = (
         algorithm_builder(exp.algorithm.name)(exp)
         .environment(RLLIB_ENV_NAME, env_config=env_config)
         .env_runners(
@@ -149,3 +150,4 @@ def build_algorithm_config(exp: ExperimentConfig) -> AlgorithmConfig:
         .debugging(seed=exp.seed, log_level="WARN")
         .reporting(metrics_num_episodes_for_smoothing=100)
     )
+    return apply_sampling_path(config, exp)

@@ -88,6 +88,14 @@ def test_resolved_yaml_round_trips(tmp_path: Path) -> None:
             ["tune.checkpoints_to_keep = 1", "greater than or equal to 2"],
         ),
         (
+            "algorithm:\n  name: tdmpc2\n  sampling_connectors: lean\n",
+            ["sampling_connectors: lean serves stateless RLModules", "auto or rllib"],
+        ),
+        (
+            "algorithm:\n  sampling_connectors: fast\n",
+            ["algorithm.sampling_connectors = 'fast'", "'auto', 'lean' or 'rllib'"],
+        ),
+        (
             "algorithm:\n  train_batch_size: 32\n  minibatch_size: 64\n",
             ["minibatch_size (64) must not exceed train_batch_size (32)"],
         ),
@@ -226,3 +234,30 @@ def test_cli_validate_reports_each_file(tmp_path: Path) -> None:
     assert proc.returncode == 2
     assert f"✓ {good}" in proc.stderr
     assert "seed = -1" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("algorithm", "setting", "lean"),
+    [
+        ("ppo", "auto", True),
+        ("rlpd", "auto", True),
+        ("tdmpc2", "auto", False),
+        ("dp", "auto", False),
+        ("sac", "rllib", False),
+        ("ppo_kl", "lean", True),
+    ],
+)
+def test_sampling_connectors_auto_is_lean_for_stateless_modules_only(
+    algorithm: str, setting: str, lean: bool
+) -> None:
+    from bidirpen_ray.runtime.sampling_path import uses_lean_sampling
+
+    config = load_config(
+        None,
+        [
+            "env.name=PushCube-v1",
+            f"algorithm.name={algorithm}",
+            f"algorithm.sampling_connectors={setting}",
+        ],
+    )
+    assert uses_lean_sampling(config) is lean
