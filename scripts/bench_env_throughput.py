@@ -32,6 +32,7 @@ import platform
 import statistics
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -45,17 +46,23 @@ RLLIB_LAYOUTS = ((0, 1), (0, 4), (0, 8), (2, 4))
 CONTROL_MODE = "pd_joint_delta_pos"
 
 
-def _run_random(env: Any, steps: int, seed: int) -> float:
+#: ``--clock`` choices: wall-clock seconds, or CPU seconds of this process (all its threads).
+#: On a shared machine the CPU clock leaves out the time other processes held the core, so rows
+#: measured in this process compare even under load; remote EnvRunners need the wall clock.
+CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "cpu": time.process_time}
+
+
+def _run_random(env: Any, steps: int, seed: int, clock: Callable[[], float]) -> float:
     """Steps per second of ``steps`` random-action steps, resetting at episode ends."""
     rng = np.random.default_rng(seed)
     low, high = env.action_space.low, env.action_space.high
     env.reset(seed=seed)
-    tick = time.perf_counter()
+    tick = clock()
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(rng.uniform(low, high).astype(np.float32))
         if terminated or truncated:
             env.reset()
-    return steps / (time.perf_counter() - tick)
+    return steps / (clock() - tick)
 
 
 def make_raw() -> Any:
@@ -127,9 +134,11 @@ def build_sampler(demos: Path, runners: int, envs: int, path: str) -> Any:
     return algo
 
 
-def sample_steps(algo: Any, runners: int, steps: int) -> float:
+def sample_steps(
+    algo: Any, runners: int, steps: int, clock: Callable[[], float] = time.perf_counter
+) -> float:
     """Env steps per second of one ``EnvRunner.sample`` of ``steps`` (summed over runners)."""
-    tick = time.perf_counter()
+    tick = clock()
     if runners == 0:
         count = sum(len(e) for e in algo.env_runner.sample(num_timesteps=steps))
     else:
@@ -140,7 +149,7 @@ def sample_steps(algo: Any, runners: int, steps: int) -> float:
                 local_env_runner=False,
             )
         )
-    return count / (time.perf_counter() - tick)
+    return count / (clock() - tick)
 
 
 def main() -> None:
@@ -160,8 +169,17 @@ def main() -> None:
         default="rllib,lean",
         help="algorithm.sampling_connectors values measured per layout: rllib, lean.",
     )
+    parser.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="wall",
+        help="Time rows by wall clock or by this process's CPU seconds (in-process rows only).",
+    )
     args = parser.parse_args()
     layouts = [tuple(int(n) for n in item.split("x")) for item in args.layouts.split(",")]
+    if args.clock == "cpu" and any(runners > 0 for runners, _ in layouts):
+        parser.error("--clock cpu times this process only: use layouts 0xE (local EnvRunner)")
+    clock = CLOCKS[args.clock]
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     import torch
 
@@ -188,14 +206,14 @@ def main() -> None:
         }
         rates: dict[str, list[float]] = {name: [] for name in [*envs, *samplers]}
         for env in envs.values():
-            _run_random(env, 200, seed=1000)  # warm-up, as build_sampler does for its rows
+            _run_random(env, 200, seed=1000, clock=clock)  # warm-up, as build_sampler does
         try:
             # Every round measures every row once, so load changes hit them alike.
             for r in range(args.rounds):
                 for name, env in envs.items():
-                    rates[name].append(_run_random(env, args.steps, seed=r))
+                    rates[name].append(_run_random(env, args.steps, seed=r, clock=clock))
                 for name, (runners, algo) in samplers.items():
-                    rates[name].append(sample_steps(algo, runners, args.steps))
+                    rates[name].append(sample_steps(algo, runners, args.steps, clock))
         finally:
             for env in envs.values():
                 env.close()
@@ -213,7 +231,9 @@ def main() -> None:
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
         "task": TASK,
+        "clock": args.clock,
         "steps_per_s": {k: round(v, 1) for k, v in medians.items()},
+        "steps_per_s_by_round": {k: [round(x, 1) for x in v] for k, v in rates.items()},
         "ratio_to_raw_per_core": {name: round(per_core(name), 3) for name in medians},
         "demo_generation": {
             "demos": len(report.saved_seeds),

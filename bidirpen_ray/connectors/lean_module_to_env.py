@@ -1,7 +1,7 @@
 """The module-to-env half of the lean sampling path (issue #17, item 3; §V sampling).
 
-RLlib's default module-to-env pipeline runs seven pieces per step: sample actions from the
-distribution inputs, tensors to numpy, unbatch into per-episode items (through the map
+RLlib's default single-agent module-to-env pipeline runs six pieces per step: sample actions
+from the distribution inputs, tensors to numpy, unbatch into per-episode items (through the map
 structure the env-to-module batching memorised), remove a time rank, unsquash or clip a deep
 copy of the actions, and listify every column for the vector env. For a stateless,
 single-agent module the result is the same as sampling once, converting once and unsquashing
