@@ -1,22 +1,29 @@
 # The RFCL recipe (Tao et al. 2024) on ManiSkill3 PickCube-v1, CPU simulator: BidirRLPD (SAC +
 # LayerNorm critic ensemble + 50/50 demo/online batches) with sparse reward, penalties and
 # reverse/forward curriculum resets from 5 motion-planning demos (generated on first use).
-# Sizes from RFCL's ManiSkill configs ([256]x3 ReLU, batch 256, lr 3e-4, tau 0.005, no entropy
-# backup); UTD 0.5 and 2 critics are its wall-time setting, measured here in docs/benchmarks.md.
+# Sizes from RFCL's ManiSkill configs (batch 256, lr 3e-4, tau 0.005, no entropy backup, 2 critics
+# as its wall-time setting), except the controller, the network and UTD: those of
+# pushcube_rlpd.yaml, measured on both tasks (below; docs/benchmarks.md).
 #   bidirpen train --config tune_configs/pickcube_rlpd.yaml
 #   bidirpen ablate --config tune_configs/pickcube_rlpd.yaml   # the ablation section below
 base: base.yaml
 name: pickcube-rlpd
 env:
   name: PickCube-v1
-  control_mode: pd_joint_delta_pos
+  # The end-effector controller, not the issue's pd_joint_delta_pos (as pushcube_rlpd.yaml).
+  # penalty_bidirectional, seeds 0 and 1, uninterrupted: reverse stage over at 82-83k env steps,
+  # first 20-episode evaluation >= 90 % at 190k (~150 min of training on one core each), final
+  # 96 / 100 and 97 / 100 at 200k (docs/benchmarks.md, "PickCube-v1, second run"). Until
+  # 2026-12-23 this file kept the joint controller, [256]x3 and UTD 0.5 (RFCL's wall-time
+  # setting), with no PickCube result on record.
+  control_mode: pd_ee_delta_pos
   reward_mode: sparse
   num_envs_per_env_runner: 4
   num_demos: 5
 algorithm:
   name: rlpd
   gamma: 0.9
-  hidden_sizes: [256, 256, 256]
+  hidden_sizes: [256, 256]   # with UTD 1: pushcube_rlpd.yaml's measured trade (README "Method")
   sac:
     actor_lr: 3.0e-4
     critic_lr: 3.0e-4
@@ -36,7 +43,7 @@ algorithm:
     critic_subset_size: 2
     demo_fraction: 0.5
     num_demos: 5
-    utd_ratio: 0.5
+    utd_ratio: 1.0
     actor_update_every: 1
     backup_entropy: false
     # §VI.B's distillation term (β · demo-row NLL, location only). 0 is RFCL's actor loss: on
