@@ -62,8 +62,36 @@ FeatureGetter: TypeAlias = Callable[[Any], Any]
 """Reads one deviation feature from the unwrapped ManiSkill env: a tensor ``[1, d]`` or ``[d]``."""
 
 
-def _tcp_pos(env: Any) -> Any:
-    return env.agent.tcp.pose.p
+class EntityPosition:
+    """A deviation feature that is the world position of one ManiSkill actor or link.
+
+    Calling it gives ManiSkill's batched ``struct.pose.p`` (a tensor ``[N, 3]``; any simulator).
+    :meth:`read_cpu` reads the same float32 values from the one SAPIEN entity behind the struct
+    on the CPU simulator (one sub-env): ManiSkill's ``Actor.pose`` / ``Link.pose`` build a
+    batched ``Pose`` of torch tensors from exactly that entity pose, which made φ(s) cost
+    ~0.13 ms of a ~2.7 ms PickCube step; the direct read takes ~0.006 ms (docs/benchmarks.md,
+    issue 17 item 3). ``tests/integration/test_maniskill_env.py`` checks the two agree on every
+    such feature of every task. ``_objs`` is ManiSkill's list of the struct's SAPIEN objects
+    (one per sub-env): an internal of the pinned ManiSkill version.
+
+    Args:
+        struct: Reads the ManiSkill ``Actor`` or ``Link`` from the unwrapped env.
+    """
+
+    def __init__(self, struct: Callable[[Any], Any]) -> None:
+        self._struct = struct
+
+    def __call__(self, env: Any) -> Any:
+        return self._struct(env).pose.p
+
+    def read_cpu(self, env: Any) -> NDArray[np.float32]:
+        from mani_skill.utils.structs import Link
+
+        struct = self._struct(env)
+        entity = struct._objs[0]
+        # As ManiSkill's own CPU branches: a link's pose is its component's entity pose.
+        pose = entity.entity_pose if isinstance(struct, Link) else entity.pose
+        return np.asarray(pose.p, dtype=np.float32)
 
 
 def _qpos(env: Any) -> Any:
@@ -71,26 +99,26 @@ def _qpos(env: Any) -> Any:
 
 
 GENERIC_FEATURES: Final[Mapping[str, FeatureGetter]] = {
-    "tcp_pos": _tcp_pos,
+    "tcp_pos": EntityPosition(lambda env: env.agent.tcp),
     "qpos": _qpos,
 }
 """Features of the robot itself, offered for every task (``tcp_pos`` needs an agent with a TCP)."""
 
 DEVIATION_FEATURES: Final[Mapping[str, Mapping[str, FeatureGetter]]] = {
     "PickCube-v1": {
-        "obj_pos": lambda env: env.cube.pose.p,
-        "goal_pos": lambda env: env.goal_site.pose.p,
+        "obj_pos": EntityPosition(lambda env: env.cube),
+        "goal_pos": EntityPosition(lambda env: env.goal_site),
     },
     "PushCube-v1": {
-        "obj_pos": lambda env: env.obj.pose.p,
-        "goal_pos": lambda env: env.goal_region.pose.p,
+        "obj_pos": EntityPosition(lambda env: env.obj),
+        "goal_pos": EntityPosition(lambda env: env.goal_region),
     },
     "StackCube-v1": {
-        "cubeA_pos": lambda env: env.cubeA.pose.p,
-        "cubeB_pos": lambda env: env.cubeB.pose.p,
+        "cubeA_pos": EntityPosition(lambda env: env.cubeA),
+        "cubeB_pos": EntityPosition(lambda env: env.cubeB),
     },
     "PegInsertionSide-v1": {
-        "peg_pos": lambda env: env.peg.pose.p,
+        "peg_pos": EntityPosition(lambda env: env.peg),
         "peg_head_pos": lambda env: env.peg_head_pos,
         "hole_pos": lambda env: env.box_hole_pose.p,
         "goal_pos": lambda env: env.goal_pose.p,
@@ -425,6 +453,8 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return self._base
 
     def _read_feature(self, getter: FeatureGetter) -> NDArray[np.float64]:
+        if self.sim_backend == "cpu" and isinstance(getter, EntityPosition):
+            return getter.read_cpu(self._base).astype(np.float64)
         value = _to_numpy(getter(self._base))
         arr = np.asarray(value, dtype=np.float64)
         if arr.ndim == 2:

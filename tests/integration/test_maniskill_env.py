@@ -22,6 +22,7 @@ from bidirpen_ray import info_keys
 from bidirpen_ray.envs.maniskill import (
     DEFAULT_DEVIATION_FEATURES,
     DEVIATION_FEATURES,
+    EntityPosition,
     ManiSkillEnv,
     feature_table,
     resolve_features,
@@ -99,6 +100,28 @@ def test_deviation_features_read_the_scene(env: ManiSkillEnv) -> None:
     np.testing.assert_allclose(info[info_keys.POSITION], expected)
     assert env.feature_names == tuple(FEATURES)
     assert env.feature_dims == (3, 3, 3)
+
+
+@pytest.mark.parametrize("task", sorted(DEVIATION_FEATURES))
+def test_direct_entity_reads_equal_maniskills_pose_structs(task: str) -> None:
+    """φ(s)'s CPU fast path (SAPIEN entity poses) gives ManiSkill's struct values, exactly."""
+    table = feature_table(task)
+    fast = [name for name, getter in table.items() if isinstance(getter, EntityPosition)]
+    assert "tcp_pos" in fast, fast
+    assert len(fast) >= 2, fast
+    built = ManiSkillEnv(task, deviation_features=fast)
+    try:
+        rng = np.random.default_rng(0)
+        for seed in (0, 1):
+            built.reset(seed=seed)
+            for step in range(6):
+                expected = np.concatenate(
+                    [table[name](built.base_env).numpy().reshape(-1) for name in fast]
+                )
+                np.testing.assert_array_equal(built.position(), expected, f"{seed}/{step}")
+                built.step(rng.uniform(-1, 1, built.action_space.shape).astype(np.float32))
+    finally:
+        built.close()
 
 
 def test_unknown_feature_is_rejected_with_the_valid_names() -> None:
