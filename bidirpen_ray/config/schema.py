@@ -56,8 +56,6 @@ ENV_PENALTY_ALGORITHMS: frozenset[str] = OFF_POLICY_ALGORITHMS | {"dp", "tdmpc2"
 #: warm-started plan, Diffusion Policy's action chunk): they sample through RLlib's default
 #: connector pipelines, which move ``STATE_IN``/``STATE_OUT``; the others take the lean path.
 STATEFUL_ALGORITHMS: frozenset[str] = frozenset({"dp", "tdmpc2"})
-#: ``algorithm.sampling_connectors`` values (README "Method", sampling).
-SAMPLING_CONNECTORS: tuple[str, ...] = ("auto", "lean", "rllib")
 #: RLlib's stock algorithms, kept as reference rows: no penalty, no curriculum.
 STOCK_ALGORITHMS: frozenset[str] = frozenset({"rllib_sac"})
 

@@ -59,7 +59,7 @@ class LatestObservationsToTensor(ConnectorV2):
         if rl_module.is_stateful():
             raise ValueError(
                 f"{type(rl_module).__name__} is stateful; the lean sampling path serves "
-                "stateless modules only (set env.sampling: rllib)"
+                "stateless modules only (set algorithm.sampling_connectors: rllib)"
             )
         observations = batch_items([episode.get_observations(-1) for episode in episodes])
         batch[Columns.OBS] = convert_to_torch_tensor(observations, device=self._device)

@@ -402,6 +402,11 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         self._env = inner
         self._base: Any = base
         self._getters = [feature_table(task_id)[n] for n in self.feature_names]
+        # The CPU simulator's direct entity reads, chosen once (φ(s) runs every step).
+        self._cpu_entity_reads = [
+            getter.read_cpu if sim_backend == "cpu" and isinstance(getter, EntityPosition) else None
+            for getter in self._getters
+        ]
 
         obs_space = self._base.single_observation_space
         act_space = self._base.single_action_space
@@ -453,8 +458,6 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         return self._base
 
     def _read_feature(self, getter: FeatureGetter) -> NDArray[np.float64]:
-        if self.sim_backend == "cpu" and isinstance(getter, EntityPosition):
-            return getter.read_cpu(self._base).astype(np.float64)
         value = _to_numpy(getter(self._base))
         arr = np.asarray(value, dtype=np.float64)
         if arr.ndim == 2:
@@ -465,7 +468,14 @@ class ManiSkillEnv(gym.Env[NDArray[np.float32], NDArray[np.float32]]):
         """φ(s): the deviation features of the current state, ``float64[F]``."""
         if not self._getters:
             return np.zeros(0, dtype=np.float64)
-        return np.concatenate([self._read_feature(g) for g in self._getters])
+        return np.concatenate(
+            [
+                self._read_feature(getter)
+                if direct is None
+                else direct(self._base).astype(np.float64)
+                for getter, direct in zip(self._getters, self._cpu_entity_reads, strict=True)
+            ]
+        )
 
     def _convert(self, value: Any) -> Any:
         value = _to_numpy(value)
