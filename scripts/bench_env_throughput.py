@@ -224,9 +224,22 @@ def main() -> None:
     medians = {name: statistics.median(values) for name, values in rates.items()}
     raw = medians["raw"]
 
+    def cores(name: str) -> int:
+        return max(int(name.split("_")[1].split("x")[0]), 1) if "_" in name else 1
+
     def per_core(name: str) -> float:
-        runners = int(name.split("_")[1].split("x")[0]) if "_" in name else 1
-        return medians[name] / (max(runners, 1) * raw)
+        return medians[name] / (cores(name) * raw)
+
+    # Each round steps other episodes (seeded per round, or the policy's own samples), and a
+    # PickCube step's cost depends on its contacts, so one row's rounds spread ±10-15 % even on
+    # an idle machine; the ratio to raw within each round pairs every row with the raw
+    # measurement of its own round, a second steadier statistic next to the ratio of medians.
+    paired = {
+        name: statistics.median(
+            v / (cores(name) * r) for v, r in zip(values, rates["raw"], strict=True)
+        )
+        for name, values in rates.items()
+    }
 
     result = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores",
@@ -235,6 +248,7 @@ def main() -> None:
         "steps_per_s": {k: round(v, 1) for k, v in medians.items()},
         "steps_per_s_by_round": {k: [round(x, 1) for x in v] for k, v in rates.items()},
         "ratio_to_raw_per_core": {name: round(per_core(name), 3) for name in medians},
+        "median_of_round_ratios_per_core": {name: round(v, 3) for name, v in paired.items()},
         "demo_generation": {
             "demos": len(report.saved_seeds),
             "failed_plans": len(report.failed_seeds),
@@ -246,12 +260,14 @@ def main() -> None:
             ),
         },
     }
-    logger.info("%-12s %12s %14s", "layer", "steps/s", "ratio to raw")
+    logger.info("%-12s %12s %14s %18s", "layer", "steps/s", "ratio to raw", "per-round ratio")
     for name, value in medians.items():
-        logger.info("%-12s %12.1f %13.1f%%", name, value, 100 * per_core(name))
+        logger.info(
+            "%-12s %12.1f %13.1f%% %17.1f%%", name, value, 100 * per_core(name), 100 * paired[name]
+        )
     logger.info(
         "(PATH_RxE: connector path, R remote EnvRunners (0: in this process) x E envs each, "
-        "steps/s summed; ratio per core)"
+        "steps/s summed; ratio per core: of the medians, and the median of each round's ratio)"
     )
     gen = result["demo_generation"]
     logger.info(

@@ -7,12 +7,15 @@ For each algorithm family, two algorithms are built on the same env and hyper-pa
   connector + dual value heads; SAC: in-env penalty + policy-objective term).
 
 Their ``train()`` calls alternate (stock, ours, stock, ours, ...) so load changes on a shared
-machine hit both alike; after warm-up iterations, each iteration's RLlib timers give env steps per
-second of sampling time and env steps trained per second of learner time. Reported: medians and
-ours/stock ratios (1.0 = no cost; the target is ≥ 0.90).
+machine hit both alike; after warm-up iterations, the seconds spent inside each iteration's
+sampling and learner-update calls (wall or process CPU time, ``--clock``; not RLlib's per-call
+moving-average timers, see :class:`CallSeconds`) give env steps per second of sampling time and
+env steps trained per second of learner time. Reported: medians, ours/stock ratios (1.0 = no
+cost; the target is ≥ 0.90) and the learn ratio of each iteration pair.
 
 Usage:
     python scripts/bench_penalty_overhead.py [--iterations 8] [--warmup 2] [--algos ppo sac]
+        [--clock wall|cpu]
 """
 
 from __future__ import annotations
@@ -22,6 +25,8 @@ import json
 import logging
 import platform
 import statistics
+import time
+from collections.abc import Callable
 from typing import Any
 
 import ray
@@ -94,36 +99,83 @@ def stock_config(exp: ExperimentConfig) -> Any:
     )
 
 
-def rates(result: dict[str, Any]) -> tuple[float, float]:
-    """(env steps / s of sampling, env steps trained / s of learner update) of one iteration."""
-    timers = result["timers"]
-    sampled = result["env_runners"]["num_env_steps_sampled"]
-    trained = result["learners"]["__all_modules__"].get("num_env_steps_trained", sampled)
-    return sampled / timers["env_runner_sampling_timer"], trained / timers["learner_update_timer"]
+#: ``--clock`` choices: wall-clock seconds, or CPU seconds of this process (all its threads).
+CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "cpu": time.process_time}
 
 
-def measure(name: str, iterations: int, warmup: int) -> dict[str, Any]:
+class CallSeconds:
+    """Seconds spent inside an algorithm's sampling and learner-update calls, summed per
+    ``train()`` iteration.
+
+    Not RLlib's timers: ``timers/env_runner_sampling_timer`` and ``learner_update_timer`` are
+    moving averages of one call's time, while an iteration of SAC runs several training steps
+    (sample, then update) and the two algorithms do not run equally many, so steps per
+    iteration over the time of one call mixes the call count into the rate. Both algorithms
+    sample on the local EnvRunner and update on the local Learner (``num_env_runners=0``,
+    ``num_learners=0``), i.e. in this process, so a clock around ``env_runner.sample`` and
+    ``learner_group.update`` measures exactly their work; with ``time.process_time`` it also
+    leaves out the time other processes held the core.
+    """
+
+    def __init__(self, algo: Any, clock: Callable[[], float]) -> None:
+        self.clock = clock
+        self.sample = 0.0
+        self.learn = 0.0
+        self._wrap(algo.env_runner, "sample", "sample")
+        self._wrap(algo.learner_group, "update", "learn")
+
+    def _wrap(self, owner: Any, method: str, field: str) -> None:
+        original = getattr(owner, method)
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            tick = self.clock()
+            try:
+                return original(*args, **kwargs)
+            finally:
+                setattr(self, field, getattr(self, field) + self.clock() - tick)
+
+        setattr(owner, method, timed)
+
+    def rates(self, result: dict[str, Any]) -> tuple[float, float]:
+        """(env steps / s of sampling, env steps trained / s of learner update) of the
+        iteration ``result`` reports; then starts the next iteration's sums."""
+        sampled = result["env_runners"]["num_env_steps_sampled"]
+        trained = result["learners"]["__all_modules__"].get("num_env_steps_trained", sampled)
+        out = (sampled / self.sample, trained / self.learn)
+        self.sample = self.learn = 0.0
+        return out
+
+
+def measure(name: str, iterations: int, warmup: int, clock: str = "wall") -> dict[str, Any]:
     extra = ["algorithm.sac.learning_starts=256"] if name == "sac" else []
     exp = load_config(None, [*COMMON, f"algorithm.name={name}", *extra])
     prepare_demos(exp)  # the BFS demos of the reverse starts, made on first use
     ours = build_algorithm_config(exp).build_algo()
     stock = stock_config(exp).build_algo()
+    timers = {
+        label: CallSeconds(algo, CLOCKS[clock])
+        for label, algo in (("stock", stock), ("ours", ours))
+    }
     samples: dict[str, list[tuple[float, float]]] = {"stock": [], "ours": []}
     try:
         for i in range(warmup + iterations):
             for label, algo in (("stock", stock), ("ours", ours)):
-                measured = rates(algo.train())
+                measured = timers[label].rates(algo.train())
                 if i >= warmup:
                     samples[label].append(measured)
     finally:
         ours.stop()
         stock.stop()
-    out: dict[str, Any] = {"algorithm": name}
+    out: dict[str, Any] = {"algorithm": name, "clock": clock}
     for label, rows in samples.items():
         out[f"{label}_sample_steps_per_s"] = statistics.median(r[0] for r in rows)
         out[f"{label}_learn_steps_per_s"] = statistics.median(r[1] for r in rows)
     out["sample_ratio"] = out["ours_sample_steps_per_s"] / out["stock_sample_steps_per_s"]
     out["learn_ratio"] = out["ours_learn_steps_per_s"] / out["stock_learn_steps_per_s"]
+    # Per-iteration ratios: ours against the stock iteration run right before it.
+    out["learn_ratio_by_iteration"] = [
+        round(o[1] / s[1], 3) for s, o in zip(samples["stock"], samples["ours"], strict=True)
+    ]
     return out
 
 
@@ -133,11 +185,18 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=2)
     parser.add_argument("--algos", nargs="+", default=["ppo", "sac"], choices=["ppo", "sac"])
     parser.add_argument("--json", action="store_true")
+    parser.add_argument(
+        "--clock",
+        choices=sorted(CLOCKS),
+        default="wall",
+        help="Time the sampling and update calls by wall clock or by this process's CPU "
+        "seconds (steadier on a shared machine).",
+    )
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
     logging.getLogger("ray.rllib").setLevel(logging.ERROR)
-    results = [measure(name, args.iterations, args.warmup) for name in args.algos]
+    results = [measure(name, args.iterations, args.warmup, args.clock) for name in args.algos]
     ray.shutdown()
     if args.json:
         logger.info(json.dumps({"machine": platform.node(), "results": results}, indent=2))
@@ -162,6 +221,9 @@ def main() -> None:
             r["stock_learn_steps_per_s"],
             r["ours_learn_steps_per_s"],
             r["learn_ratio"],
+        )
+        logger.info(
+            "%-5s learn ratio per iteration: %s", r["algorithm"], r["learn_ratio_by_iteration"]
         )
 
 

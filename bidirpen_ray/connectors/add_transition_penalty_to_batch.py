@@ -15,8 +15,9 @@ SAC-family configs replay from an ``EpisodeReplayBuffer`` (subclass) and this pi
   ρ), ``float32 [B]``, 0 where the env has no penalty wrapper. The reward column already holds
   r' = r − ρ·p, so this column is only logged (it proves the penalty reached the learner).
 
-Works for whole episodes as well (every step t of an episode of length T: start info t, end info
-t + 1). Placed before ``BatchIndividualItems``, where columns are still per-episode lists.
+It also writes ``IS_REVERSE`` (the start info's direction flag, §III.C; BidirSAC logs Q and the
+batch share per direction). Works for whole episodes as well (every step t of an episode of
+length T: start info t, end info t + 1). Placed after ``BatchIndividualItems``: see the class.
 """
 
 from __future__ import annotations
@@ -24,10 +25,14 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from ray.rllib.connectors.common import BatchIndividualItems
 from ray.rllib.connectors.connector_v2 import ConnectorV2
+from ray.rllib.core import DEFAULT_MODULE_ID
+from ray.rllib.core.columns import Columns
 from ray.rllib.utils.annotations import override
 
 from bidirpen_ray import info_keys
+from bidirpen_ray.connectors.add_info_column_to_batch import IS_REVERSE
 
 #: Batch column: A*_{s_t} of each transition's start state, ``bool [B, A]`` (named as its info).
 OPTIMAL_ACTIONS = info_keys.OPTIMAL_ACTIONS
@@ -40,7 +45,19 @@ STEP_PENALTY = "step_penalty"
 
 
 class AddTransitionPenaltyToBatch(ConnectorV2):
-    """Write ``OPTIMAL_ACTIONS`` (optional) and ``STEP_PENALTY`` for every replayed transition.
+    """Write ``STEP_PENALTY``, ``IS_REVERSE`` and (optional) ``OPTIMAL_ACTIONS`` /
+    ``REFERENCE_ACTION`` for every replayed transition, as finished batch columns.
+
+    Placed *after* ``BatchIndividualItems`` (:meth:`insert_into`): it reads every episode's
+    infos in one pass and writes each column as one array, instead of one
+    ``add_n_batch_items`` per episode and column that ``BatchIndividualItems`` then stitches
+    together -- for SAC's 256 one-transition episodes per update that per-episode path cost
+    about a quarter of the learner update (docs/benchmarks.md, "Penalty + bidirectional vs.
+    stock RLlib"). RLlib's own learner connector is per-episode Python too; this piece only
+    keeps ours off that path. Rows are in ``BatchIndividualItems``' order: episodes grouped by
+    id in order of first appearance (RLlib concatenates the rows of one id; in SAC's learner
+    pipeline ``AddObservationsFromEpisodesToBatch`` has made every id unique by then, so that
+    is the order of the episode list), checked against the batched rewards column.
 
     Args:
         input_observation_space: Passed to ``ConnectorV2``.
@@ -54,6 +71,8 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
         ValueError: at call time, when ``num_actions`` is set and a start info lacks
             ``optimal_actions`` or holds a mask of another length (the env does not implement
             the penalty info contract of :mod:`bidirpen_ray.info_keys`).
+        RuntimeError: at call time, when the episodes hold another number of rows than the
+            batch (the piece is not placed after ``BatchIndividualItems`` of these episodes).
     """
 
     def __init__(
@@ -69,6 +88,10 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
         self.num_actions = num_actions
         self.action_dim = action_dim
 
+    def insert_into(self, pipeline: Any) -> None:
+        """Insert this piece into a learner connector ``pipeline``, after its batching."""
+        pipeline.insert_after(BatchIndividualItems, self)
+
     @override(ConnectorV2)
     def __call__(
         self,
@@ -80,45 +103,44 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
         shared_data: dict[str, Any] | None = None,
         **kwargs: Any,
     ) -> Any:
+        by_id: dict[Any, list[Any]] = {}
         for episode in self.single_agent_episode_iterator(episodes, agents_that_stepped_only=False):
-            n = len(episode)
-            start_infos = episode.get_infos(slice(0, n))
-            end_infos = episode.get_infos(slice(1, n + 1))
-            penalties = np.asarray(
-                [float(info.get(info_keys.STEP_PENALTY, 0.0)) for info in end_infos],
-                dtype=np.float32,
+            by_id.setdefault(episode.id_, []).append(episode)
+        start_infos: list[dict[str, Any]] = []
+        end_infos: list[dict[str, Any]] = []
+        for group in by_id.values():
+            for episode in group:
+                n = len(episode)
+                infos = episode.get_infos(slice(0, n + 1))
+                start_infos.extend(infos[:n])
+                end_infos.extend(infos[1:])
+        columns = batch.get(DEFAULT_MODULE_ID, batch)
+        rewards = columns.get(Columns.REWARDS)
+        if not isinstance(rewards, np.ndarray) or len(start_infos) != len(rewards):
+            raise RuntimeError(
+                f"AddTransitionPenaltyToBatch: the episodes hold {len(start_infos)} transitions "
+                f"but the batch has no batched rewards column of that length (got "
+                f"{type(rewards).__name__}); insert the piece right after BatchIndividualItems"
             )
-            self.add_n_batch_items(
-                batch,
-                STEP_PENALTY,
-                items_to_add=penalties,
-                num_items=n,
-                single_agent_episode=episode,
+        rows = len(rewards)
+        columns[STEP_PENALTY] = np.fromiter(
+            (info.get(info_keys.STEP_PENALTY, 0.0) for info in end_infos), np.float32, rows
+        )
+        columns[IS_REVERSE] = np.fromiter(
+            (info.get(info_keys.IS_REVERSE, False) for info in start_infos), np.float32, rows
+        )
+        if self.num_actions is not None:
+            columns[OPTIMAL_ACTIONS] = stack_start_infos(
+                start_infos, OPTIMAL_ACTIONS, (self.num_actions,), bool, "A*_s from the env"
             )
-            if self.num_actions is not None:
-                self.add_n_batch_items(
-                    batch,
-                    OPTIMAL_ACTIONS,
-                    items_to_add=stack_start_infos(
-                        start_infos, OPTIMAL_ACTIONS, (self.num_actions,), bool, "A*_s from the env"
-                    ),
-                    num_items=n,
-                    single_agent_episode=episode,
-                )
-            if self.action_dim is not None:
-                self.add_n_batch_items(
-                    batch,
-                    REFERENCE_ACTION,
-                    items_to_add=stack_start_infos(
-                        start_infos,
-                        REFERENCE_ACTION,
-                        (self.action_dim,),
-                        np.float32,
-                        "a*_t from the demos (penalty on, a demo file)",
-                    ),
-                    num_items=n,
-                    single_agent_episode=episode,
-                )
+        if self.action_dim is not None:
+            columns[REFERENCE_ACTION] = stack_start_infos(
+                start_infos,
+                REFERENCE_ACTION,
+                (self.action_dim,),
+                np.float32,
+                "a*_t from the demos (penalty on, a demo file)",
+            )
         return batch
 
 

@@ -2,10 +2,10 @@
 
 Per update, top to bottom:
 
-1. (learner connector, inserted in :meth:`build`) ``add_direction_column()`` tags each replayed
-   transition with its episode's direction and ``AddTransitionPenaltyToBatch`` adds its stored
-   per-step penalty p and the optimal-action mask A*_s of its start state (both from the infos
-   the ``EpisodeReplayBuffer`` keeps).
+1. (learner connector, inserted in :meth:`build`) ``AddTransitionPenaltyToBatch`` tags each
+   replayed transition with its episode's direction and adds its stored per-step penalty p and
+   the optimal-action mask A*_s (or reference action a*) of its start state, all from the infos
+   the ``EpisodeReplayBuffer`` keeps, as finished columns after RLlib's batching.
 2. RLlib's SAC loss: the critic regresses on ``y_t = r'_t + γ^n E_{a'∼π}[Q_targ(s', a') −
    α log π(a'|s')]``, where r' = r − ρ·p was shaped on the EnvRunner (the "adjusted reward" of
    §VI.E), and the actor minimises ``E_s Σ_a π(a|s) (α log π(a|s) − min(Q_1, Q_2)(s, a))``.
@@ -25,7 +25,6 @@ import numpy as np
 import torch
 from ray.rllib.algorithms.sac.sac_learner import ACTION_PROBS, QF_PREDS
 from ray.rllib.algorithms.sac.torch.sac_torch_learner import SACTorchLearner
-from ray.rllib.connectors.learner import BatchIndividualItems
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.learner.learner import POLICY_LOSS_KEY
@@ -41,7 +40,7 @@ from bidirpen_ray.algorithms.bidir_sac.policy_penalty import (
 )
 from bidirpen_ray.algorithms.local_learner import limit_local_torch_threads
 from bidirpen_ray.config.learner import learner_spec
-from bidirpen_ray.connectors.add_info_column_to_batch import IS_REVERSE, add_direction_column
+from bidirpen_ray.connectors.add_info_column_to_batch import IS_REVERSE
 from bidirpen_ray.connectors.add_transition_penalty_to_batch import (
     OPTIMAL_ACTIONS,
     REFERENCE_ACTION,
@@ -93,11 +92,9 @@ class BidirSACTorchLearner(SACTorchLearner):
             )
         )
         if self._learner_connector is not None:
-            for piece in (
-                add_direction_column(),
-                AddTransitionPenaltyToBatch(num_actions=num_actions, action_dim=action_dim),
-            ):
-                self._learner_connector.insert_before(BatchIndividualItems, piece)
+            AddTransitionPenaltyToBatch(num_actions=num_actions, action_dim=action_dim).insert_into(
+                self._learner_connector
+            )
         logger.debug(
             "BidirSAC learner: penalty %s, policy term %s",
             "on" if self.penalty else "off",
