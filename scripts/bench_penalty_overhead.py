@@ -121,6 +121,8 @@ class CallSeconds:
         self.clock = clock
         self.sample = 0.0
         self.learn = 0.0
+        self.sampled = 0
+        self.trained = 0
         self._wrap(algo.env_runner, "sample", "sample")
         self._wrap(algo.learner_group, "update", "learn")
 
@@ -136,13 +138,18 @@ class CallSeconds:
 
         setattr(owner, method, timed)
 
-    def rates(self, result: dict[str, Any]) -> tuple[float, float]:
-        """(env steps / s of sampling, env steps trained / s of learner update) of the
-        iteration ``result`` reports; then starts the next iteration's sums."""
-        sampled = result["env_runners"]["num_env_steps_sampled"]
-        trained = result["learners"]["__all_modules__"].get("num_env_steps_trained", sampled)
-        out = (sampled / self.sample, trained / self.learn)
+    def rates(self, result: dict[str, Any]) -> tuple[float, float] | None:
+        """(env steps / s of sampling, env steps trained / s of learner update) since the last
+        rates, or None (sums kept) while no update has run since: an iteration under load can
+        end on time before SAC's first update, and then reports no learner results."""
+        self.sampled += result["env_runners"]["num_env_steps_sampled"]
+        learners = result.get("learners", {}).get("__all_modules__", {})
+        self.trained += learners.get("num_env_steps_trained", 0)
+        if self.trained == 0 or self.learn == 0.0:
+            return None
+        out = (self.sampled / self.sample, self.trained / self.learn)
         self.sample = self.learn = 0.0
+        self.sampled = self.trained = 0
         return out
 
 
@@ -161,7 +168,7 @@ def measure(name: str, iterations: int, warmup: int, clock: str = "wall") -> dic
         for i in range(warmup + iterations):
             for label, algo in (("stock", stock), ("ours", ours)):
                 measured = timers[label].rates(algo.train())
-                if i >= warmup:
+                if i >= warmup and measured is not None:
                     samples[label].append(measured)
     finally:
         ours.stop()
@@ -174,7 +181,7 @@ def measure(name: str, iterations: int, warmup: int, clock: str = "wall") -> dic
     out["learn_ratio"] = out["ours_learn_steps_per_s"] / out["stock_learn_steps_per_s"]
     # Per-iteration ratios: ours against the stock iteration run right before it.
     out["learn_ratio_by_iteration"] = [
-        round(o[1] / s[1], 3) for s, o in zip(samples["stock"], samples["ours"], strict=True)
+        round(o[1] / s[1], 3) for s, o in zip(samples["stock"], samples["ours"], strict=False)
     ]
     return out
 
