@@ -164,12 +164,20 @@ def measure(name: str, iterations: int, warmup: int, clock: str = "wall") -> dic
         for label, algo in (("stock", stock), ("ours", ours))
     }
     samples: dict[str, list[tuple[float, float]]] = {"stock": [], "ours": []}
+    pairs: list[float] = []  # ours / stock learn rate of the iterations that measured both
     try:
         for i in range(warmup + iterations):
-            for label, algo in (("stock", stock), ("ours", ours)):
-                measured = timers[label].rates(algo.train())
-                if i >= warmup and measured is not None:
-                    samples[label].append(measured)
+            measured = {
+                label: timers[label].rates(algo.train())
+                for label, algo in (("stock", stock), ("ours", ours))
+            }
+            if i < warmup:
+                continue
+            for label, rate in measured.items():
+                if rate is not None:
+                    samples[label].append(rate)
+            if measured["stock"] is not None and measured["ours"] is not None:
+                pairs.append(round(measured["ours"][1] / measured["stock"][1], 3))
     finally:
         ours.stop()
         stock.stop()
@@ -179,10 +187,8 @@ def measure(name: str, iterations: int, warmup: int, clock: str = "wall") -> dic
         out[f"{label}_learn_steps_per_s"] = statistics.median(r[1] for r in rows)
     out["sample_ratio"] = out["ours_sample_steps_per_s"] / out["stock_sample_steps_per_s"]
     out["learn_ratio"] = out["ours_learn_steps_per_s"] / out["stock_learn_steps_per_s"]
-    # Per-iteration ratios: ours against the stock iteration run right before it.
-    out["learn_ratio_by_iteration"] = [
-        round(o[1] / s[1], 3) for s, o in zip(samples["stock"], samples["ours"], strict=False)
-    ]
+    # Ours against the stock iteration run right before it (iterations where both updated).
+    out["learn_ratio_by_iteration"] = pairs
     return out
 
 

@@ -94,19 +94,23 @@ class AddInfoColumnToBatch(ConnectorV2):
         shared_data: dict[str, Any] | None = None,
         **kwargs: Any,
     ) -> Any:
-        key, missing, offset = self.info_key, self.missing, _INFO_OFFSET[self.step_info]
+        offset = _INFO_OFFSET[self.step_info]
         for episode in self.single_agent_episode_iterator(episodes, agents_that_stepped_only=False):
             n = len(episode)
-            infos = episode.get_infos(slice(offset, n + offset))
-            values = [info.get(key, missing) for info in infos]
             self.add_n_batch_items(
                 batch,
                 self.column,
-                items_to_add=np.asarray(values, dtype=self.dtype),
+                items_to_add=self.values(episode.get_infos(slice(offset, n + offset))),
                 num_items=n,
                 single_agent_episode=episode,
             )
         return batch
+
+    def values(self, infos: list[dict[str, Any]]) -> np.ndarray:
+        """``info[info_key]`` (``missing`` where absent) of each of ``infos``, as the column's
+        dtype; also what :class:`~bidirpen_ray.connectors.add_transition_penalty_to_batch.
+        AddTransitionPenaltyToBatch` writes for the direction after RLlib's batching."""
+        return np.asarray([info.get(self.info_key, self.missing) for info in infos], self.dtype)
 
 
 def add_direction_column() -> AddInfoColumnToBatch:

@@ -32,7 +32,7 @@ from ray.rllib.core.columns import Columns
 from ray.rllib.utils.annotations import override
 
 from bidirpen_ray import info_keys
-from bidirpen_ray.connectors.add_info_column_to_batch import IS_REVERSE
+from bidirpen_ray.connectors.add_info_column_to_batch import IS_REVERSE, add_direction_column
 
 #: Batch column: A*_{s_t} of each transition's start state, ``bool [B, A]`` (named as its info).
 OPTIMAL_ACTIONS = info_keys.OPTIMAL_ACTIONS
@@ -42,6 +42,8 @@ REFERENCE_ACTION = info_keys.REFERENCE_ACTION
 #: from the info :data:`~bidirpen_ray.info_keys.STEP_PENALTY` that
 #: :class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper` writes.
 STEP_PENALTY = "step_penalty"
+#: The direction column's reader (the same key, dtype and default as PPO's per-episode piece).
+_DIRECTION = add_direction_column()
 
 
 class AddTransitionPenaltyToBatch(ConnectorV2):
@@ -126,9 +128,7 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
         columns[STEP_PENALTY] = np.fromiter(
             (info.get(info_keys.STEP_PENALTY, 0.0) for info in end_infos), np.float32, rows
         )
-        columns[IS_REVERSE] = np.fromiter(
-            (info.get(info_keys.IS_REVERSE, False) for info in start_infos), np.float32, rows
-        )
+        columns[IS_REVERSE] = _DIRECTION.values(start_infos)
         if self.num_actions is not None:
             columns[OPTIMAL_ACTIONS] = stack_start_infos(
                 start_infos, OPTIMAL_ACTIONS, (self.num_actions,), bool, "A*_s from the env"
