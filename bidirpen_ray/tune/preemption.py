@@ -7,9 +7,11 @@ trainable to checkpoint first, so every trial would lose the iterations since it
 checkpoint. :class:`PreemptionGuard` adds that step and nothing else (the stop itself stays Tune's):
 
 * **SIGUSR1** writes a request file beside the experiment folder (shared storage, so trials on
-  every node see it). Each trial polls it after every iteration (:func:`checkpoint_requested`) and
-  reports a checkpoint once per request. When every trial that was running has checkpointed, or
-  ``grace_s`` has passed, the guard calls Tune's own handler, which stops the run.
+  every node see it). Each trial polls it after every iteration (:func:`checkpoint_requested`),
+  reports a checkpoint once per request and then holds (:func:`hold_until_stopped`): an iteration
+  trained after that checkpoint would be recorded by Tune, lost by the stop and recorded again
+  after the resume. When every trial that was running has checkpointed, or ``grace_s`` has passed,
+  the guard calls Tune's own handler, which stops the run.
 * **SIGTERM** does not wait (Slurm sends SIGKILL ``KillWait`` seconds later): it calls Tune's
   handler at once. Finished trials lose nothing either way: each writes its final result before it
   reports (``trainable.FINAL_RESULTS_KEY``) and a restored run replays it.
@@ -56,6 +58,39 @@ def request_id(path: Path) -> str | None:
         return str(json.loads(path.read_text())["id"])
     except (OSError, ValueError, KeyError):
         return None
+
+
+def _request_grace_s(path: Path) -> float | None:
+    try:
+        return float(json.loads(path.read_text())["grace_s"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def hold_until_stopped(
+    path: Path, answered_id: str, margin_s: float = 30.0, poll_s: float = 0.5
+) -> float:
+    """Block a trial that has answered request ``answered_id`` until the job stops it.
+
+    Tune ends the trial's process when the guard hands over to its stop, so this normally never
+    returns. It does return (and the trial trains on) if the request at ``path`` is replaced or
+    withdrawn, or if the job has not stopped ``margin_s`` after the request's grace period: a stop
+    that never came must not hang the trial for good. Returns the seconds held.
+    """
+    started = time.monotonic()
+    limit = (_request_grace_s(path) or 0.0) + margin_s
+    while request_id(path) == answered_id:
+        held = time.monotonic() - started
+        if held > limit:
+            logger.warning(
+                "checkpointed for request %s, but the job has not stopped after %.0f s; "
+                "training on",
+                answered_id,
+                held,
+            )
+            break
+        time.sleep(poll_s)
+    return time.monotonic() - started
 
 
 def checkpoint_requested(path: Path | None, answered: set[str]) -> bool:
@@ -129,7 +164,9 @@ class PreemptionGuard(tune.Callback):
         )
         tmp = self.request_file.with_suffix(".tmp")
         tmp.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(json.dumps({"id": f"{os.getpid()}-{time.time():.6f}", "signal": name}))
+        new_id = f"{os.getpid()}-{time.time():.6f}"
+        request = {"id": new_id, "signal": name, "grace_s": self.grace_s}
+        tmp.write_text(json.dumps(request))
         tmp.replace(self.request_file)
 
     def _stop(self) -> None:

@@ -41,7 +41,12 @@ from bidirpen_ray.training import (
     samples_env_steps,
 )
 from bidirpen_ray.tune.continuation import source_checkpoint
-from bidirpen_ray.tune.preemption import REQUEST_KEY, checkpoint_requested
+from bidirpen_ray.tune.preemption import (
+    REQUEST_KEY,
+    checkpoint_requested,
+    hold_until_stopped,
+    request_id,
+)
 from bidirpen_ray.tune.search_space import experiment_for
 
 logger = logging.getLogger(__name__)
@@ -242,5 +247,11 @@ def run_trial(config: dict[str, Any]) -> None:
                 or values[metrics.PREEMPTION_CHECKPOINT]
             ):
                 _report_with_checkpoint(run, values, final_file if report.last else None)
+                if values[metrics.PREEMPTION_CHECKPOINT] and request is not None:
+                    # Train no further: Tune would record that iteration, the stop would lose
+                    # it, and the resumed trial would record it a second time.
+                    answered_id = request_id(request)
+                    if answered_id is not None:
+                        hold_until_stopped(request, answered_id)
             else:
                 tune.report(values)

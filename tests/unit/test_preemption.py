@@ -4,10 +4,12 @@ records with the two fields the guard reads."""
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import pickle
 import signal
+import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -16,7 +18,12 @@ from typing import Any
 
 import pytest
 
-from bidirpen_ray.tune.preemption import PreemptionGuard, checkpoint_requested, request_id
+from bidirpen_ray.tune.preemption import (
+    PreemptionGuard,
+    checkpoint_requested,
+    hold_until_stopped,
+    request_id,
+)
 
 
 @dataclass
@@ -158,3 +165,34 @@ def test_a_second_usr1_during_the_first_makes_no_second_request(
     assert final is not None
     # A trial polling meanwhile would have seen one request id only.
     assert all(x in (None, final) for x in seen), seen
+
+
+def test_a_trial_that_checkpointed_holds_while_its_request_stands(tmp_path: Path) -> None:
+    request = tmp_path / "checkpoint_request.json"
+    request.write_text('{"id": "1", "signal": "SIGUSR1", "grace_s": 60}')
+    timer = threading.Timer(0.6, lambda: request.write_text('{"id": "2", "signal": "SIGUSR1"}'))
+    timer.start()
+    try:
+        held = hold_until_stopped(request, "1", poll_s=0.05)
+    finally:
+        timer.cancel()
+    assert held >= 0.5, "it trained on while the request it answered was pending"
+    assert held < 30, "a replaced request releases it"
+
+
+def test_a_held_trial_trains_on_when_no_stop_comes(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    request = tmp_path / "checkpoint_request.json"
+    request.write_text('{"id": "1", "signal": "SIGUSR1", "grace_s": 0.2}')
+    with caplog.at_level(logging.WARNING, logger="bidirpen_ray.tune.preemption"):
+        held = hold_until_stopped(request, "1", margin_s=0.2, poll_s=0.05)
+    assert 0.4 <= held < 30
+    assert "has not stopped" in caplog.text
+    assert hold_until_stopped(tmp_path / "none.json", "1") < 1, "no request: no hold"
+
+
+def test_the_request_carries_the_grace_period(tmp_path: Path, tune_stops: list[int]) -> None:
+    guard = _guard(tmp_path, grace_s=42.0)
+    os.kill(os.getpid(), signal.SIGUSR1)
+    assert json.loads(guard.request_file.read_text())["grace_s"] == 42.0
