@@ -70,3 +70,28 @@ def test_sequences_fall_back_to_rllib(buffer: TransitionReplayBuffer) -> None:
     assert sampled
     # RLlib's sequences: batch_length_T = 2 steps, 1 where a sequence hits its episode's end.
     assert all(1 <= len(item) <= 2 for item in sampled), [len(item) for item in sampled]
+
+
+def _drawn_steps(buf: TransitionReplayBuffer, n: int = 50) -> list[tuple[float, int]]:
+    sampled = buf.sample(num_items=n, n_step=1, gamma=GAMMA, sample_episodes=True)
+    return [(item.get_infos(0)["offset"], item.get_infos(0)["t"]) for item in sampled]
+
+
+def _filled(seed: int | None) -> TransitionReplayBuffer:
+    buf = TransitionReplayBuffer(capacity=1000, seed=seed)
+    buf.add([make_episode(5, terminated=True, offset=0.0)])
+    buf.add([make_episode(4, terminated=False, offset=100.0)])
+    return buf
+
+
+def test_a_seeded_buffer_draws_the_same_transitions() -> None:
+    assert _drawn_steps(_filled(3)) == _drawn_steps(_filled(3))
+    assert _drawn_steps(_filled(3)) != _drawn_steps(_filled(4))
+
+
+def test_the_state_carries_the_sampling_generator() -> None:
+    original = _filled(3)
+    _drawn_steps(original)  # advance the generator
+    restored = TransitionReplayBuffer(capacity=1000, seed=99)
+    restored.set_state(original.get_state())
+    assert _drawn_steps(restored) == _drawn_steps(original)

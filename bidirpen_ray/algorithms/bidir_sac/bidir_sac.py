@@ -66,6 +66,12 @@ class BidirSACConfig(SACConfig):
 
     def __init__(self, algo_class: type | None = None) -> None:
         super().__init__(algo_class=algo_class or BidirSAC)
+        # An iteration ends after 100 sampled env steps, not after SAC's default of at least
+        # one second as well: a wall-clock bound moves the iteration boundaries (where the
+        # curriculum syncs and the env-step stop is checked) with the machine's load, so a
+        # seeded run did not repeat.
+        self.min_time_s_per_iteration = None
+        self.min_sample_timesteps_per_iteration = 100
         self.policy_penalty = True
         self.fast_transition_sampling = True
         self.replay_buffer_config = {"type": "EpisodeReplayBuffer", "capacity": 100_000}
@@ -147,7 +153,7 @@ class BidirSAC(SAC):
             and buffer_config.get("type") == EPISODE_REPLAY_BUFFER
         ):
             return make_transition_buffer(
-                buffer_config, self.config.metrics_num_episodes_for_smoothing
+                buffer_config, self.config.metrics_num_episodes_for_smoothing, self.config.seed
             )
         return super()._create_local_replay_buffer_if_necessary(config)
 
@@ -191,9 +197,13 @@ class BidirSAC(SAC):
 
 
 def make_transition_buffer(
-    buffer_config: dict[str, Any], metrics_num_episodes_for_smoothing: int
+    buffer_config: dict[str, Any],
+    metrics_num_episodes_for_smoothing: int,
+    seed: int | None = None,
 ) -> TransitionReplayBuffer:
-    """The :class:`TransitionReplayBuffer` an ``EpisodeReplayBuffer`` config describes."""
+    """The :class:`TransitionReplayBuffer` an ``EpisodeReplayBuffer`` config describes, its
+    sampling seeded with the algorithm's ``seed``."""
     kwargs = {key: value for key, value in buffer_config.items() if key != "type"}
     kwargs["metrics_num_episodes_for_smoothing"] = metrics_num_episodes_for_smoothing
+    kwargs.setdefault("seed", seed)
     return TransitionReplayBuffer(**kwargs)

@@ -11,21 +11,46 @@ drops the infos. :class:`TransitionReplayBuffer` builds them directly *with* bot
 
 Differences from ``EpisodeReplayBuffer``: a transition that reaches the episode's end before n
 steps carries its true step count in ``n_step`` (so a truncated one bootstraps with γ^k, not
-γ^n), and the sampled episodes carry no observation/action spaces.
+γ^n), the sampled episodes carry no observation/action spaces, and the sampling generator is
+seeded (``seed``; RLlib 2.60 draws it from OS entropy, so a seeded SAC run did not repeat) and
+kept in the buffer's state, so a resumed trial draws what the uninterrupted one would.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 from ray.rllib.core import DEFAULT_AGENT_ID, DEFAULT_MODULE_ID
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.replay_buffers.episode_replay_buffer import EpisodeReplayBuffer
 
+#: Key of the sampling generator's state in :meth:`TransitionReplayBuffer.get_state`.
+RNG_STATE = "bidirpen_rng_state"
+
 
 class TransitionReplayBuffer(EpisodeReplayBuffer):
-    """``EpisodeReplayBuffer`` with a fast path for uniform n-step transition sampling."""
+    """``EpisodeReplayBuffer`` with a fast path for uniform n-step transition sampling.
+
+    Args:
+        seed: Seeds the generator that picks the transitions (``None``: OS entropy, RLlib's
+            behaviour). Other arguments: ``EpisodeReplayBuffer``'s.
+    """
+
+    def __init__(self, *args: Any, seed: int | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.rng = np.random.default_rng(seed)
+
+    @override(EpisodeReplayBuffer)
+    def get_state(self) -> dict[str, Any]:
+        return {**super().get_state(), RNG_STATE: self.rng.bit_generator.state}
+
+    @override(EpisodeReplayBuffer)
+    def set_state(self, state: dict[str, Any]) -> None:
+        super().set_state(state)
+        if RNG_STATE in state:  # checkpoints written before the generator was kept lack it
+            self.rng.bit_generator.state = state[RNG_STATE]
 
     @override(EpisodeReplayBuffer)
     def _sample_episodes(
