@@ -72,8 +72,9 @@ def stock_config(exp: ExperimentConfig) -> Any:
             clip_param=algo.clip_param,
         )
     else:
-        from bidirpen_ray.algorithms.bidir_sac.builder import sac_model_config
+        from bidirpen_ray.algorithms.bidir_sac.builder import bidir_sac_config, sac_model_config
 
+        ours_config = bidir_sac_config(exp)
         model = sac_model_config(exp)
         sac = algo.sac
         config = SACConfig().training(
@@ -89,6 +90,12 @@ def stock_config(exp: ExperimentConfig) -> Any:
                 "type": "PrioritizedEpisodeReplayBuffer",
                 "capacity": sac.replay_capacity,
             },
+        )
+        # Iterations of the same length as BidirSAC's (100 env steps, no 1-s bound), so the
+        # alternating train() calls share the machine's load alike.
+        config.reporting(
+            min_time_s_per_iteration=ours_config.min_time_s_per_iteration,
+            min_sample_timesteps_per_iteration=ours_config.min_sample_timesteps_per_iteration,
         )
     return (
         config.environment(RLLIB_ENV_NAME, env_config=env_config_for(baseline))
