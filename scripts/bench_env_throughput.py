@@ -17,6 +17,16 @@ hit every layer alike:
 Plus demo generation by motion planning (demos per minute, planning + recording).
 Targets: curriculum wrapper + RLlib sampling ≥ 85 % of the raw rate per core (issues #4, #17).
 
+A second measure, for the rows that sample in this process: the **simulator share**, the part of
+each measurement's time spent inside ManiSkill's own CPU stack (``CPUGymWrapper.step`` /
+``reset``, the calls the ``raw`` row makes), timed per call in the same steps. The ratio of rates
+compares rows that step different episodes (uniform random actions against the policy's
+samples, forward against reverse starts), whose simulator cost differs by contacts; the share
+divides the same steps' simulator time by their total, so it is what the row would keep of a
+raw loop doing exactly its simulation. Everything outside those calls counts as overhead: our
+adapter and curriculum (demo-state restores included), RLlib's connectors, forward pass and
+episodes. The ``raw`` row's own share shows the cost of its loop.
+
 Usage:
     python scripts/bench_env_throughput.py [--steps 3000] [--rounds 3] [--demos 5]
         [--layouts 0x1,0x4,0x8,2x4] [--paths rllib,lean]
@@ -52,8 +62,9 @@ CONTROL_MODE = "pd_joint_delta_pos"
 CLOCKS: dict[str, Callable[[], float]] = {"wall": time.perf_counter, "cpu": time.process_time}
 
 
-def _run_random(env: Any, steps: int, seed: int, clock: Callable[[], float]) -> float:
-    """Steps per second of ``steps`` random-action steps, resetting at episode ends."""
+def _run_random(env: Any, steps: int, seed: int, clock: Callable[[], float]) -> tuple[float, float]:
+    """Steps per second of ``steps`` random-action steps, resetting at episode ends, and the
+    measurement's seconds."""
     rng = np.random.default_rng(seed)
     low, high = env.action_space.low, env.action_space.high
     env.reset(seed=seed)
@@ -62,7 +73,8 @@ def _run_random(env: Any, steps: int, seed: int, clock: Callable[[], float]) -> 
         _, _, terminated, truncated, _ = env.step(rng.uniform(low, high).astype(np.float32))
         if terminated or truncated:
             env.reset()
-    return steps / (clock() - tick)
+    seconds = clock() - tick
+    return steps / seconds, seconds
 
 
 def make_raw() -> Any:
@@ -79,6 +91,52 @@ def make_raw() -> Any:
         render_backend="cpu",
     )
     return CPUGymWrapper(env)
+
+
+class SimulatorClock:
+    """Seconds spent inside ManiSkill's ``CPUGymWrapper.step`` / ``reset`` of wrapped envs."""
+
+    def __init__(self, clock: Callable[[], float]) -> None:
+        self.clock = clock
+        self.seconds = 0.0
+
+    def wrap(self, env: Any) -> Any:
+        """``env`` (a ``CPUGymWrapper``) with its ``step`` and ``reset`` timed into this clock."""
+        clock, timer = self.clock, self
+
+        def timed(method: Callable[..., Any]) -> Callable[..., Any]:
+            def call(*args: Any, **kwargs: Any) -> Any:
+                tick = clock()
+                try:
+                    return method(*args, **kwargs)
+                finally:
+                    timer.seconds += clock() - tick
+
+            return call
+
+        env.step = timed(env.step)
+        env.reset = timed(env.reset)
+        return env
+
+    def take(self) -> float:
+        """The seconds counted since the last call."""
+        seconds, self.seconds = self.seconds, 0.0
+        return seconds
+
+
+def attach_simulator_clock(algo: Any, clock: SimulatorClock) -> int:
+    """Time the ManiSkill stack of every sub-env of ``algo``'s local EnvRunner (per-env path:
+    each sub-env's :class:`~bidirpen_ray.envs.maniskill.ManiSkillEnv` holds a
+    ``CPUGymWrapper`` as ``_env``). Returns the number of sub-envs timed."""
+    from bidirpen_ray.envs.maniskill import ManiSkillEnv
+
+    timed = 0
+    for sub_env in getattr(algo.env_runner.env.unwrapped, "envs", []):
+        adapter = sub_env.unwrapped
+        if isinstance(adapter, ManiSkillEnv):
+            clock.wrap(adapter._env)
+            timed += 1
+    return timed
 
 
 def make_adapter() -> Any:
@@ -129,15 +187,14 @@ def build_sampler(demos: Path, runners: int, envs: int, path: str) -> Any:
             "tracking.enabled=false",
         ],
     )
-    algo = build_algorithm_config(exp).build_algo()
-    sample_steps(algo, runners, 200)
-    return algo
+    return build_algorithm_config(exp).build_algo()
 
 
 def sample_steps(
     algo: Any, runners: int, steps: int, clock: Callable[[], float] = time.perf_counter
-) -> float:
-    """Env steps per second of one ``EnvRunner.sample`` of ``steps`` (summed over runners)."""
+) -> tuple[float, float]:
+    """Env steps per second of one ``EnvRunner.sample`` of ``steps`` (summed over runners), and
+    the measurement's seconds."""
     tick = clock()
     if runners == 0:
         count = sum(len(e) for e in algo.env_runner.sample(num_timesteps=steps))
@@ -149,7 +206,8 @@ def sample_steps(
                 local_env_runner=False,
             )
         )
-    return count / (clock() - tick)
+    seconds = clock() - tick
+    return count / seconds, seconds
 
 
 def main() -> None:
@@ -199,21 +257,44 @@ def main() -> None:
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, logging_level="ERROR")
         logging.getLogger("ray.rllib").setLevel(logging.ERROR)
         envs = {"raw": make_raw(), "adapter": make_adapter(), "curriculum": make_curriculum(demos)}
+        sim_clocks = {name: SimulatorClock(clock) for name in envs}
+        sim_clocks["raw"].wrap(envs["raw"])
+        sim_clocks["adapter"].wrap(envs["adapter"]._env)
+        sim_clocks["curriculum"].wrap(envs["curriculum"].unwrapped._env)
         samplers = {
             f"{path}_{runners}x{count}": (runners, build_sampler(demos, runners, count, path))
             for runners, count in layouts
             for path in args.paths.split(",")
         }
+        envs_per_runner = {
+            f"{path}_{runners}x{count}": count
+            for runners, count in layouts
+            for path in args.paths.split(",")
+        }
+        for name, (runners, algo) in samplers.items():
+            if runners == 0:
+                sim_clocks[name] = SimulatorClock(clock)
+                if attach_simulator_clock(algo, sim_clocks[name]) != envs_per_runner[name]:
+                    raise RuntimeError(f"{name}: not every sub-env's ManiSkill stack was timed")
+            sample_steps(algo, runners, 200)  # warm-up
         rates: dict[str, list[float]] = {name: [] for name in [*envs, *samplers]}
+        shares: dict[str, list[float]] = {name: [] for name in sim_clocks}
         for env in envs.values():
-            _run_random(env, 200, seed=1000, clock=clock)  # warm-up, as build_sampler does
+            _run_random(env, 200, seed=1000, clock=clock)  # warm-up, as for the samplers
+        for sim_clock in sim_clocks.values():
+            sim_clock.take()
         try:
             # Every round measures every row once, so load changes hit them alike.
             for r in range(args.rounds):
                 for name, env in envs.items():
-                    rates[name].append(_run_random(env, args.steps, seed=r, clock=clock))
+                    rate, seconds = _run_random(env, args.steps, seed=r, clock=clock)
+                    rates[name].append(rate)
+                    shares[name].append(sim_clocks[name].take() / seconds)
                 for name, (runners, algo) in samplers.items():
-                    rates[name].append(sample_steps(algo, runners, args.steps, clock))
+                    rate, seconds = sample_steps(algo, runners, args.steps, clock)
+                    rates[name].append(rate)
+                    if name in sim_clocks:
+                        shares[name].append(sim_clocks[name].take() / seconds)
         finally:
             for env in envs.values():
                 env.close()
@@ -249,6 +330,8 @@ def main() -> None:
         "steps_per_s_by_round": {k: [round(x, 1) for x in v] for k, v in rates.items()},
         "ratio_to_raw_per_core": {name: round(per_core(name), 3) for name in medians},
         "median_of_round_ratios_per_core": {name: round(v, 3) for name, v in paired.items()},
+        "simulator_share": {name: round(statistics.median(v), 3) for name, v in shares.items()},
+        "simulator_share_by_round": {k: [round(x, 3) for x in v] for k, v in shares.items()},
         "demo_generation": {
             "demos": len(report.saved_seeds),
             "failed_plans": len(report.failed_seeds),
@@ -260,14 +343,29 @@ def main() -> None:
             ),
         },
     }
-    logger.info("%-12s %12s %14s %18s", "layer", "steps/s", "ratio to raw", "per-round ratio")
+    logger.info(
+        "%-12s %12s %14s %18s %16s",
+        "layer",
+        "steps/s",
+        "ratio to raw",
+        "per-round ratio",
+        "simulator share",
+    )
     for name, value in medians.items():
+        share = result["simulator_share"].get(name)
         logger.info(
-            "%-12s %12.1f %13.1f%% %17.1f%%", name, value, 100 * per_core(name), 100 * paired[name]
+            "%-12s %12.1f %13.1f%% %17.1f%% %16s",
+            name,
+            value,
+            100 * per_core(name),
+            100 * paired[name],
+            "-" if share is None else f"{100 * share:.1f}%",
         )
     logger.info(
         "(PATH_RxE: connector path, R remote EnvRunners (0: in this process) x E envs each, "
-        "steps/s summed; ratio per core: of the medians, and the median of each round's ratio)"
+        "steps/s summed; ratio per core: of the medians, and the median of each round's ratio; "
+        "simulator share: median over rounds of the time inside ManiSkill's CPUGymWrapper "
+        "step/reset over the measurement's time, same steps)"
     )
     gen = result["demo_generation"]
     logger.info(
