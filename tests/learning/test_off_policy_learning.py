@@ -14,7 +14,9 @@ Earlier, on an AMD EPYC VM: 1.00, 0.95, 1.00, 1.00, 1.00 (seeds 0-4) at 4,000 st
 fresh-clone CI run got 0.84 for seed 0 at 4,000 steps (seed 0 did not repeat run to run there).
 With reverse starts from the curriculum wrapper (RFCL over the BFS demos, issue 12; `bidirpen
 train --algo sac --variant penalty_bidirectional --seed s`, 2-core dev VM): seeds 0-2 gave 1.00
-each at 4,000 steps.
+each at 4,000 steps. Since a seeded run repeats on one machine (seeded replay, 100-step
+iterations; commit 274ba3f), the test passed on that code in a fresh clone (AMD EPYC, 172 s); the
+per-seed rates were not printed.
 """
 
 from __future__ import annotations
