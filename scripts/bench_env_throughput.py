@@ -266,15 +266,11 @@ def main() -> None:
             for runners, count in layouts
             for path in args.paths.split(",")
         }
-        envs_per_runner = {
-            f"{path}_{runners}x{count}": count
-            for runners, count in layouts
-            for path in args.paths.split(",")
-        }
         for name, (runners, algo) in samplers.items():
             if runners == 0:
                 sim_clocks[name] = SimulatorClock(clock)
-                if attach_simulator_clock(algo, sim_clocks[name]) != envs_per_runner[name]:
+                timed = attach_simulator_clock(algo, sim_clocks[name])
+                if timed != algo.config.num_envs_per_env_runner:
                     raise RuntimeError(f"{name}: not every sub-env's ManiSkill stack was timed")
             sample_steps(algo, runners, 200)  # warm-up
         rates: dict[str, list[float]] = {name: [] for name in [*envs, *samplers]}

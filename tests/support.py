@@ -269,3 +269,31 @@ def train_success_over_seeds(
         assert int(match.group(2)) == episodes, (seed, match.group(0))
         results[seed] = TrainResult(float(match.group(1)), float(match.group(3)))
     return results
+
+
+#: What :func:`seeded_run` returns: env steps after each iteration, and the learned weights.
+RunRecord = tuple[list[int], dict[str, Any]]
+
+
+def seeded_run(exp: Any) -> RunRecord:
+    """One training run of ``exp`` (an ``ExperimentConfig``): env steps after each iteration, and
+    the default module's learned weights as arrays -- what two runs of one seed must share."""
+    import numpy as np
+    from ray.rllib.core import DEFAULT_MODULE_ID
+
+    from bidirpen_ray.training import TrainingRun
+
+    with TrainingRun(exp) as run:
+        steps = [report.env_steps for report in run.iterations()]
+        weights = run.algorithm.learner_group.get_weights()[DEFAULT_MODULE_ID]
+    return steps, {key: np.asarray(value) for key, value in weights.items()}
+
+
+def assert_same_run(first: RunRecord, second: RunRecord) -> None:
+    """Two :func:`seeded_run` results are identical: iterations and every weight."""
+    import numpy as np
+
+    assert second[0] == first[0]
+    assert second[1].keys() == first[1].keys()
+    for key, value in first[1].items():
+        np.testing.assert_array_equal(second[1][key], value, err_msg=key)

@@ -52,19 +52,18 @@ def request_path(experiment_dir: Path) -> Path:
     return experiment_dir.parent / f"{experiment_dir.name}{REQUEST_SUFFIX}"
 
 
+def _read_request(path: Path) -> dict[str, Any] | None:
+    try:
+        request = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return request if isinstance(request, dict) and "id" in request else None
+
+
 def request_id(path: Path) -> str | None:
     """The id of the pending checkpoint request at ``path`` (``None`` when there is none)."""
-    try:
-        return str(json.loads(path.read_text())["id"])
-    except (OSError, ValueError, KeyError):
-        return None
-
-
-def _request_grace_s(path: Path) -> float | None:
-    try:
-        return float(json.loads(path.read_text())["grace_s"])
-    except (OSError, ValueError, KeyError, TypeError):
-        return None
+    request = _read_request(path)
+    return None if request is None else str(request["id"])
 
 
 def hold_until_stopped(
@@ -78,7 +77,8 @@ def hold_until_stopped(
     that never came must not hang the trial for good. Returns the seconds held.
     """
     started = time.monotonic()
-    limit = (_request_grace_s(path) or 0.0) + margin_s
+    request = _read_request(path) or {}
+    limit = float(request.get("grace_s", 0.0)) + margin_s
     while request_id(path) == answered_id:
         held = time.monotonic() - started
         if held > limit:
@@ -93,18 +93,17 @@ def hold_until_stopped(
     return time.monotonic() - started
 
 
-def checkpoint_requested(path: Path | None, answered: set[str]) -> bool:
-    """Whether the trial should checkpoint now: a request it has not answered yet is pending.
-
-    ``answered`` is the trial's own set of request ids, updated here.
+def checkpoint_requested(path: Path | None, answered: set[str]) -> str | None:
+    """The id of a request the trial has not answered yet (it should checkpoint now), or
+    ``None``. ``answered`` is the trial's own set of request ids, updated here.
     """
     if path is None:
-        return False
+        return None
     current = request_id(path)
     if current is None or current in answered:
-        return False
+        return None
     answered.add(current)
-    return True
+    return current
 
 
 class PreemptionGuard(tune.Callback):

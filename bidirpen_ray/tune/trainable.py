@@ -45,7 +45,6 @@ from bidirpen_ray.tune.preemption import (
     REQUEST_KEY,
     checkpoint_requested,
     hold_until_stopped,
-    request_id,
 )
 from bidirpen_ray.tune.search_space import experiment_for
 
@@ -237,21 +236,21 @@ def run_trial(config: dict[str, Any]) -> None:
             logger.info("%s continues %s", context.get_trial_name(), started)
         for report in run.iterations():
             values = iteration_values(report, run.algorithm, exp)
+            answering = None
             if report.last:
                 values = final_values(values, run.evaluate())
-            elif checkpoint_requested(request, answered):
-                values[metrics.PREEMPTION_CHECKPOINT] = True  # the job is being stopped
+            else:
+                answering = checkpoint_requested(request, answered)
+                values[metrics.PREEMPTION_CHECKPOINT] = answering is not None  # being stopped
             if (
                 report.last
                 or report.iteration % every == 0
                 or values[metrics.PREEMPTION_CHECKPOINT]
             ):
                 _report_with_checkpoint(run, values, final_file if report.last else None)
-                if values[metrics.PREEMPTION_CHECKPOINT] and request is not None:
+                if answering is not None and request is not None:
                     # Train no further: Tune would record that iteration, the stop would lose
                     # it, and the resumed trial would record it a second time.
-                    answered_id = request_id(request)
-                    if answered_id is not None:
-                        hold_until_stopped(request, answered_id)
+                    hold_until_stopped(request, answering)
             else:
                 tune.report(values)

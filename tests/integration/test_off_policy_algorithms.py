@@ -21,6 +21,7 @@ from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.core.rl_module.rl_module import RLModule
+from support import assert_same_run, seeded_run
 
 from bidirpen_ray import metrics, training
 from bidirpen_ray.algorithms.bidir_rlpd.bidir_rlpd import BidirRLPD
@@ -309,22 +310,14 @@ def test_resumed_run_continues_the_curriculum_and_the_replay(
         next(resumed.iterations())
 
 
-def _seeded_run(algorithm: str) -> tuple[list[int], dict[str, np.ndarray]]:
-    exp = tiny_experiment(algorithm, "penalty_bidirectional", "stop.env_steps=300", "seed=5")
-    with training.TrainingRun(exp) as run:
-        steps = [report.env_steps for report in run.iterations()]
-        weights = run.algorithm.learner_group.get_weights()[DEFAULT_MODULE_ID]
-    return steps, {key: np.asarray(value) for key, value in weights.items()}
-
-
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_a_seeded_run_repeats_on_one_machine(ray_local: None, algorithm: str) -> None:
     """Same seed, same machine: the same iterations and the same learned weights. RLlib's SAC
     ends an iteration after at least a second (boundaries move with the load) and draws its
     replay from OS entropy; both broke repeatability (grid 5x5, 1500 steps: 1.00 and 0.61)."""
-    first_steps, first = _seeded_run(algorithm)
-    second_steps, second = _seeded_run(algorithm)
-    assert second_steps == first_steps
-    assert second.keys() == first.keys()
-    for key, value in first.items():
-        np.testing.assert_array_equal(second[key], value, err_msg=key)
+
+    def run() -> tuple[list[int], dict[str, np.ndarray]]:
+        exp = tiny_experiment(algorithm, "penalty_bidirectional", "stop.env_steps=300", "seed=5")
+        return seeded_run(exp)
+
+    assert_same_run(run(), run())

@@ -12,10 +12,10 @@ import pytest
 import torch
 from grid_evaluation import assert_grid_evaluation
 from ray.rllib.algorithms.algorithm import Algorithm
-from ray.rllib.core import DEFAULT_MODULE_ID
 from ray.rllib.core.columns import Columns
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 from ray.rllib.evaluation.postprocessing import Postprocessing
+from support import assert_same_run, seeded_run
 
 from bidirpen_ray import metrics
 from bidirpen_ray.config import VARIANTS, load_config
@@ -24,7 +24,7 @@ from bidirpen_ray.connectors import RAW_REWARDS, episode_penalties
 from bidirpen_ray.envs.grid_maze import ACTION_INDEX
 from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
 from bidirpen_ray.runtime.env_factory import make_training_env
-from bidirpen_ray.training import TrainingRun, train
+from bidirpen_ray.training import train
 
 TINY = [
     "env.name=GridMaze-5x5-v0",
@@ -178,25 +178,18 @@ def test_checkpoint_restore_gives_identical_actions(
         restored.stop()
 
 
-def _seeded_run(algorithm: str) -> tuple[list[int], dict[str, np.ndarray]]:
-    exp = load_config(
-        None,
-        [*TINY, f"algorithm.name={algorithm}", *variant_overrides("penalty_bidirectional")],
-    )
-    prepare_demos(exp)
-    with TrainingRun(exp) as run:
-        steps = [report.env_steps for report in run.iterations()]
-        weights = run.algorithm.learner_group.get_weights()[DEFAULT_MODULE_ID]
-    return steps, {key: np.asarray(value) for key, value in weights.items()}
-
-
 @pytest.mark.parametrize("algorithm", ALGORITHMS)
 def test_a_seeded_run_repeats_on_one_machine(ray_local: None, algorithm: str) -> None:
     """Same seed, same machine: the same iterations (two, here) and the same learned weights."""
-    first_steps, first = _seeded_run(algorithm)
-    second_steps, second = _seeded_run(algorithm)
-    assert len(first_steps) >= 2
-    assert second_steps == first_steps
-    assert second.keys() == first.keys()
-    for key, value in first.items():
-        np.testing.assert_array_equal(second[key], value, err_msg=key)
+
+    def run() -> tuple[list[int], dict[str, np.ndarray]]:
+        exp = load_config(
+            None,
+            [*TINY, f"algorithm.name={algorithm}", *variant_overrides("penalty_bidirectional")],
+        )
+        prepare_demos(exp)
+        return seeded_run(exp)
+
+    first = run()
+    assert len(first[0]) >= 2
+    assert_same_run(first, run())

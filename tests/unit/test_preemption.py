@@ -123,15 +123,17 @@ def test_setup_clears_a_stale_request(tmp_path: Path, tune_stops: list[int]) -> 
 def test_trial_answers_each_request_once(tmp_path: Path) -> None:
     request = tmp_path / "checkpoint_request.json"
     answered: set[str] = set()
-    assert not checkpoint_requested(None, answered)
-    assert not checkpoint_requested(request, answered)
+    assert checkpoint_requested(None, answered) is None
+    assert checkpoint_requested(request, answered) is None
     request.write_text('{"id": "1", "signal": "SIGUSR1"}')
-    assert checkpoint_requested(request, answered)
-    assert not checkpoint_requested(request, answered), "answered already"
+    assert checkpoint_requested(request, answered) == "1"
+    assert checkpoint_requested(request, answered) is None, "answered already"
     request.write_text('{"id": "2", "signal": "SIGUSR1"}')
-    assert checkpoint_requested(request, answered)
+    assert checkpoint_requested(request, answered) == "2"
     request.write_text("not json")
-    assert not checkpoint_requested(request, answered)
+    assert checkpoint_requested(request, answered) is None
+    request.write_text('["a list, not a request"]')
+    assert checkpoint_requested(request, answered) is None
 
 
 def test_guard_pickles_without_tunes_handler(tmp_path: Path, tune_stops: list[int]) -> None:
