@@ -27,6 +27,7 @@ import logging
 import statistics
 import time
 from collections.abc import Callable
+from typing import Any
 
 import torch
 
@@ -45,7 +46,7 @@ logger = logging.getLogger("bench_tdmpc2")
 #: Hansen et al.'s 5M-parameter model.
 HANSEN_SIZES = {"latent_dim": 512, "enc_dim": 256, "mlp_dim": 512}
 #: Hansen et al.'s MPPI.
-HANSEN_MPPI = {"num_samples": 512, "num_elites": 64, "num_pi_trajs": 24}
+HANSEN_MPPI = {"iterations": 6, "num_samples": 512, "num_elites": 64, "num_pi_trajs": 24}
 
 
 def parse_args() -> argparse.Namespace:
@@ -84,16 +85,17 @@ def plan_episode(model: WorldModel, planner: MPPIPlanner, obs: torch.Tensor, cal
 
 
 def bench_plan(args: argparse.Namespace) -> None:
-    cases = [
+    cases: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
         ("small model, project MPPI", {}, {}),
+        ("small model, 6 MPPI iterations", {}, {"iterations": 6}),
         ("small model, Hansen MPPI", {}, HANSEN_MPPI),
         ("Hansen 5M model, Hansen MPPI", HANSEN_SIZES, HANSEN_MPPI),
     ]
     print(f"plan: one env, {args.threads} thread(s), median of {args.rounds} x {args.calls} calls")
     for name, sizes, mppi in cases:
         torch.manual_seed(0)
-        model = WorldModel(WorldModelSizes(args.obs_dim, args.act_dim, **sizes)).eval()  # type: ignore[arg-type]
-        config = MPPIConfig(**mppi)  # type: ignore[arg-type]
+        model = WorldModel(WorldModelSizes(args.obs_dim, args.act_dim, **sizes)).eval()
+        config = MPPIConfig(**mppi)
         planner = MPPIPlanner(config, args.act_dim)
         episode = functools.partial(
             plan_episode, model, planner, torch.randn(1, args.obs_dim), args.calls

@@ -313,10 +313,10 @@ class DiffusionPolicySettings(_Section):
 class TDMPC2Settings(_Section):
     """TD-MPC2 (Hansen et al. 2024; §VI.D): a latent world model, MPPI planning.
 
-    Defaults: Hansen et al.'s losses, horizon and optimiser with a small model and a quarter of
-    their MPPI samples for 2 CPU cores (README "Method"); their 5M model is ``latent_dim: 512,
-    enc_dim: 256, mlp_dim: 512, activation: mish`` with ``num_samples: 512, num_elites: 64,
-    num_pi_trajs: 24``.
+    Defaults: Hansen et al.'s losses, horizon and optimiser with a small model, a quarter of
+    their MPPI samples and 4 of their 6 MPPI iterations for 2 CPU cores (README "Method"); their
+    5M model is ``latent_dim: 512, enc_dim: 256, mlp_dim: 512, activation: mish`` with
+    ``iterations: 6, num_samples: 512, num_elites: 64, num_pi_trajs: 24``.
     """
 
     latent_dim: PositiveInt = Field(64, description="Latent size (a multiple of simnorm_dim).")
@@ -329,7 +329,7 @@ class TDMPC2Settings(_Section):
         "silu", description="Hidden activation (Hansen et al.: mish; ~11x slower on CPU)."
     )
     horizon: int = Field(3, description="H: planning and training horizon (>= 1).")
-    iterations: int = Field(6, description="MPPI iterations per step (>= 1).")
+    iterations: int = Field(4, description="MPPI iterations per step (>= 1; Hansen et al.: 6).")
     num_samples: int = Field(128, description="MPPI action sequences per iteration (>= 1).")
     num_elites: int = Field(16, description="MPPI elites (1 … num_samples).")
     num_pi_trajs: Annotated[int, Field(ge=0)] = Field(

@@ -30,10 +30,11 @@ pytestmark = pytest.mark.learning
 REPO = Path(__file__).resolve().parents[2]
 SEEDS = (0, 1, 2)
 EPISODES = 20
-#: The sizes the thresholds were measured with (training episodes ending on success, as the
-#: six measured runs did, whatever the shipped config says).
+#: The sizes the thresholds were measured with (training episodes ending on success and 6 MPPI
+#: iterations, as the six measured runs had, whatever the shipped config says).
 CI_SETTINGS = (
     "env.terminate_on_success=true",
+    "algorithm.tdmpc2.iterations=6",
     "algorithm.tdmpc2.seed_steps=500",
     "stop.env_steps=3000",
     "evaluation.interval_env_steps=null",

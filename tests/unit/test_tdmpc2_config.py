@@ -70,6 +70,7 @@ def test_defaults_build_the_small_model_and_quarter_mppi() -> None:
     assert config.model_sizes["latent_dim"] == 64
     assert config.model_sizes["activation"] == "silu"
     assert config.mppi_config.num_samples == 128
+    assert config.mppi_config.iterations == 4
     assert config.mppi_config.horizon == 3
     assert config.mppi_config.discount == exp.algorithm.gamma
     assert config.bidirectional

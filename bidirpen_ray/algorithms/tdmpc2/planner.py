@@ -39,12 +39,13 @@ class LatentModel(Protocol):
 
 @dataclass(frozen=True)
 class MPPIConfig:
-    """MPPI's settings. Defaults: Hansen et al.'s horizon, iterations and temperature with a
-    quarter of their samples, elites and policy trajectories (512, 64, 24), for the per-step
-    latency goal on one CPU thread (``scripts/bench_tdmpc2.py``, docs/benchmarks.md)."""
+    """MPPI's settings. Defaults: Hansen et al.'s horizon and temperature with a quarter of their
+    samples, elites and policy trajectories (512, 64, 24) and 4 of their 6 iterations, for the
+    per-step latency goal on one CPU thread (``scripts/bench_tdmpc2.py``, docs/benchmarks.md:
+    4 iterations plan in ~18 ms instead of ~28 and trained PushCube-v1 as well as 6)."""
 
     horizon: int = 3
-    iterations: int = 6
+    iterations: int = 4
     num_samples: int = 128
     num_elites: int = 16
     num_pi_trajs: int = 6
