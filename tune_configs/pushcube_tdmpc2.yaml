@@ -10,8 +10,8 @@
 # success made standing just outside the goal worth more than entering it (dense reward, γ 0.9):
 # 100-episode success fell from 0.87 at 10k env steps to 0.20 at 30k. Running them to the limit,
 # three seeds reached 0.83 / 0.94 / 0.88 at 30k (final 0.86 / 0.87 / 0.85; docs/benchmarks.md,
-# issue 16). With 4 MPPI iterations (the default), two seeds solved 0.92 / 0.94 of 100 evaluation
-# episodes at 100k env steps.
+# issue 16). With 4 MPPI iterations (the default), three seeds solved 0.92 / 0.94 / 0.70 of 100
+# evaluation episodes at 100k env steps (each reached >= 0.90 on the way; seed 2 swung 0.63-0.96).
 #   bidirpen train --config tune_configs/pushcube_tdmpc2.yaml              # one run
 #   bidirpen ablate --config tune_configs/pushcube_tdmpc2.yaml             # the four configurations
 base: base.yaml
