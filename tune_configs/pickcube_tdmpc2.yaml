@@ -4,8 +4,8 @@
 # end-effector controller, the dense reward, γ 0.9, UTD 0.5, and training episodes run to the
 # time limit (env.terminate_on_success: false; evaluation still ends an episode on success).
 # Not measured on PickCube yet (docs/benchmarks.md, issue 16): a 200k-step trial is about 6.5
-# hours of one core here (8.5 env steps/s over a first trial's first 15.5k steps), so it runs
-# across sessions with `--resume`.
+# hours of one core here (8.5 env steps/s over a first trial's first 15.5k steps, its 2000
+# faster uniform seed steps included), so it runs across sessions with `--resume`.
 #   bidirpen train --config tune_configs/pickcube_tdmpc2.yaml              # one run
 #   bidirpen ablate --config tune_configs/pickcube_tdmpc2.yaml             # the four configurations
 base: pushcube_tdmpc2.yaml
