@@ -1,81 +1,160 @@
 """Frozen, typed settings that cross the Ray boundary (EnvRunners, learners, connectors).
 
-Built once from the validated schema (:mod:`bidirpen_ray.config.schema`, which holds every default
-and every range check) and passed as objects to the env wrappers, the learner connectors and the
-learners. No field has a default here on purpose: a default in two places is how they drift apart.
-Frozen dataclasses pickle by value, so remote actors get exactly the driver's settings.
+Two kinds, each field declared exactly once:
+
+- the settings models of the sections that the lowest layers consume whole -- the penalty
+  (:class:`PenaltySpec`) and the curricula (:class:`CurriculumSettings` with
+  :class:`ReverseCurriculumSpec` and :class:`ForwardCurriculumSpec`). Their defaults and ranges
+  live here, and :mod:`bidirpen_ray.config.schema` composes them into the experiment schema, so
+  the env wrappers and curricula receive the validated section itself, never a field-by-field
+  copy;
+- frozen dataclasses without defaults for what is derived from the experiment (the demo file,
+  π_target, the learners' view), built once in :mod:`bidirpen_ray.config`.
+
+Frozen models and dataclasses pickle by value, so remote actors get exactly the driver's settings.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 Norm = Literal["squared", "l2"]
 DeviationReduce = Literal["sum", "mean"]
 UnusedMode = Literal["off_reference", "coverage", "none"]
 
+NonNegative = Annotated[float, Field(ge=0.0)]
+UnitInterval = Annotated[float, Field(ge=0.0, le=1.0)]
+PositiveInt = Annotated[int, Field(gt=0)]
 
-@dataclass(frozen=True)
-class PenaltySpec:
-    """The bidirectional penalty of one experiment (§III.B–C, §IV, §VI.D).
+#: How far the reverse curriculum's start weights may sum away from 1.
+START_WEIGHT_TOLERANCE = 1e-6
 
-    ``p_t = ω_D · (ω_dev · d_t + ω_unused · u_t)``, ``r'_t = r_t − ρ · p_t`` (README "Method");
-    :mod:`bidirpen_ray.penalty_inputs` computes it from the env's infos. Built by
-    ``PenaltyConfig.spec`` (one field per schema field, ``enabled`` aside: a run without the
-    penalty carries ``None`` instead of a spec). β, the KL weight of the same objective, is not
-    here: the KL term acts with the penalty off too, so it is :attr:`LearnerSpec.beta`.
+
+class _Settings(BaseModel):
+    """Base of the settings models declared here: frozen, no unknown keys, finite numbers."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+
+class PenaltySpec(_Settings):
+    """The bidirectional penalty's weights and terms (§III.B–C, §IV, §VI.D; docs/method.md).
+
+    ``p_t = ω_D · (ω_dev · d_t + ω_unused · u_t)``, ``r'_t = r_t − ρ · p_t``;
+    :mod:`bidirpen_ray.penalty_inputs` computes it from the env's infos. The experiment's
+    ``penalty`` section (``PenaltyConfig`` in :mod:`bidirpen_ray.config.schema`) is this model
+    plus the Table I switch ``enabled`` and β; a run without the penalty carries ``None``
+    instead of a spec. β, the KL weight of the same objective, is not here: the KL term acts
+    with the penalty off too, so it is :attr:`LearnerSpec.beta`.
     """
 
-    rho: float
-    omega_f: float
-    omega_r: float
-    omega_dev: float
-    omega_unused: float
-    c_unused: float
-    norm: Norm
-    threshold: float | None
-    reduce: DeviationReduce
-    unused_mode: UnusedMode
-    action_tolerance: float
+    rho: NonNegative = Field(0.01, description="ρ: weight of P_total in the adjusted reward.")
+    omega_f: NonNegative = Field(0.5, description="ω_F: weight of forward-episode penalties.")
+    omega_r: NonNegative = Field(0.5, description="ω_R: weight of reverse-episode penalties.")
+    omega_dev: NonNegative = Field(0.7, description="ω_dev: weight of the deviation term (§V).")
+    omega_unused: NonNegative = Field(0.3, description="ω_unused: weight of the unused term (§V).")
+    c_unused: NonNegative = Field(1.0, description="C_unused: cost of one unused action.")
+    norm: Norm = Field("l2", description="§III.B squared / §VI.D L2.")
+    threshold: NonNegative | None = Field(None, description="h: deviations below h cost nothing.")
+    reduce: DeviationReduce = Field("sum", description="Episode value of deviations.")
+    unused_mode: UnusedMode = Field(
+        "off_reference",
+        description="off_reference: per step a_t ∉ A*_t (§VI.D); "
+        "coverage: never-taken actions (§III.D).",
+    )
+    action_tolerance: NonNegative = Field(
+        0.1,
+        description="Continuous actions: a_t counts as off-reference when ||a_t − a*_t||_∞ "
+        "exceeds this (§VI.D).",
+    )
+
+    @classmethod
+    def of(cls, settings: PenaltySpec) -> PenaltySpec:
+        """The plain spec of ``settings`` (a subclass instance such as the schema's section)."""
+        return cls.model_validate(settings.model_dump(include=set(cls.model_fields)))
 
 
-@dataclass(frozen=True)
-class ReverseCurriculumSpec:
-    """RFCL's reverse curriculum over demo states (Tao et al. 2024; §III.C)."""
+class ReverseCurriculumSpec(_Settings):
+    """RFCL's reverse curriculum over demo states (Tao et al. 2024; §III.C), both task families."""
 
-    step_size: int
-    success_streak: int
-    start_weights: tuple[float, ...]
-    solved_fraction: float
-    base_time_limit: int
-    time_limit_divisor: int
+    step_size: PositiveInt = Field(1, description="δ: how far t_i moves back after a streak.")
+    success_streak: PositiveInt = Field(
+        3, description="m: consecutive successes started at t_i that move it."
+    )
+    start_weights: tuple[NonNegative, ...] = Field(
+        (0.5, 0.25, 0.125, 0.0625, 0.0625),
+        description="Probabilities of starting at t_i + k, k = 0, 1, ...",
+    )
+    solved_fraction: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
+        0.9, description="The reverse stage ends when more than this share of demos is solved."
+    )
+    base_time_limit: PositiveInt = Field(16, description="Reverse time limit: base + ...")
+    time_limit_divisor: PositiveInt = Field(3, description="... + (T_i − start) // divisor.")
+
+    @field_validator("start_weights")
+    @classmethod
+    def _weights_sum_to_one(cls, value: tuple[float, ...]) -> tuple[float, ...]:
+        if not value or abs(sum(value) - 1.0) > START_WEIGHT_TOLERANCE:
+            raise ValueError(f"start_weights must be non-empty and sum to 1, got {list(value)}")
+        return value
 
 
-@dataclass(frozen=True)
-class ForwardCurriculumSpec:
-    """Prioritized level replay over forward reset seeds (Jiang et al. 2021; §III.C)."""
+class ForwardCurriculumSpec(_Settings):
+    """Prioritized level replay over reset seeds (Jiang et al. 2021; §III.C), both families."""
 
-    num_seeds: int
-    first_seed: int
-    temperature: float
-    staleness_coef: float
-    score_window: int
+    num_seeds: PositiveInt = Field(1000, description="Size of the replayed reset-seed pool.")
+    first_seed: Annotated[int, Field(ge=0)] = Field(0, description="Seeds first_seed, +1, ...")
+    temperature: Annotated[float, Field(gt=0.0)] = Field(
+        0.1, description="PLR's rank-transform temperature: P_S(i) ∝ rank(S_i)^(-1/temperature)."
+    )
+    staleness_coef: UnitInterval = Field(
+        0.1, description="PLR's weight of the staleness distribution P_C in the replay mix."
+    )
+    score_window: PositiveInt = Field(5, description="Recent episodes per seed in its score.")
 
 
-@dataclass(frozen=True)
-class CurriculumSpec:
-    """What the curriculum reset wrapper needs (§III.C, Fig. 6): demos, λ and both curricula."""
+class CurriculumSettings(_Settings):
+    """Bidirectional learning: start mixture λ and value-head mixture α (§III.C, Fig. 6).
+
+    The experiment's ``curriculum`` section. On both task families (grid maze and ManiSkill) a
+    reverse episode resets to a demo state chosen by the ``reverse`` curriculum (RFCL), and
+    forward starts are replayed by the ``forward`` curriculum (PLR); the curriculum reset
+    wrapper is the one place λ is applied.
+    """
+
+    bidirectional: bool = Field(False, description="Bidirectional switch of Table I.")
+    forward_fraction: UnitInterval = Field(
+        0.5,
+        description="λ of q_c = λ q_F + (1 − λ) q_R: share of episodes started forward "
+        "(the rest start in reverse). Only used when bidirectional is on.",
+    )
+    alpha: UnitInterval = Field(0.5, description="α of V_C = α V_F + (1 − α) V_R.")
+    schedule: Literal["mixed", "staged"] = Field(
+        "mixed",
+        description="mixed: every reset starts forward with probability λ (§III.C). staged: "
+        "RFCL's two stages -- reverse starts only until the reverse stage is done "
+        "(curriculum.reverse.solved_fraction of the demos solved from their first state), then "
+        "forward (PLR) starts only; RLPD then also keeps the stage-1 replay as offline data.",
+    )
+    reverse: ReverseCurriculumSpec = Field(default_factory=ReverseCurriculumSpec)
+    forward: ForwardCurriculumSpec = Field(default_factory=ForwardCurriculumSpec)
+
+
+class CurriculumSpec(CurriculumSettings):
+    """What the curriculum reset wrapper needs (§III.C, Fig. 6): the experiment's curriculum
+    section whole, plus its demo file and seed (:func:`curriculum_spec`)."""
 
     demos: str
-    bidirectional: bool
-    forward_fraction: float
-    #: ``mixed`` (λ every reset) or ``staged`` (RFCL: reverse only, then forward only).
-    schedule: str
-    reverse: ReverseCurriculumSpec
-    forward: ForwardCurriculumSpec
     seed: int
+
+
+def curriculum_spec(settings: CurriculumSettings, *, demos: str, seed: int) -> CurriculumSpec:
+    """The wrapper's :class:`CurriculumSpec`: ``settings`` (every field, as validated) with the
+    demo file and the run's seed."""
+    return CurriculumSpec(**dict(settings), demos=demos, seed=seed)
 
 
 @dataclass(frozen=True)

@@ -27,7 +27,7 @@ from pydantic import (
 from bidirpen_ray import metrics
 from bidirpen_ray.envs.batched import check_batched_layout
 from bidirpen_ray.envs.registry import get_entry, is_known_env, unknown_env_message
-from bidirpen_ray.specs import LagrangianSpec, PenaltySpec
+from bidirpen_ray.specs import CurriculumSettings, LagrangianSpec, PenaltySpec
 
 NonNegative = Annotated[float, Field(ge=0.0)]
 UnitInterval = Annotated[float, Field(ge=0.0, le=1.0)]
@@ -514,29 +514,11 @@ class AlgorithmSettings(_Section):
         return self
 
 
-class PenaltyConfig(_Section):
-    """Penalty weights and the deviation / unused-action terms (§III.B–C, §IV, §VI.D)."""
+class PenaltyConfig(PenaltySpec):
+    """The ``penalty`` section: the penalty's weights and terms (:class:`PenaltySpec`, §III.B–C,
+    §IV, §VI.D) plus Table I's switch and β."""
 
     enabled: bool = Field(False, description="Penalty switch of Table I (off: ρ is treated as 0).")
-    rho: NonNegative = Field(0.01, description="ρ: weight of P_total in the adjusted reward.")
-    omega_f: NonNegative = Field(0.5, description="ω_F: weight of forward-episode penalties.")
-    omega_r: NonNegative = Field(0.5, description="ω_R: weight of reverse-episode penalties.")
-    omega_dev: NonNegative = Field(0.7, description="ω_dev: weight of the deviation term (§V).")
-    omega_unused: NonNegative = Field(0.3, description="ω_unused: weight of the unused term (§V).")
-    c_unused: NonNegative = Field(1.0, description="C_unused: cost of one unused action.")
-    norm: Literal["squared", "l2"] = Field("l2", description="§III.B squared / §VI.D L2.")
-    threshold: NonNegative | None = Field(None, description="h: deviations below h cost nothing.")
-    reduce: Literal["sum", "mean"] = Field("sum", description="Episode value of deviations.")
-    unused_mode: Literal["off_reference", "coverage", "none"] = Field(
-        "off_reference",
-        description="off_reference: per step a_t ∉ A*_t (§VI.D); "
-        "coverage: never-taken actions (§III.D).",
-    )
-    action_tolerance: NonNegative = Field(
-        0.1,
-        description="Continuous actions: a_t counts as off-reference when ||a_t − a*_t||_∞ "
-        "exceeds this (§VI.D).",
-    )
     beta: NonNegative | None = Field(
         None,
         description=f"β: weight of KL(π‖π_target); 0 disables it. None: {DEFAULT_PPO_KL_BETA} "
@@ -547,84 +529,7 @@ class PenaltyConfig(_Section):
         """This section as the frozen :class:`~bidirpen_ray.specs.PenaltySpec` that the penalty
         wrapper, the learner connectors and the learners read (``enabled`` and ``beta`` aside:
         see :meth:`ExperimentConfig.penalty_spec` and :attr:`ExperimentConfig.beta`)."""
-        return PenaltySpec(
-            rho=self.rho,
-            omega_f=self.omega_f,
-            omega_r=self.omega_r,
-            omega_dev=self.omega_dev,
-            omega_unused=self.omega_unused,
-            c_unused=self.c_unused,
-            norm=self.norm,
-            threshold=self.threshold,
-            reduce=self.reduce,
-            unused_mode=self.unused_mode,
-            action_tolerance=self.action_tolerance,
-        )
-
-
-class ReverseCurriculumConfig(_Section):
-    """RFCL reverse curriculum over demo states (Tao et al. 2024; §III.C), both task families."""
-
-    step_size: PositiveInt = Field(1, description="δ: how far t_i moves back after a streak.")
-    success_streak: PositiveInt = Field(
-        3, description="m: consecutive successes started at t_i that move it."
-    )
-    start_weights: list[Annotated[float, Field(ge=0.0)]] = Field(
-        default_factory=lambda: [0.5, 0.25, 0.125, 0.0625, 0.0625],
-        description="Probabilities of starting at t_i + k, k = 0, 1, ...",
-    )
-    solved_fraction: Annotated[float, Field(gt=0.0, le=1.0)] = Field(
-        0.9, description="The reverse stage ends when more than this share of demos is solved."
-    )
-    base_time_limit: PositiveInt = Field(16, description="Reverse time limit: base + ...")
-    time_limit_divisor: PositiveInt = Field(3, description="... + (T_i − start) // divisor.")
-
-    @field_validator("start_weights")
-    @classmethod
-    def _weights_sum_to_one(cls, value: list[float]) -> list[float]:
-        if not value or abs(sum(value) - 1.0) > 1e-6:
-            raise ValueError(f"start_weights must be non-empty and sum to 1, got {value}")
-        return value
-
-
-class ForwardCurriculumConfig(_Section):
-    """Prioritized level replay over reset seeds (Jiang et al. 2021; §III.C), both families."""
-
-    num_seeds: PositiveInt = Field(1000, description="Size of the replayed reset-seed pool.")
-    first_seed: Annotated[int, Field(ge=0)] = Field(0, description="Seeds first_seed, +1, ...")
-    temperature: Annotated[float, Field(gt=0.0)] = Field(
-        0.1, description="PLR's rank-transform temperature: P_S(i) ∝ rank(S_i)^(-1/temperature)."
-    )
-    staleness_coef: UnitInterval = Field(
-        0.1, description="PLR's weight of the staleness distribution P_C in the replay mix."
-    )
-    score_window: PositiveInt = Field(5, description="Recent episodes per seed in its score.")
-
-
-class CurriculumConfig(_Section):
-    """Bidirectional learning: start mixture λ and value-head mixture α (§III.C, Fig. 6).
-
-    On both task families (grid maze and ManiSkill) a reverse episode resets to a demo state
-    chosen by the ``reverse`` curriculum (RFCL), and forward starts are replayed by the
-    ``forward`` curriculum (PLR); the curriculum reset wrapper is the one place λ is applied.
-    """
-
-    bidirectional: bool = Field(False, description="Bidirectional switch of Table I.")
-    forward_fraction: UnitInterval = Field(
-        0.5,
-        description="λ of q_c = λ q_F + (1 − λ) q_R: share of episodes started forward "
-        "(the rest start in reverse). Only used when bidirectional is on.",
-    )
-    alpha: UnitInterval = Field(0.5, description="α of V_C = α V_F + (1 − α) V_R.")
-    schedule: Literal["mixed", "staged"] = Field(
-        "mixed",
-        description="mixed: every reset starts forward with probability λ (§III.C). staged: "
-        "RFCL's two stages -- reverse starts only until the reverse stage is done "
-        "(curriculum.reverse.solved_fraction of the demos solved from their first state), then "
-        "forward (PLR) starts only; RLPD then also keeps the stage-1 replay as offline data.",
-    )
-    reverse: ReverseCurriculumConfig = Field(default_factory=ReverseCurriculumConfig)
-    forward: ForwardCurriculumConfig = Field(default_factory=ForwardCurriculumConfig)
+        return PenaltySpec.of(self)
 
 
 class Distribution(_Section):
@@ -782,7 +687,7 @@ class ExperimentConfig(_Section):
     env: EnvConfig = Field(default_factory=EnvConfig)
     algorithm: AlgorithmSettings = Field(default_factory=AlgorithmSettings)
     penalty: PenaltyConfig = Field(default_factory=PenaltyConfig)
-    curriculum: CurriculumConfig = Field(default_factory=CurriculumConfig)
+    curriculum: CurriculumSettings = Field(default_factory=CurriculumSettings)
     stop: StopConfig = Field(default_factory=StopConfig)
     evaluation: EvaluationConfig = Field(default_factory=EvaluationConfig)
     tune: TuneConfig = Field(default_factory=TuneConfig)

@@ -33,7 +33,6 @@ while EnvRunners sample from pushed copies, so recording is the one event every 
 from __future__ import annotations
 
 import logging
-import math
 from collections import deque
 from collections.abc import Sequence
 from typing import Any
@@ -48,6 +47,7 @@ from bidirpen_ray.metrics import (
     FORWARD_RECENT_SUCCESS_RATE,
     FORWARD_SEEN_FRACTION,
 )
+from bidirpen_ray.specs import ForwardCurriculumSpec
 
 logger = logging.getLogger(__name__)
 
@@ -86,23 +86,21 @@ class ForwardCurriculum:
 
     Args:
         seeds: The reset seeds to replay (non-empty, distinct).
-        temperature: The rank transform's temperature (> 0); a small temperature concentrates
-            on the top ranks.
-        staleness_coef: The weight of the staleness distribution, in [0, 1].
-        score_window: How many recent episodes per seed enter its score (≥ 1).
+        settings: The rank transform's temperature (> 0; a small one concentrates on the top
+            ranks), the staleness distribution's weight in [0, 1] and how many recent episodes
+            per seed enter its score (≥ 1); validated by the model itself. Its seed pool
+            (``first_seed``, ``num_seeds``) is the caller's to turn into ``seeds``.
         rng_seed: Seed of the internal generator used when ``sample_seed`` gets no ``rng``.
 
     Raises:
-        ValueError: An argument is outside its allowed range (the message names it).
+        ValueError: ``seeds`` is empty or holds a seed twice.
     """
 
     def __init__(
         self,
         seeds: Sequence[int],
+        settings: ForwardCurriculumSpec,
         *,
-        temperature: float = 0.1,
-        staleness_coef: float = 0.1,
-        score_window: int = 5,
         rng_seed: int | None = None,
     ) -> None:
         seed_list = [int(s) for s in seeds]
@@ -110,18 +108,11 @@ class ForwardCurriculum:
             raise ValueError("seeds must hold at least one seed, got an empty sequence")
         if len(set(seed_list)) != len(seed_list):
             raise ValueError(f"seeds must be distinct, got {seed_list}")
-        if not temperature > 0.0 or math.isinf(temperature):
-            raise ValueError(f"temperature (β) must be a finite value > 0, got {temperature}")
-        if not 0.0 <= staleness_coef <= 1.0:
-            raise ValueError(f"staleness_coef (ρ) must be in [0, 1], got {staleness_coef}")
-        if score_window < 1:
-            raise ValueError(f"score_window must be >= 1, got {score_window}")
-
         self._seeds: tuple[int, ...] = tuple(seed_list)
         self._index = {s: i for i, s in enumerate(seed_list)}
-        self._temperature = float(temperature)
-        self._rho = float(staleness_coef)
-        self._window = int(score_window)
+        self._temperature = settings.temperature
+        self._rho = settings.staleness_coef
+        self._window = settings.score_window
         self._rng = np.random.default_rng(rng_seed)
         n = len(seed_list)
         # Per-instance windows (one deque per seed, never shared through the class).

@@ -6,7 +6,8 @@ Each demonstration i is a trajectory of states ``s_0, …, s_{T_i}``; ``demo_len
 
 Per demo the curriculum keeps a start pointer t_i, initialised at the demo's end (t_i = T_i).
 An episode starts from demo state ``t_i + k`` with k drawn from ``start_weights``
-(default ``[.5, .25, .125, .0625, .0625]`` for k = 0…4), clipped to T_i. Only episodes that
+(:class:`~bidirpen_ray.specs.ReverseCurriculumSpec`; by default ``[.5, .25, .125, .0625, .0625]``
+for k = 0…4), clipped to T_i. Only episodes that
 start *exactly* at t_i count toward the frontier: once the last m of them all succeeded,
 t_i ← max(t_i − δ, 0) and the streak restarts. A demo whose t_i is 0 and whose last m episodes
 at 0 succeeded is *solved*; the reverse stage ends when more than ``solved_fraction`` of the
@@ -21,7 +22,6 @@ with :meth:`ReverseCurriculum.load_state_dict` and calls :meth:`ReverseCurriculu
 from __future__ import annotations
 
 import logging
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -35,13 +35,12 @@ from bidirpen_ray.metrics import (
     REVERSE_STAGE_DONE,
     REVERSE_START_POINTERS,
 )
+from bidirpen_ray.specs import ReverseCurriculumSpec
 
 logger = logging.getLogger(__name__)
 
 
 _STATE_VERSION = 1
-_WEIGHT_TOLERANCE = 1e-6
-DEFAULT_START_WEIGHTS: tuple[float, ...] = (0.5, 0.25, 0.125, 0.0625, 0.0625)
 
 
 @dataclass(frozen=True)
@@ -86,29 +85,20 @@ class ReverseCurriculum:
 
     Args:
         demo_lengths: T_i per demo, the index of the demo's final state (≥ 1).
-        step_size: δ, how far t_i moves back after a frontier streak (≥ 1).
-        success_streak: m, consecutive successes at t_i needed to move it (≥ 1).
-        start_weights: Probabilities of the start offsets k = 0, 1, …; non-negative, sum to 1.
-        solved_fraction: The stage is done when the solved share of demos exceeds this,
-            in (0, 1]; with 1.0 the stage is done once every demo is solved.
-        base_time_limit: Constant part of the time limit (≥ 1).
-        time_limit_divisor: Divisor of the remaining demo length in the time limit (≥ 1).
+        settings: δ (``step_size``), m (``success_streak``), the start offsets' weights, the
+            solved share that ends the stage (with 1.0 the stage is done once every demo is
+            solved) and the time limit's two parts; validated by the model itself.
         rng_seed: Seed of the internal generator used when ``sample_start`` gets no ``rng``.
 
     Raises:
-        ValueError: An argument is outside its allowed range (the message names it).
+        ValueError: ``demo_lengths`` is empty or holds a length below 1.
     """
 
     def __init__(
         self,
         demo_lengths: Sequence[int],
+        settings: ReverseCurriculumSpec,
         *,
-        step_size: int = 1,
-        success_streak: int = 3,
-        start_weights: Sequence[float] = DEFAULT_START_WEIGHTS,
-        solved_fraction: float = 0.9,
-        base_time_limit: int = 16,
-        time_limit_divisor: int = 3,
         rng_seed: int | None = None,
     ) -> None:
         lengths = [int(t) for t in demo_lengths]
@@ -116,35 +106,15 @@ class ReverseCurriculum:
             raise ValueError("demo_lengths must hold at least one demo, got an empty sequence")
         if any(t < 1 for t in lengths):
             raise ValueError(f"demo_lengths must all be >= 1 (final state index), got {lengths}")
-        if step_size < 1:
-            raise ValueError(f"step_size (δ) must be >= 1, got {step_size}")
-        if success_streak < 1:
-            raise ValueError(f"success_streak (m) must be >= 1, got {success_streak}")
-        weights = np.asarray(start_weights, dtype=np.float64)
-        if weights.ndim != 1 or weights.size == 0:
-            raise ValueError(f"start_weights must be a non-empty 1-D sequence, got {start_weights}")
-        if np.any(weights < 0) or not np.all(np.isfinite(weights)):
-            raise ValueError(f"start_weights must be finite and >= 0, got {list(start_weights)}")
-        if abs(float(weights.sum()) - 1.0) > _WEIGHT_TOLERANCE:
-            raise ValueError(
-                f"start_weights must sum to 1 (tolerance {_WEIGHT_TOLERANCE}), "
-                f"got sum {float(weights.sum())}"
-            )
-        if not (0.0 < solved_fraction <= 1.0) or math.isnan(solved_fraction):
-            raise ValueError(f"solved_fraction must be in (0, 1], got {solved_fraction}")
-        if base_time_limit < 1:
-            raise ValueError(f"base_time_limit must be >= 1, got {base_time_limit}")
-        if time_limit_divisor < 1:
-            raise ValueError(f"time_limit_divisor must be >= 1, got {time_limit_divisor}")
-
+        weights = np.asarray(settings.start_weights, dtype=np.float64)
         self._lengths: tuple[int, ...] = tuple(lengths)
-        self._step_size = int(step_size)
-        self._m = int(success_streak)
+        self._step_size = settings.step_size
+        self._m = settings.success_streak
         # Renormalise away the tolerance so numpy's choice() accepts the weights exactly.
         self._weights = weights / weights.sum()
-        self._solved_fraction = float(solved_fraction)
-        self._base_time_limit = int(base_time_limit)
-        self._divisor = int(time_limit_divisor)
+        self._solved_fraction = settings.solved_fraction
+        self._base_time_limit = settings.base_time_limit
+        self._divisor = settings.time_limit_divisor
         self._rng = np.random.default_rng(rng_seed)
         # t_i, the consecutive-success count at t_i, and the solved flags; plain lists per
         # instance (RFCL kept shared class-level deques, which leaked between instances).

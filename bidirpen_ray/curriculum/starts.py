@@ -72,24 +72,10 @@ def build_curricula(
     spec: CurriculumSpec, demo_lengths: tuple[int, ...]
 ) -> tuple[ReverseCurriculum, ForwardCurriculum]:
     """The two state machines of ``spec`` over demos of lengths ``demo_lengths`` (T_i)."""
-    rev = spec.reverse
     fwd = spec.forward
-    reverse = ReverseCurriculum(
-        demo_lengths,
-        step_size=rev.step_size,
-        success_streak=rev.success_streak,
-        start_weights=rev.start_weights,
-        solved_fraction=rev.solved_fraction,
-        base_time_limit=rev.base_time_limit,
-        time_limit_divisor=rev.time_limit_divisor,
-        rng_seed=spec.seed,
-    )
+    reverse = ReverseCurriculum(demo_lengths, spec.reverse, rng_seed=spec.seed)
     forward = ForwardCurriculum(
-        range(fwd.first_seed, fwd.first_seed + fwd.num_seeds),
-        temperature=fwd.temperature,
-        staleness_coef=fwd.staleness_coef,
-        score_window=fwd.score_window,
-        rng_seed=spec.seed,
+        range(fwd.first_seed, fwd.first_seed + fwd.num_seeds), fwd, rng_seed=spec.seed
     )
     return reverse, forward
 

@@ -21,7 +21,7 @@ from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY
 from bidirpen_ray.envs.registry import get_entry, is_known_env
 from bidirpen_ray.runtime.env_factory import BATCHED_KEY, make_training_env
 from bidirpen_ray.runtime.sampling_path import apply_sampling_path
-from bidirpen_ray.specs import CurriculumSpec, ForwardCurriculumSpec, ReverseCurriculumSpec
+from bidirpen_ray.specs import CurriculumSpec, curriculum_spec
 
 #: Name under which the training env creator is registered with Ray Tune.
 RLLIB_ENV_NAME = "bidirpen-env"
@@ -80,31 +80,9 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
 
 
 def curriculum_settings(exp: ExperimentConfig) -> CurriculumSpec:
-    """The curriculum wrapper's :class:`CurriculumSpec` (§III.C, Fig. 6; both task families)."""
-    rev = exp.curriculum.reverse
-    fwd = exp.curriculum.forward
-    return CurriculumSpec(
-        demos=str(demo_path_for(exp)),
-        bidirectional=exp.curriculum.bidirectional,
-        forward_fraction=exp.curriculum.forward_fraction,
-        schedule=exp.curriculum.schedule,
-        reverse=ReverseCurriculumSpec(
-            step_size=rev.step_size,
-            success_streak=rev.success_streak,
-            start_weights=tuple(rev.start_weights),
-            solved_fraction=rev.solved_fraction,
-            base_time_limit=rev.base_time_limit,
-            time_limit_divisor=rev.time_limit_divisor,
-        ),
-        forward=ForwardCurriculumSpec(
-            num_seeds=fwd.num_seeds,
-            first_seed=fwd.first_seed,
-            temperature=fwd.temperature,
-            staleness_coef=fwd.staleness_coef,
-            score_window=fwd.score_window,
-        ),
-        seed=exp.seed,
-    )
+    """The curriculum wrapper's :class:`CurriculumSpec` (§III.C, Fig. 6; both task families):
+    the experiment's curriculum section whole, with the demo file and the run's seed."""
+    return curriculum_spec(exp.curriculum, demos=str(demo_path_for(exp)), seed=exp.seed)
 
 
 def trial_resources(exp: ExperimentConfig) -> PlacementGroupFactory:

@@ -14,9 +14,29 @@ import numpy as np
 import pytest
 
 from bidirpen_ray.curriculum import ForwardCurriculum, ReverseCurriculum, forward
-from bidirpen_ray.curriculum.reverse import DEFAULT_START_WEIGHTS
+from bidirpen_ray.specs import ForwardCurriculumSpec, ReverseCurriculumSpec
+
+DEFAULT_START_WEIGHTS = ReverseCurriculumSpec().start_weights
 
 N_DRAWS = 10_000
+
+
+def _reverse(
+    demo_lengths: list[int], *, rng_seed: int | None = None, **settings: object
+) -> ReverseCurriculum:
+    """A reverse curriculum over ``demo_lengths`` with these settings (the rest at defaults)."""
+    return ReverseCurriculum(
+        demo_lengths, ReverseCurriculumSpec.model_validate(settings), rng_seed=rng_seed
+    )
+
+
+def _forward(
+    seeds: list[int], *, rng_seed: int | None = None, **settings: object
+) -> ForwardCurriculum:
+    """A forward curriculum over ``seeds`` with these settings (the rest at defaults)."""
+    return ForwardCurriculum(
+        seeds, ForwardCurriculumSpec.model_validate(settings), rng_seed=rng_seed
+    )
 
 
 def _binomial_tolerance(p: float, n: int = N_DRAWS) -> float:
@@ -33,13 +53,13 @@ def _advance(cur: ReverseCurriculum, demo_id: int, times: int) -> None:
 
 # --------------------------------------------------------------------------- reverse ----
 def test_pointer_starts_at_final_state_index() -> None:
-    cur = ReverseCurriculum([7, 3])
+    cur = _reverse([7, 3])
     assert cur.start_pointers == (7, 3)
     assert cur.progress()["reverse/mean_relative_pointer"] == 1.0
 
 
 def test_pointer_moves_back_by_delta_after_m_successes_and_not_below_zero() -> None:
-    cur = ReverseCurriculum([5], step_size=2, success_streak=3)
+    cur = _reverse([5], step_size=2, success_streak=3)
     for _ in range(2):
         assert not cur.record(0, 5, True).moved
     update = cur.record(0, 5, True)
@@ -60,7 +80,7 @@ def test_pointer_moves_back_by_delta_after_m_successes_and_not_below_zero() -> N
 
 
 def test_failure_resets_streak() -> None:
-    cur = ReverseCurriculum([10], success_streak=3)
+    cur = _reverse([10], success_streak=3)
     for outcome in (True, True, False, True, True):
         assert not cur.record(0, 10, outcome).moved
     assert cur.start_pointers == (10,)
@@ -69,7 +89,7 @@ def test_failure_resets_streak() -> None:
 
 
 def test_episodes_not_at_frontier_do_not_count() -> None:
-    cur = ReverseCurriculum([10], success_streak=2)
+    cur = _reverse([10], success_streak=2)
     _advance(cur, 0, 3)  # t_i = 7
     for start in (8, 9, 10, 0, 3):
         update = cur.record(0, start, True)
@@ -83,7 +103,7 @@ def test_episodes_not_at_frontier_do_not_count() -> None:
 
 
 def test_start_sampling_follows_weights() -> None:
-    cur = ReverseCurriculum([100], step_size=10, success_streak=1)
+    cur = _reverse([100], step_size=10, success_streak=1)
     _advance(cur, 0, 5)  # t_i = 50, far from T_i: no clipping
     rng = np.random.default_rng(0)
     offsets = np.array([cur.sample_start(rng).offset for _ in range(N_DRAWS)])
@@ -94,7 +114,7 @@ def test_start_sampling_follows_weights() -> None:
 
 
 def test_start_sampling_clipped_at_final_state() -> None:
-    cur = ReverseCurriculum([20], success_streak=1)
+    cur = _reverse([20], success_streak=1)
     _advance(cur, 0, 2)  # t_i = 18, T_i = 20: k ≥ 2 clips to 20
     rng = np.random.default_rng(1)
     starts = np.array([cur.sample_start(rng).start_index for _ in range(N_DRAWS)])
@@ -104,18 +124,18 @@ def test_start_sampling_clipped_at_final_state() -> None:
     for start, w in expected.items():
         assert abs(float(np.mean(starts == start)) - w) <= _binomial_tolerance(w)
     # At the initial pointer every start is the final state.
-    fresh = ReverseCurriculum([20])
+    fresh = _reverse([20])
     assert {fresh.sample_start(rng).start_index for _ in range(50)} == {20}
 
 
 @pytest.mark.parametrize(("start", "expected"), [(30, 16), (29, 16), (27, 17), (15, 21), (0, 26)])
 def test_time_limit_formula(start: int, expected: int) -> None:
-    cur = ReverseCurriculum([30])
+    cur = _reverse([30])
     assert cur.time_limit(0, start) == expected == 16 + (30 - start) // 3
 
 
 def test_sampled_time_limit_matches_formula() -> None:
-    cur = ReverseCurriculum([40, 12], base_time_limit=5, time_limit_divisor=4, rng_seed=3)
+    cur = _reverse([40, 12], base_time_limit=5, time_limit_divisor=4, rng_seed=3)
     for _ in range(200):
         choice = cur.sample_start()
         T_i = cur.demo_lengths[choice.demo_id]
@@ -128,7 +148,7 @@ def _solve(cur: ReverseCurriculum, demo_id: int) -> None:
 
 
 def test_stage_done_flips_exactly_above_solved_fraction() -> None:
-    cur = ReverseCurriculum([1] * 20, success_streak=2)
+    cur = _reverse([1] * 20, success_streak=2)
     for i in range(18):
         _solve(cur, i)
         assert not cur.stage_done
@@ -140,7 +160,7 @@ def test_stage_done_flips_exactly_above_solved_fraction() -> None:
 
 
 def test_solved_fraction_one_means_all_solved() -> None:
-    cur = ReverseCurriculum([1, 1], success_streak=1, solved_fraction=1.0)
+    cur = _reverse([1, 1], success_streak=1, solved_fraction=1.0)
     _solve(cur, 0)
     assert not cur.stage_done
     _solve(cur, 1)
@@ -148,7 +168,7 @@ def test_solved_fraction_one_means_all_solved() -> None:
 
 
 def test_sampling_skips_solved_demos_until_all_solved() -> None:
-    cur = ReverseCurriculum([1, 1, 1], success_streak=1, rng_seed=0)
+    cur = _reverse([1, 1, 1], success_streak=1, rng_seed=0)
     _solve(cur, 0)
     _solve(cur, 2)
     assert {cur.sample_start().demo_id for _ in range(100)} == {1}
@@ -157,12 +177,12 @@ def test_sampling_skips_solved_demos_until_all_solved() -> None:
 
 
 def test_reverse_state_dict_round_trip_reproduces_samples() -> None:
-    cur = ReverseCurriculum([30, 12, 8], success_streak=2, rng_seed=7)
+    cur = _reverse([30, 12, 8], success_streak=2, rng_seed=7)
     for _ in range(40):
         choice = cur.sample_start()
         cur.record(choice.demo_id, choice.start_index, choice.offset % 2 == 0)
     state = json.loads(json.dumps(cur.state_dict()))
-    restored = ReverseCurriculum([30, 12, 8], success_streak=2, rng_seed=123)
+    restored = _reverse([30, 12, 8], success_streak=2, rng_seed=123)
     restored.load_state_dict(state)
     assert restored.start_pointers == cur.start_pointers
     assert restored.progress() == cur.progress()
@@ -177,9 +197,9 @@ def test_reverse_state_dict_round_trip_reproduces_samples() -> None:
 
 
 def test_reverse_load_state_dict_rejects_other_demos() -> None:
-    state = ReverseCurriculum([5, 6]).state_dict()
+    state = _reverse([5, 6]).state_dict()
     with pytest.raises(ValueError, match="demo_lengths"):
-        ReverseCurriculum([5, 7]).load_state_dict(state)
+        _reverse([5, 7]).load_state_dict(state)
 
 
 @pytest.mark.parametrize(
@@ -187,13 +207,14 @@ def test_reverse_load_state_dict_rejects_other_demos() -> None:
     [
         ({"demo_lengths": []}, "demo_lengths"),
         ({"demo_lengths": [3, 0]}, "demo_lengths"),
-        ({"step_size": 0}, r"step_size \(δ\) must be >= 1"),
-        ({"success_streak": 0}, r"success_streak \(m\) must be >= 1"),
-        ({"start_weights": [0.5, 0.4]}, "start_weights must sum to 1"),
-        ({"start_weights": [1.5, -0.5]}, "start_weights must be finite and >= 0"),
-        ({"start_weights": []}, "start_weights"),
-        ({"solved_fraction": 0.0}, r"solved_fraction must be in \(0, 1\]"),
-        ({"solved_fraction": 1.1}, r"solved_fraction must be in \(0, 1\]"),
+        ({"step_size": 0}, "step_size\n  Input should be greater than 0"),
+        ({"success_streak": 0}, "success_streak\n  Input should be greater than 0"),
+        ({"start_weights": [0.5, 0.4]}, "start_weights must be non-empty and sum to 1"),
+        ({"start_weights": [1.5, -0.5]}, "start_weights.1\n  Input should be greater than or"),
+        ({"start_weights": [float("inf"), 0.0]}, "start_weights.0\n  Input should be a finite"),
+        ({"start_weights": []}, "start_weights must be non-empty"),
+        ({"solved_fraction": 0.0}, "solved_fraction\n  Input should be greater than 0"),
+        ({"solved_fraction": 1.1}, "solved_fraction\n  Input should be less than or equal to 1"),
         ({"base_time_limit": 0}, "base_time_limit"),
         ({"time_limit_divisor": 0}, "time_limit_divisor"),
     ],
@@ -202,11 +223,11 @@ def test_reverse_bad_arguments(kwargs: dict[str, object], match: str) -> None:
     args: dict[str, object] = {"demo_lengths": [4]}
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
-        ReverseCurriculum(**args)  # type: ignore[arg-type]
+        _reverse(**args)  # type: ignore[arg-type]
 
 
 def test_reverse_record_rejects_out_of_range() -> None:
-    cur = ReverseCurriculum([4])
+    cur = _reverse([4])
     with pytest.raises(ValueError, match="demo_id"):
         cur.record(1, 0, True)
     with pytest.raises(ValueError, match=r"start_index must be in \[0, T_i = 4\]"):
@@ -220,7 +241,7 @@ def test_forward_doctests() -> None:
 
 def test_unseen_seeds_are_visited_once_before_replay() -> None:
     seeds = [11, 22, 33, 44, 55]
-    cur = ForwardCurriculum(seeds, rng_seed=0)
+    cur = _forward(seeds, rng_seed=0)
     np.testing.assert_allclose(cur.probabilities(), np.full(5, 0.2))
     visited = []
     for _ in range(5):
@@ -232,7 +253,7 @@ def test_unseen_seeds_are_visited_once_before_replay() -> None:
 
 
 def test_mixed_outcomes_score_highest() -> None:
-    cur = ForwardCurriculum([1, 2, 3], staleness_coef=0.0)
+    cur = _forward([1, 2, 3], staleness_coef=0.0)
     for outcome in (True, False, True, False, True):
         cur.record(1, 1.0 * outcome, outcome)
     for _ in range(5):
@@ -246,7 +267,7 @@ def test_mixed_outcomes_score_highest() -> None:
 
 
 def test_score_uses_only_last_window() -> None:
-    cur = ForwardCurriculum([1], score_window=3)
+    cur = _forward([1], score_window=3)
     for outcome in (True, False, False, False):
         cur.record(1, 0.0, outcome)
     assert cur.scores()[0] == 0.0  # the early success has left the window
@@ -256,7 +277,7 @@ def test_rank_transform_hand_computed() -> None:
     # Records 10: T, F (p = .5, S = .25); 20: T (S = 0); 30: F (S = 0); c = 4, C = (2, 3, 4).
     # Ranks (1, 2, 2), β = .5: h^2 = (1, 1/4, 1/4) → P_S = (2/3, 1/6, 1/6).
     # Staleness (2, 1, 0) → P_C = (2/3, 1/3, 0); ρ = .1: P = .9 P_S + .1 P_C.
-    cur = ForwardCurriculum([10, 20, 30], temperature=0.5, staleness_coef=0.1)
+    cur = _forward([10, 20, 30], temperature=0.5, staleness_coef=0.1)
     cur.record(10, 1.0, True)
     cur.record(10, 0.0, False)
     cur.record(20, 1.0, True)
@@ -268,7 +289,7 @@ def test_rank_transform_hand_computed() -> None:
 
 def test_default_temperature_sharpens_ranks() -> None:
     # Scores (.25, .16, 0) → ranks (1, 2, 3); β = .1: h^10 = (1, 2^-10, 3^-10).
-    cur = ForwardCurriculum([1, 2, 3], staleness_coef=0.0)
+    cur = _forward([1, 2, 3], staleness_coef=0.0)
     for outcome in (True, False):
         cur.record(1, 0.0, outcome)
     for outcome in (True, False, False, False, False):
@@ -279,7 +300,7 @@ def test_default_temperature_sharpens_ranks() -> None:
 
 
 def test_staleness_raises_long_unsampled_seed() -> None:
-    cur = ForwardCurriculum([1, 2], staleness_coef=0.5)
+    cur = _forward([1, 2], staleness_coef=0.5)
     cur.record(1, 0.0, False)
     cur.record(2, 0.0, False)  # equal scores, seed 1 staler by one episode
     before = cur.probabilities()[1]
@@ -293,12 +314,12 @@ def test_staleness_raises_long_unsampled_seed() -> None:
 
 def test_forward_state_dict_round_trip_reproduces_samples() -> None:
     seeds = list(range(100, 108))
-    cur = ForwardCurriculum(seeds, rng_seed=4)
+    cur = _forward(seeds, rng_seed=4)
     for i in range(30):
         seed = cur.sample_seed()
         cur.record(seed, float(i), (seed + i) % 3 == 0)
     state = json.loads(json.dumps(cur.state_dict()))
-    restored = ForwardCurriculum(seeds, rng_seed=99)
+    restored = _forward(seeds, rng_seed=99)
     restored.load_state_dict(state)
     np.testing.assert_array_equal(restored.probabilities(), cur.probabilities())
     assert [cur.sample_seed() for _ in range(40)] == [restored.sample_seed() for _ in range(40)]
@@ -309,7 +330,7 @@ def test_forward_state_dict_round_trip_reproduces_samples() -> None:
 
 def test_forward_load_state_dict_rejects_other_seeds() -> None:
     with pytest.raises(ValueError, match="seeds"):
-        ForwardCurriculum([1, 2]).load_state_dict(ForwardCurriculum([1, 3]).state_dict())
+        _forward([1, 2]).load_state_dict(_forward([1, 3]).state_dict())
 
 
 @pytest.mark.parametrize(
@@ -317,20 +338,21 @@ def test_forward_load_state_dict_rejects_other_seeds() -> None:
     [
         ({"seeds": []}, "seeds must hold at least one seed"),
         ({"seeds": [1, 1]}, "seeds must be distinct"),
-        ({"temperature": 0.0}, r"temperature \(β\)"),
-        ({"temperature": -1.0}, r"temperature \(β\)"),
-        ({"staleness_coef": 1.5}, r"staleness_coef \(ρ\) must be in \[0, 1\]"),
-        ({"staleness_coef": -0.1}, r"staleness_coef \(ρ\) must be in \[0, 1\]"),
-        ({"score_window": 0}, "score_window must be >= 1"),
+        ({"temperature": 0.0}, "temperature\n  Input should be greater than 0"),
+        ({"temperature": -1.0}, "temperature\n  Input should be greater than 0"),
+        ({"temperature": float("inf")}, "temperature\n  Input should be a finite number"),
+        ({"staleness_coef": 1.5}, "staleness_coef\n  Input should be less than or equal to 1"),
+        ({"staleness_coef": -0.1}, "staleness_coef\n  Input should be greater than or equal"),
+        ({"score_window": 0}, "score_window\n  Input should be greater than 0"),
     ],
 )
 def test_forward_bad_arguments(kwargs: dict[str, object], match: str) -> None:
     args: dict[str, object] = {"seeds": [1, 2]}
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
-        ForwardCurriculum(**args)  # type: ignore[arg-type]
+        _forward(**args)  # type: ignore[arg-type]
 
 
 def test_forward_record_rejects_unknown_seed() -> None:
     with pytest.raises(ValueError, match="seed must be one of"):
-        ForwardCurriculum([1, 2]).record(3, 0.0, True)
+        _forward([1, 2]).record(3, 0.0, True)

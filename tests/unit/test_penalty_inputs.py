@@ -101,7 +101,9 @@ EPISODES = [grid_episode(seed, reverse=seed % 2 == 1) for seed in range(6)]
 def test_per_step_penalty_is_the_batch_case_for_one_step(
     unused_mode: str, norm: str, threshold: float | None
 ) -> None:
-    spec = dataclasses.replace(SPEC, unused_mode=unused_mode, norm=norm, threshold=threshold)  # type: ignore[arg-type]
+    spec = SPEC.model_copy(
+        update={"unused_mode": unused_mode, "norm": norm, "threshold": threshold}
+    )
     shares = batch_path(spec, EPISODES)
     lengths = [len(actions) for _, actions, _ in EPISODES]
     assert len(set(lengths)) > 1  # the batch is padded: episodes of different lengths
@@ -117,7 +119,7 @@ def test_per_step_penalty_is_the_batch_case_for_one_step(
 
 
 def test_coverage_is_counted_once_at_the_episode_end() -> None:
-    spec = dataclasses.replace(SPEC, unused_mode="coverage", omega_dev=0.0)
+    spec = SPEC.model_copy(update={"unused_mode": "coverage", "omega_dev": 0.0})
     infos, actions, done = EPISODES[0]
     assert done
     steps = step_path(spec, EPISODES[0])
@@ -130,7 +132,7 @@ def test_coverage_is_counted_once_at_the_episode_end() -> None:
 
 
 def test_mean_reduce_gives_the_same_episode_total_on_both_paths() -> None:
-    spec = dataclasses.replace(SPEC, reduce="mean", unused_mode="none")
+    spec = SPEC.model_copy(update={"reduce": "mean", "unused_mode": "none"})
     shares = batch_path(spec, EPISODES)
     for b, episode in enumerate(EPISODES):
         steps = step_path(spec, episode)
@@ -173,7 +175,7 @@ def test_continuous_off_reference_step_equals_batch() -> None:
 @pytest.mark.parametrize("unused_mode", ["off_reference", "coverage"])
 def test_env_wrapper_and_learner_connector_agree(unused_mode: str) -> None:
     """The public ends of both placements on one episode: info p_t == episode_penalties' p_t."""
-    spec = dataclasses.replace(SPEC, unused_mode=unused_mode)  # type: ignore[arg-type]
+    spec = SPEC.model_copy(update={"unused_mode": unused_mode})
     env = PenaltyRewardWrapper(make_env("GridMaze-8x8-v0"), spec)
     rng = np.random.default_rng(5)
     obs, info = env.reset(seed=5)
@@ -216,30 +218,32 @@ def test_missing_inputs_are_named(
     info = base_info()
     if drop is not None:
         del info[drop]
-    spec = dataclasses.replace(SPEC, unused_mode=unused_mode)  # type: ignore[arg-type]
+    spec = SPEC.model_copy(update={"unused_mode": unused_mode})
     with pytest.raises(ValueError, match=message):
         penalty_inputs.check_infos(spec, info, discrete=discrete)
 
 
 def test_complete_infos_pass_every_mode() -> None:
     for unused_mode in ("off_reference", "coverage", "none"):
-        spec = dataclasses.replace(SPEC, unused_mode=unused_mode)  # type: ignore[arg-type]
+        spec = SPEC.model_copy(update={"unused_mode": unused_mode})
         penalty_inputs.check_infos(spec, base_info(), discrete=True)
 
 
 def test_wrapper_refuses_a_plain_dict() -> None:
     with pytest.raises(TypeError, match="PenaltySpec"):
-        PenaltyRewardWrapper(make_env("GridMaze-5x5-v0"), dataclasses.asdict(SPEC))  # type: ignore[arg-type]
+        PenaltyRewardWrapper(make_env("GridMaze-5x5-v0"), SPEC.model_dump())  # type: ignore[arg-type]
 
 
 def test_penalty_spec_carries_every_schema_field() -> None:
-    spec_fields = {f.name for f in dataclasses.fields(PenaltySpec)}
+    # The section is the spec plus the switch and β: each weight is declared once.
+    assert issubclass(PenaltyConfig, PenaltySpec)
     # `enabled` is None-or-spec, β lives in LearnerSpec (it acts with the penalty off too).
-    assert spec_fields == set(PenaltyConfig.model_fields) - {"enabled", "beta"}
+    assert set(PenaltySpec.model_fields) == set(PenaltyConfig.model_fields) - {"enabled", "beta"}
     exp = load_config(None, ["penalty.enabled=true", "penalty.rho=0.25", "penalty.norm=squared"])
     spec = exp.penalty_spec()
     assert spec is not None
-    assert dataclasses.asdict(spec) == exp.penalty.model_dump(exclude={"enabled", "beta"})
+    assert type(spec) is PenaltySpec
+    assert spec.model_dump() == exp.penalty.model_dump(exclude={"enabled", "beta"})
     assert load_config(None, []).penalty_spec() is None
     lagrangian_fields = {f.name for f in dataclasses.fields(LagrangianSpec)}
     assert lagrangian_fields == set(LagrangianConfig.model_fields) - {"initial_multiplier"}

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import numpy as np
@@ -11,7 +10,7 @@ import pytest
 from bidirpen_ray import penalties
 from bidirpen_ray.config import load_config
 from bidirpen_ray.config.schema import PenaltyConfig
-from bidirpen_ray.envs.grid_maze import ACTION_INDEX
+from bidirpen_ray.envs.grid_paths import ACTION_INDEX
 from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
 from bidirpen_ray.envs.registry import make_env
 from bidirpen_ray.runtime.bridge import env_config_for
@@ -49,7 +48,7 @@ def rollout(
 
 def shaped_open5(**overrides: Any) -> PenaltyRewardWrapper:
     return PenaltyRewardWrapper(
-        make_env("GridMaze-5x5-v0"), dataclasses.replace(PENALTY, **overrides)
+        make_env("GridMaze-5x5-v0"), PENALTY.model_copy(update=dict(**overrides))
     )
 
 

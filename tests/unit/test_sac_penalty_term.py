@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import numpy as np
 import pytest
 import torch
@@ -66,7 +64,7 @@ def test_policy_term_is_zero_on_optimal_policies_and_the_deviation_weight_is_irr
     out = sac_policy_penalty(probs, a_star, torch.tensor([1.0]), PENALTY)
     assert out.item() == 0.0
     # ω_dev does not enter (the deviation share is constant in π, §VI.E docstring).
-    heavy_dev = dataclasses.replace(PENALTY, omega_dev=100.0)
+    heavy_dev = PENALTY.model_copy(update={"omega_dev": 100.0})
     probs2 = torch.tensor([[0.5, 0.25, 0.25]])
     assert sac_policy_penalty(probs2, a_star, torch.tensor([1.0]), heavy_dev).item() == (
         pytest.approx(sac_policy_penalty(probs2, a_star, torch.tensor([1.0]), PENALTY).item())
@@ -78,8 +76,8 @@ def test_policy_term_is_zero_on_optimal_policies_and_the_deviation_weight_is_irr
     [
         (None, True, False),  # penalty off: no term
         (PENALTY, False, False),  # algorithm.sac.policy_penalty: false
-        (dataclasses.replace(PENALTY, unused_mode="coverage"), True, False),  # no per-state term
-        (dataclasses.replace(PENALTY, unused_mode="none"), True, False),
+        (PENALTY.model_copy(update={"unused_mode": "coverage"}), True, False),  # no per-state term
+        (PENALTY.model_copy(update={"unused_mode": "none"}), True, False),
         (PENALTY, True, True),
     ],
 )
@@ -92,7 +90,7 @@ def test_policy_term_is_active_only_with_the_penalty_and_the_switch(
 def test_rho_zero_gives_zero() -> None:
     probs = torch.full((4, 8), 1 / 8)
     a_star = torch.zeros((4, 8), dtype=torch.bool)
-    out = sac_policy_penalty(probs, a_star, torch.zeros(4), dataclasses.replace(PENALTY, rho=0.0))
+    out = sac_policy_penalty(probs, a_star, torch.zeros(4), PENALTY.model_copy(update={"rho": 0.0}))
     assert torch.equal(out, torch.zeros(4))
 
 
