@@ -25,6 +25,15 @@ from pydantic import (
 )
 
 from bidirpen_ray import metrics
+from bidirpen_ray.config.catalogue import (
+    ALGORITHM_NAMES,
+    CATALOGUE,
+    AlgorithmEntry,
+    DEMO_USE_SWITCH,
+    MANISKILL,
+    algorithm_entry,
+    stateful_names,
+)
 from bidirpen_ray.envs.batched import check_batched_layout
 from bidirpen_ray.envs.registry import get_entry, is_known_env, unknown_env_message
 from bidirpen_ray.specs import CurriculumSettings, LagrangianSpec, PenaltySpec
@@ -33,38 +42,14 @@ NonNegative = Annotated[float, Field(ge=0.0)]
 UnitInterval = Annotated[float, Field(ge=0.0, le=1.0)]
 PositiveInt = Annotated[int, Field(gt=0)]
 
-#: Algorithms the `train` command can build (builders: ``algorithms/registry.py``).
-ALGORITHM_NAMES: tuple[str, ...] = (
-    "ppo",
-    "sac",
-    "rlpd",
-    "ppo_lagrangian",
-    "ppo_kl",
-    "rllib_sac",
-    "dp",
-    "tdmpc2",
+#: The algorithms whose β defaults to more than 0, for the help text of ``penalty.beta``.
+_DEFAULT_BETAS = ", ".join(
+    f"{e.default_beta} for {e.name}" for e in CATALOGUE.values() if e.default_beta
 )
-#: Algorithms whose penalty is computed on the EnvRunner side and stored with each transition
-#: (README "Method": replayed n-step samples must carry it); the others compute it on the
-#: learner from whole episodes.
-OFF_POLICY_ALGORITHMS: frozenset[str] = frozenset({"sac", "rlpd", "rllib_sac"})
-#: Algorithms whose EnvRunners' env computes p_t per step (``penalty`` in every step's info): the
-#: off-policy ones, Diffusion Policy (its self-imitation weights read P_total from there) and
-#: TD-MPC2 (its replay stores the env's shaped reward r' = r − ρ·p_t).
-ENV_PENALTY_ALGORITHMS: frozenset[str] = OFF_POLICY_ALGORITHMS | {"dp", "tdmpc2"}
-#: Algorithms whose RLModules carry a state from step to step on the EnvRunner (TD-MPC2's
-#: warm-started plan, Diffusion Policy's action chunk): they sample through RLlib's default
-#: connector pipelines, which move ``STATE_IN``/``STATE_OUT``; the others take the lean path.
-STATEFUL_ALGORITHMS: frozenset[str] = frozenset({"dp", "tdmpc2"})
-#: RLlib's stock algorithms, kept as reference rows: no penalty, no curriculum.
-STOCK_ALGORITHMS: frozenset[str] = frozenset({"rllib_sac"})
 
 #: PPO's initial log σ on continuous-action (ManiSkill) tasks under ``initial_log_std: auto``:
 #: σ ≈ 0.2 on the [-1, 1] action box (README "Method").
 CONTINUOUS_INITIAL_LOG_STD = -1.6
-
-#: β of the PPO + KL baseline when the config leaves penalty.beta unset.
-DEFAULT_PPO_KL_BETA = 0.1
 
 #: The four configurations of the paper's Table I: name -> (penalty on, bidirectional on).
 VARIANTS: dict[str, tuple[bool, bool]] = {
@@ -472,7 +457,7 @@ class AlgorithmSettings(_Section):
         description="EnvRunner connector pipelines. lean: one piece each way (newest "
         "observations to a tensor; sample, unsquash) for stateless modules, the same episodes "
         "as RLlib's defaults with less per-step overhead; rllib: RLlib's default pipelines; "
-        f"auto: lean except for the stateful {', '.join(sorted(STATEFUL_ALGORITHMS))}.",
+        f"auto: lean except for the stateful {', '.join(stateful_names())}.",
     )
     env_runner_restart_delay_s: NonNegative = Field(
         5.0,
@@ -490,13 +475,12 @@ class AlgorithmSettings(_Section):
     @field_validator("name")
     @classmethod
     def _known_algorithm(cls, value: str) -> str:
-        if value not in ALGORITHM_NAMES:
-            raise ValueError(f"unknown algorithm {value!r}; allowed: {', '.join(ALGORITHM_NAMES)}")
+        algorithm_entry(value)
         return value
 
     @model_validator(mode="after")
     def _sampling_path_fits(self) -> AlgorithmSettings:
-        if self.sampling_connectors == "lean" and self.name in STATEFUL_ALGORITHMS:
+        if self.sampling_connectors == "lean" and CATALOGUE[self.name].stateful:
             raise ValueError(
                 f"sampling_connectors: lean serves stateless RLModules; {self.name} carries a "
                 "state between env steps (STATE_IN/STATE_OUT), which only RLlib's default "
@@ -521,8 +505,8 @@ class PenaltyConfig(PenaltySpec):
     enabled: bool = Field(False, description="Penalty switch of Table I (off: ρ is treated as 0).")
     beta: NonNegative | None = Field(
         None,
-        description=f"β: weight of KL(π‖π_target); 0 disables it. None: {DEFAULT_PPO_KL_BETA} "
-        "for ppo_kl, 0 otherwise.",
+        description="β: weight of KL(π‖π_target); 0 disables it. None: the algorithm's default "
+        f"({_DEFAULT_BETAS}, 0 otherwise).",
     )
 
     def spec(self) -> PenaltySpec:
@@ -696,73 +680,80 @@ class ExperimentConfig(_Section):
 
     @model_validator(mode="after")
     def _algorithm_needs(self) -> ExperimentConfig:
-        if self.algorithm.name == "ppo_kl" and self.penalty.beta == 0:
-            raise ValueError("algorithm 'ppo_kl' needs penalty.beta > 0 (the KL weight β)")
-        if self.algorithm.name in STOCK_ALGORITHMS and (
-            self.penalty.enabled or self.curriculum.bidirectional
-        ):
+        """The algorithm's own rules (its catalogue entry) against the rest of the experiment."""
+        entry = CATALOGUE[self.algorithm.name]
+        name = entry.name
+        family = get_entry(self.env.name).family
+        if not entry.supports(family):
+            raise ValueError(entry.refusal(self.env.name, family))
+        if entry.requires_beta and self.penalty.beta == 0:
+            raise ValueError(f"algorithm {name!r} needs penalty.beta > 0 (the KL weight β)")
+        if entry.stock and (self.penalty.enabled or self.curriculum.bidirectional):
             raise ValueError(
-                f"algorithm {self.algorithm.name!r} is RLlib's own algorithm, the stock reference "
+                f"algorithm {name!r} is RLlib's own algorithm, the stock reference "
                 "row: it takes no penalty and no curriculum (set penalty.enabled: false and "
                 "curriculum.bidirectional: false, i.e. --variant baseline; use sac or rlpd for "
                 "the other configurations)"
             )
-        if (
-            self.algorithm.name == "rlpd"
-            and self.algorithm.rlpd.demo_fraction > 0
-            and self.env.reward_mode != "sparse"
-            and get_entry(self.env.name).family == "maniskill"
-        ):
+        if entry.demos_as_sparse_episodes and family == MANISKILL and self.reads_own_demos:
+            self._sparse_reward_fits()
+        if not self.samples_env_steps and self.stop.iterations is None:
             raise ValueError(
-                "algorithm 'rlpd' relabels its ManiSkill demos with the task's sparse reward, so "
-                f"env.reward_mode must be 'sparse' (got {self.env.reward_mode!r}); or set "
-                "algorithm.rlpd.demo_fraction: 0"
+                f"algorithm.{entry.samples_env_steps_setting}: false samples no env steps, so "
+                "stop.env_steps never ends the run: set stop.iterations (each iteration is "
+                f"algorithm.{entry.sections[0]}.gradient_steps_per_iteration gradient steps)"
             )
-        if self.algorithm.name == "dp":
-            self._diffusion_policy_fits()
-        if self.algorithm.name == "tdmpc2":
-            self._tdmpc2_fits()
-        if self.algorithm.name == "rlpd" and self.algorithm.sac.n_step != 1:
+        if entry.one_step_replay and self.algorithm.sac.n_step != 1:
             raise ValueError(
-                f"algorithm 'rlpd' replays one-step transitions: algorithm.sac.n_step must be 1, "
-                f"got {self.algorithm.sac.n_step}"
+                f"algorithm {name!r} replays one-step transitions: algorithm.sac.n_step must be "
+                f"1, got {self.algorithm.sac.n_step}"
             )
         return self
 
-    def _tdmpc2_fits(self) -> None:
-        if get_entry(self.env.name).family != "maniskill":
+    def _sparse_reward_fits(self) -> None:
+        entry = CATALOGUE[self.algorithm.name]
+        if self.env.reward_mode != "sparse":
+            switch = DEMO_USE_SWITCH.get(entry.demo_use)
             raise ValueError(
-                "algorithm 'tdmpc2' plans continuous actions (MPPI); "
-                f"{self.env.name!r} has discrete actions: use a ManiSkill task (e.g. "
-                "PushCube-v1, PickCube-v1), or ppo, sac or rlpd on the grid maze"
+                f"algorithm {entry.name!r} reads its ManiSkill demos as episodes of the training "
+                "env with the task's sparse reward, so env.reward_mode must be 'sparse' (got "
+                f"{self.env.reward_mode!r})" + (f"; or set {switch}" if switch else "")
             )
 
-    def _diffusion_policy_fits(self) -> None:
-        if get_entry(self.env.name).family != "maniskill":
-            raise ValueError(
-                f"algorithm 'dp' (Diffusion Policy) denoises continuous action chunks; "
-                f"{self.env.name!r} has discrete actions: use a ManiSkill task (e.g. "
-                "PickCube-v1, PushCube-v1), or ppo, sac or rlpd on the grid maze"
-            )
-        if self.env.reward_mode != "sparse":
-            raise ValueError(
-                "algorithm 'dp' reads its ManiSkill demos as episodes of the training env with "
-                f"the task's sparse reward, so env.reward_mode must be 'sparse' (got "
-                f"{self.env.reward_mode!r})"
-            )
-        if not self.algorithm.dp.self_imitation and self.stop.iterations is None:
-            raise ValueError(
-                "algorithm.dp.self_imitation: false (plain DP on the demos) samples no env "
-                "steps, so stop.env_steps never ends it: set stop.iterations (each iteration is "
-                "algorithm.dp.gradient_steps_per_iteration gradient steps)"
-            )
+    @property
+    def reads_own_demos(self) -> bool:
+        """Whether the algorithm reads the demos for its own use (its catalogue ``demo_use``:
+        π_target when β > 0, RLPD's demo batches, DP's training set, TD-MPC2's replay seed),
+        besides the curriculum's starts and the penalty's references."""
+        use = CATALOGUE[self.algorithm.name].demo_use
+        if use == "kl_target":
+            return self.beta > 0
+        if use == "offline_batches":
+            return self.algorithm.rlpd.demo_fraction > 0
+        if use == "replay_seed":
+            return self.algorithm.tdmpc2.seed_demos > 0
+        return use == "imitation"
+
+    @property
+    def entry(self) -> AlgorithmEntry:
+        """The catalogue entry of ``algorithm.name``: what the algorithm is."""
+        return CATALOGUE[self.algorithm.name]
+
+    @property
+    def samples_env_steps(self) -> bool:
+        """Whether a run samples env steps (all but plain Diffusion Policy on its demos)."""
+        setting = CATALOGUE[self.algorithm.name].samples_env_steps_setting
+        if setting is None:
+            return True
+        section, _, field = setting.partition(".")
+        return bool(getattr(getattr(self.algorithm, section), field))
 
     @property
     def beta(self) -> float:
         """β of the KL term: ``penalty.beta``, or its algorithm default when unset."""
         if self.penalty.beta is not None:
             return self.penalty.beta
-        return DEFAULT_PPO_KL_BETA if self.algorithm.name == "ppo_kl" else 0.0
+        return CATALOGUE[self.algorithm.name].default_beta
 
     def penalty_spec(self) -> PenaltySpec | None:
         """The run's :class:`~bidirpen_ray.specs.PenaltySpec`, ``None`` with the penalty off."""

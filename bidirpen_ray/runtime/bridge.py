@@ -15,7 +15,7 @@ from ray.tune.registry import register_env
 from bidirpen_ray.algorithms.callbacks import EpisodeOutcomeCallback
 from bidirpen_ray.algorithms.registry import algorithm_builder
 from bidirpen_ray.config.demos import demo_path_for
-from bidirpen_ray.config.schema import ENV_PENALTY_ALGORITHMS, ExperimentConfig
+from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.curriculum.callback import CURRICULUM_KEY, CurriculumCallback
 from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY
 from bidirpen_ray.envs.registry import get_entry, is_known_env
@@ -41,7 +41,7 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
             task's ordinary initial distribution, no penalty shaping (§V; README "Method").
     """
     bidirectional = exp.curriculum.bidirectional and not evaluation
-    in_env = exp.algorithm.name in ENV_PENALTY_ALGORITHMS and not evaluation
+    in_env = exp.entry.takes_penalty_in_env and not evaluation
     penalty = exp.penalty_spec() if in_env else None
     curriculum: CurriculumSpec | None = None
     env_kwargs: dict[str, Any] = {}

@@ -16,7 +16,7 @@ from typing import Any
 
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 
-from bidirpen_ray.config.schema import STATEFUL_ALGORITHMS, ExperimentConfig
+from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.connectors.lean_env_to_module import LatestObservationsToTensor
 from bidirpen_ray.connectors.lean_module_to_env import SampleActionsForVectorEnv
 
@@ -24,7 +24,7 @@ from bidirpen_ray.connectors.lean_module_to_env import SampleActionsForVectorEnv
 def uses_lean_sampling(exp: ExperimentConfig) -> bool:
     """Whether ``exp``'s EnvRunners take the lean connector path."""
     mode = exp.algorithm.sampling_connectors
-    return mode == "lean" or (mode == "auto" and exp.algorithm.name not in STATEFUL_ALGORITHMS)
+    return mode == "lean" or (mode == "auto" and not exp.entry.stateful)
 
 
 def lean_env_to_module(env: Any = None, spaces: Any = None, device: Any = None) -> Any:

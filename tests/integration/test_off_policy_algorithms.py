@@ -173,7 +173,7 @@ def test_replayed_transitions_carry_the_env_side_penalty(ray_local: None) -> Non
 
 
 def _deterministic_actions(module: RLModule, observations: np.ndarray) -> np.ndarray:
-    """Actions the evaluation protocol would take (``training.evaluate_module``'s path)."""
+    """Actions the evaluation protocol would take (``evaluation.evaluate_module``'s path)."""
     with torch.no_grad():
         out = module.forward_inference({Columns.OBS: torch.as_tensor(observations)})
     dist = module.get_inference_action_dist_cls().from_logits(out[Columns.ACTION_DIST_INPUTS])

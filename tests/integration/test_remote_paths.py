@@ -33,8 +33,8 @@ from bidirpen_ray import metrics
 from bidirpen_ray.config import VARIANTS, ExperimentConfig, load_config
 from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors.cost_advantage_estimation import COST_VALUE_TARGETS
+from bidirpen_ray.evaluation import evaluate_module
 from bidirpen_ray.runtime.bridge import build_algorithm_config
-from bidirpen_ray.training import evaluate_module
 
 RHO = 0.5  # large, so that r − ρ·p_t and r differ by far more than float error
 TINY = [

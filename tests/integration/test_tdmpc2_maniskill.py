@@ -22,7 +22,7 @@ pytest.importorskip("mani_skill")
 from ray.rllib.algorithms.algorithm import Algorithm
 from ray.rllib.core import DEFAULT_MODULE_ID
 
-from bidirpen_ray import metrics, training
+from bidirpen_ray import evaluation, metrics, training
 from bidirpen_ray.algorithms.tdmpc2.tdmpc2 import BUFFER_STEPS, PLANNING, UPDATES
 from bidirpen_ray.algorithms.tdmpc2.torch.tdmpc2_torch_learner import (
     CONSISTENCY_LOSS_KEY,
@@ -177,12 +177,12 @@ def test_evaluation_of_a_planner_repeats_and_leaves_the_training_rng_alone(
         assert float(module.planning) == 1.0  # type: ignore[attr-defined]
         torch.manual_seed(123)
         before = torch.get_rng_state()
-        first = training.evaluate_module(module, exp, episodes=2)
+        first = evaluation.evaluate_module(module, exp, episodes=2)
         assert torch.equal(torch.get_rng_state(), before)
-        second = training.evaluate_module(module, exp, episodes=2)
+        second = evaluation.evaluate_module(module, exp, episodes=2)
         # Dense returns over 2 x 50 planned steps: equal only if every action was.
         assert first == second
-        reseeded = training.evaluate_module(
+        reseeded = evaluation.evaluate_module(
             module,
             exp.model_copy(
                 update={

@@ -26,11 +26,11 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("config",),
     ("connectors",),
     ("algorithms",),
-    ("runtime", "training"),
+    ("runtime", "evaluation", "training"),
     ("tracking",),
     ("tune",),
     ("cluster",),
-    ("cli", "cli_progress"),
+    ("cli",),
 )
 
 LAYER_OF: dict[str, int] = {unit: rank for rank, units in enumerate(LAYERS) for unit in units}

@@ -1,5 +1,5 @@
-"""BidirRLPD's pieces without Ray: the batched critic ensemble, the subset-min target, the
-continuous §VI.E policy term, the transition table and symmetric batch composition."""
+"""BidirRLPD's pieces without Ray: the batched critic ensemble, the continuous §VI.E policy term,
+the transition table and symmetric batch composition (the losses: test_rlpd_losses.py)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,6 @@ from torch import nn
 
 from bidirpen_ray import info_keys
 from bidirpen_ray.algorithms.bidir_rlpd.torch.batched_ensemble import BatchedEnsembleMLP
-from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_learner import subset_min_target
 from bidirpen_ray.algorithms.bidir_rlpd.transition_table import (
     REFERENCE_ACTION,
     TransitionTable,
@@ -60,27 +59,6 @@ def test_detached_parameters_pass_gradient_to_the_input_only() -> None:
     assert x.grad is not None
     assert float(x.grad.abs().sum()) > 0
     assert all(p.grad is None for p in ensemble.parameters())
-
-
-def test_subset_min_target_is_the_min_over_the_drawn_members() -> None:
-    # E = 4 members, B = 3: hand-made values whose per-column minima differ by subset.
-    q = torch.tensor(
-        [
-            [1.0, 5.0, 2.0],
-            [3.0, 0.0, 4.0],
-            [2.0, 2.0, -1.0],
-            [0.5, 6.0, 3.0],
-        ]
-    )
-    generator = torch.Generator().manual_seed(0)
-    drawn = torch.randperm(4, generator=generator)[:2]
-    expected = torch.minimum(q[drawn[0]], q[drawn[1]])
-    got = subset_min_target(q, 2, torch.Generator().manual_seed(0))
-    torch.testing.assert_close(got, expected)
-    # All members: the plain minimum; one member: that member.
-    torch.testing.assert_close(subset_min_target(q, 4), torch.tensor([0.5, 0.0, -1.0]))
-    one = subset_min_target(q, 1)
-    assert any(torch.equal(one, q[i]) for i in range(4))
 
 
 @pytest.mark.parametrize("tol", [0.05, 0.3, 0.8])
@@ -205,7 +183,9 @@ class _Algo:
     def __init__(self, demo_fraction: float, batch: int) -> None:
         from types import SimpleNamespace
 
-        self.config = SimpleNamespace(demo_fraction=demo_fraction, total_train_batch_size=batch)
+        self.config = SimpleNamespace(
+            rlpd=SimpleNamespace(demo_fraction=demo_fraction), total_train_batch_size=batch
+        )
         self.online_table = TransitionTable(1000, seed=1)
         self.online_table.add(transition_columns([_episode(50, reverse=False)]))
         self.demo_table = TransitionTable(1000, seed=2)
@@ -229,10 +209,11 @@ def test_fractional_utd_carries_the_remainder() -> None:
 
     from bidirpen_ray.algorithms.bidir_rlpd.bidir_rlpd import BidirRLPD
 
-    algo: Any = SimpleNamespace(config=SimpleNamespace(utd_ratio=0.5), _update_credit=0.0)
+    settings = SimpleNamespace(utd_ratio=0.5)
+    algo: Any = SimpleNamespace(config=SimpleNamespace(rlpd=settings), _update_credit=0.0)
     due = [BidirRLPD.updates_due(algo, 3) for _ in range(4)]
     assert due == [1, 2, 1, 2]  # 12 env steps x 0.5 = 6 updates
-    algo.config.utd_ratio = 2.0
+    settings.utd_ratio = 2.0
     assert BidirRLPD.updates_due(algo, 4) == 8
 
 
@@ -242,7 +223,7 @@ def test_deterministic_evaluation_action_is_the_squashed_mode() -> None:
         TorchSquashedGaussian,
     )
 
-    from bidirpen_ray.training import policy_action
+    from bidirpen_ray.evaluation import policy_action
 
     logits = torch.tensor([[2.0, -0.5, 0.3, 0.3]])
     squashed = TorchSquashedGaussian.from_logits(logits)
@@ -273,114 +254,6 @@ def test_stage_two_moves_the_stage_one_replay_into_the_offline_table() -> None:
     rows = algo.demo_table.sample_all()
     assert rows[IS_DEMO].sum() == 40  # the stage-1 rows keep their own (online) flag
     assert not BidirRLPD.maybe_enter_stage_two(algo)  # once only
-
-
-def _distill_inputs(
-    discrete: bool, logits: torch.Tensor, actions: torch.Tensor, is_demo: list[bool]
-) -> tuple[Any, Any, dict[str, Any], dict[str, Any]]:
-    from types import SimpleNamespace
-
-    from ray.rllib.algorithms.sac.sac_learner import ACTION_LOG_PROBS
-    from ray.rllib.core.distribution.torch.torch_distribution import TorchSquashedGaussian
-
-    module = SimpleNamespace(
-        discrete=discrete, get_train_action_dist_cls=lambda: TorchSquashedGaussian
-    )
-    config = SimpleNamespace(distill_weight=0.5)
-    batch = {Columns.ACTIONS: actions, IS_DEMO: torch.tensor(is_demo, dtype=torch.float32)}
-    fwd_out: dict[str, Any] = {Columns.ACTION_DIST_INPUTS: logits}
-    if discrete:
-        fwd_out[ACTION_LOG_PROBS] = torch.log_softmax(logits, -1)
-    return module, config, batch, fwd_out
-
-
-def test_distill_term_is_the_demo_rows_negative_log_likelihood() -> None:
-    """§VI.B: β · mean over demo rows of −log π(a_demo|s), by hand for the tanh-Gaussian."""
-    from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_learner import (
-        BidirRLPDTorchLearner,
-    )
-
-    gen = torch.Generator().manual_seed(0)
-    logits = torch.randn(4, 4, generator=gen)  # 2-dim actions: loc ‖ log_std
-    actions = torch.tensor([[0.3, -0.5], [0.9, 0.1], [-0.2, 0.4], [0.0, 0.0]])
-    is_demo = [True, False, True, False]
-    loss = BidirRLPDTorchLearner._distill_loss(*_distill_inputs(False, logits, actions, is_demo))
-    assert loss is not None
-    loc, log_std = logits.chunk(2, -1)
-    expected = []
-    for row in (0, 2):
-        u = torch.atanh(actions[row])
-        normal = torch.distributions.Normal(loc[row], log_std[row].clamp(-20, 2).exp())
-        logp = normal.log_prob(u).sum() - torch.log(1 - actions[row] ** 2).sum()
-        expected.append(-logp)
-    assert float(loss) == pytest.approx(0.5 * float(torch.stack(expected).mean()), rel=1e-4)
-
-    # Only the location learns from the teacher: the scale gets no gradient.
-    leaf = logits.clone().requires_grad_(True)
-    pulled = BidirRLPDTorchLearner._distill_loss(*_distill_inputs(False, leaf, actions, is_demo))
-    assert pulled is not None
-    pulled.backward()
-    assert leaf.grad is not None
-    assert leaf.grad[[0, 2], :2].abs().sum() > 0
-    assert float(leaf.grad[:, 2:].abs().sum()) == 0.0
-    assert float(leaf.grad[[1, 3]].abs().sum()) == 0.0
-
-    # The online rows do not enter: changing their logits leaves the loss as it is.
-    other = logits.clone()
-    other[[1, 3]] += 5.0
-    again = BidirRLPDTorchLearner._distill_loss(*_distill_inputs(False, other, actions, is_demo))
-    assert again is not None
-    assert float(again) == pytest.approx(float(loss))
-
-
-def test_distill_term_is_finite_on_the_action_bound_and_pulls_the_mode_to_the_demo() -> None:
-    from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_learner import (
-        BidirRLPDTorchLearner,
-    )
-
-    demo_action = torch.tensor([[1.0, -0.6]])  # a motion-planned gripper command sits on 1
-    logits = torch.zeros(1, 4, requires_grad=True)
-    optimizer = torch.optim.Adam([logits], lr=0.05)
-    for _ in range(300):
-        loss = BidirRLPDTorchLearner._distill_loss(
-            *_distill_inputs(False, logits, demo_action, [True])
-        )
-        assert loss is not None
-        assert torch.isfinite(loss)
-        optimizer.zero_grad()
-        loss.backward()
-        optimizer.step()
-    mode = torch.tanh(logits.detach()[0, :2])
-    assert float(mode[0]) > 0.95
-    assert float(mode[1]) == pytest.approx(-0.6, abs=0.05)
-
-
-def test_distill_term_on_discrete_actions_is_the_cross_entropy() -> None:
-    from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_learner import (
-        BidirRLPDTorchLearner,
-    )
-
-    logits = torch.tensor([[2.0, 0.0, -1.0], [0.0, 0.0, 0.0], [0.5, 1.5, 0.0]])
-    actions = torch.tensor([0, 2, 1])
-    loss = BidirRLPDTorchLearner._distill_loss(
-        *_distill_inputs(True, logits, actions, [True, False, True])
-    )
-    expected = torch.nn.functional.cross_entropy(logits[[0, 2]], actions[[0, 2]])
-    assert loss is not None
-    assert float(loss) == pytest.approx(0.5 * float(expected), rel=1e-6)
-
-
-def test_distill_term_is_off_without_weight_or_demo_rows() -> None:
-    from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_learner import (
-        BidirRLPDTorchLearner,
-    )
-
-    logits, actions = torch.zeros(2, 3), torch.tensor([0, 1])
-    module, config, batch, fwd_out = _distill_inputs(True, logits, actions, [False, False])
-    assert BidirRLPDTorchLearner._distill_loss(module, config, batch, fwd_out) is None
-    module, config, batch, fwd_out = _distill_inputs(True, logits, actions, [True, False])
-    config.distill_weight = 0.0
-    assert BidirRLPDTorchLearner._distill_loss(module, config, batch, fwd_out) is None
 
 
 def test_the_tolerance_box_keeps_its_probability_when_normalised_per_dimension() -> None:
