@@ -17,6 +17,7 @@ from ray.rllib.utils.annotations import override
 
 from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module import (
     DualValuePPOTorchRLModule,
+    dual_value_settings,
 )
 from bidirpen_ray.config.learner import learner_spec
 
@@ -43,10 +44,11 @@ class BidirPPOConfig(PPOConfig):
 
     @override(PPOConfig)
     def validate(self) -> None:
-        """PPO's checks, and a :class:`~bidirpen_ray.specs.LearnerSpec` to build the learner
-        from (its values were range-checked by the schema)."""
+        """PPO's checks, a :class:`~bidirpen_ray.specs.LearnerSpec` to build the learner from and
+        the dual-value module's settings (their values were range-checked by the schema)."""
         super().validate()
         learner_spec(self.learner_config_dict)
+        dual_value_settings(self.model_config)
 
 
 class BidirPPO(PPO):

@@ -1,4 +1,11 @@
-"""``ExperimentConfig`` → :class:`BidirPPOConfig` (registered in ``algorithms/registry.py``)."""
+"""``ExperimentConfig`` → :class:`BidirPPOConfig` (registered in ``algorithms/registry.py``).
+
+RLlib's own PPO fields (lr, gamma, λ of GAE, batch sizes, ε, the value loss's coefficient and
+clip, the entropy coefficient) go through RLlib's ``.training()``, the network sizes through
+RLlib's ``DefaultModelConfig``; the values the dual-value module adds are one
+:class:`DualValueSettings` under one ``model_config`` key, and the learner's the run's
+:class:`~bidirpen_ray.specs.LearnerSpec`.
+"""
 
 from __future__ import annotations
 
@@ -10,8 +17,8 @@ from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
 from bidirpen_ray.algorithms.bidir_ppo.bidir_ppo import BidirPPOConfig
 from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module import (
-    ALPHA_KEY,
-    INITIAL_LOG_STD_KEY,
+    DUAL_VALUE_SETTINGS_KEY,
+    DualValueSettings,
 )
 from bidirpen_ray.config.learner import learner_config_dict
 from bidirpen_ray.config.schema import CONTINUOUS_INITIAL_LOG_STD, ExperimentConfig
@@ -28,19 +35,22 @@ def resolved_initial_log_std(exp: ExperimentConfig) -> float | None:
     return CONTINUOUS_INITIAL_LOG_STD if continuous else None
 
 
+def dual_value_settings_for(exp: ExperimentConfig) -> DualValueSettings:
+    """The dual-value module's settings: ``curriculum.alpha`` with bidirectional learning on,
+    1 (V_C = V_F, one reward critic) with it off; the resolved initial log σ."""
+    alpha = exp.curriculum.alpha if exp.curriculum.bidirectional else 1.0
+    return DualValueSettings(alpha=alpha, initial_log_std=resolved_initial_log_std(exp))
+
+
 def model_config_for(exp: ExperimentConfig) -> dict[str, Any]:
-    """RLlib's default model config with our hidden sizes, plus α for the dual-value module."""
-    initial_log_std = resolved_initial_log_std(exp)
+    """RLlib's default model config with our hidden sizes, plus the dual-value settings."""
+    settings = dual_value_settings_for(exp)
     base = DefaultModelConfig(
         fcnet_hiddens=list(exp.algorithm.hidden_sizes),
         vf_share_layers=exp.algorithm.vf_share_layers,
-        free_log_std=initial_log_std is not None,
+        free_log_std=settings.initial_log_std is not None,
     )
-    return {
-        **dataclasses.asdict(base),
-        ALPHA_KEY: exp.curriculum.alpha,
-        INITIAL_LOG_STD_KEY: initial_log_std,
-    }
+    return {**dataclasses.asdict(base), DUAL_VALUE_SETTINGS_KEY: settings}
 
 
 def ppo_training(config: BidirPPOConfig, exp: ExperimentConfig) -> BidirPPOConfig:
@@ -57,8 +67,8 @@ def ppo_training(config: BidirPPOConfig, exp: ExperimentConfig) -> BidirPPOConfi
         clip_param=algo.clip_param,
         vf_loss_coeff=algo.vf_loss_coeff,
         vf_clip_param=algo.vf_clip_param,
-        learner_config_dict=learner_config_dict(exp),
     )
+    config.learners(learner_config_dict=learner_config_dict(exp))
     config.rl_module(model_config=model_config_for(exp))
     return config
 

@@ -6,8 +6,10 @@ Per update, top to bottom:
    episode's rewards into r'_t = r_t − ρ · p_t (§III.B); then PPO's own pieces pad the episodes,
    and ``add_direction_column()`` tags each row with its episode's direction.
 2. GAE with the combined critic V_C = α V_F + (1 − α) V_R gives the modified advantages A'_t.
-3. The loss below: the clipped surrogate on A'_t, each value head regressed on its own direction's
-   value targets, entropy bonus, PPO's adaptive KL to the old policy, and β · KL(π_θ ‖ π_target).
+3. The loss (:mod:`~bidirpen_ray.algorithms.bidir_ppo.losses`, called in its order by
+   :meth:`BidirPPOTorchLearner.compute_loss_for_module`): the clipped surrogate on A'_t, V_C on all
+   value targets and each head on its own direction's, entropy bonus, PPO's adaptive KL to the old
+   policy, and β · KL(π_θ ‖ π_target).
 
 The paper's "− λ P_total" term of L^{PPO-PEN} is P_total of the sampled trajectories: it carries
 no gradient w.r.t. θ by itself, so it acts through A'_t, which is exactly step 1.
@@ -35,14 +37,21 @@ from ray.rllib.utils.torch_utils import explained_variance
 from ray.rllib.utils.typing import ModuleID
 
 from bidirpen_ray import metrics
+from bidirpen_ray.algorithms.bidir_ppo.losses import (
+    PPOBatch,
+    dual_critic_terms,
+    kl_to_target,
+    masked_mean,
+    policy_terms,
+    ppo_objective,
+    single_critic_terms,
+)
 from bidirpen_ray.algorithms.bidir_ppo.target_policy import (
     TargetPolicy,
     demo_pairs,
     fit_target_policy,
 )
 from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module import (
-    FORWARD_HEAD,
-    REVERSE_HEAD,
     DualValuePPOTorchRLModule,
 )
 from bidirpen_ray.algorithms.local_learner import limit_local_torch_threads
@@ -118,77 +127,85 @@ class BidirPPOTorchLearner(PPOTorchLearner):
         batch: dict[str, Any],
         fwd_out: dict[str, Any],
     ) -> torch.Tensor:
+        """RLlib batch → :class:`PPOBatch` → the loss functions of
+        :mod:`~bidirpen_ray.algorithms.bidir_ppo.losses` (in their order) → RLlib's metrics."""
         module = self.module[module_id].unwrapped()
-        mask = batch.get(Columns.LOSS_MASK)
-
-        def masked_mean(x: torch.Tensor) -> torch.Tensor:
-            return x.mean() if mask is None else x[mask].sum() / mask.sum()
-
+        ppo_batch = self.ppo_batch(module_id, module, batch)
+        mask = ppo_batch.loss_mask
         dist_cls = module.get_train_action_dist_cls()
-        curr_dist = dist_cls.from_logits(fwd_out[Columns.ACTION_DIST_INPUTS])
-        prev_dist = module.get_exploration_action_dist_cls().from_logits(
+        current = dist_cls.from_logits(fwd_out[Columns.ACTION_DIST_INPUTS])
+        previous = module.get_exploration_action_dist_cls().from_logits(
             batch[Columns.ACTION_DIST_INPUTS]
         )
-        ratio = torch.exp(curr_dist.logp(batch[Columns.ACTIONS]) - batch[Columns.ACTION_LOGP])
-        advantages = self.policy_advantages(module_id, batch)
-        surrogate = torch.min(
-            advantages * ratio,
-            advantages * torch.clamp(ratio, 1 - config.clip_param, 1 + config.clip_param),
+        policy = policy_terms(
+            ppo_batch,
+            current,
+            previous,
+            clip_param=config.clip_param,
+            use_kl_loss=config.use_kl_loss,
         )
-        entropy = curr_dist.entropy()
-        kl_old = masked_mean(prev_dist.kl(curr_dist)) if config.use_kl_loss else 0.0 * ratio.sum()
-
-        # Critic (§III.C, Fig. 6): each head regresses on its own direction's targets, and the
-        # combined V_C = α V_F + (1 − α) V_R -- the critic GAE bootstraps from -- on all of them
-        # ("Φ ← Φ + η ∇ MSE(V_C(s), returns)"). Without the V_C term the head of the *other*
-        # direction is never trained on a state yet still enters V_C there (measured: 0 %
-        # success on the 8x8 maze at 60k steps, against 100 % for single-head PPO).
         embeddings = fwd_out.get(Columns.EMBEDDINGS)
-        targets = batch[Postprocessing.VALUE_TARGETS]
-        if isinstance(module, DualValuePPOTorchRLModule):
-            heads = module.compute_direction_values(batch, embeddings)
-            reverse = batch[IS_REVERSE] > 0.5
-            own = torch.where(reverse, heads[..., REVERSE_HEAD], heads[..., FORWARD_HEAD])
-            values = (
-                module.alpha * heads[..., FORWARD_HEAD]
-                + (1 - module.alpha) * heads[..., REVERSE_HEAD]
+        if ppo_batch.is_reverse is not None:  # the dual critic (§III.C, Fig. 6)
+            critic = dual_critic_terms(
+                module.compute_direction_values(batch, embeddings),
+                ppo_batch.is_reverse,
+                ppo_batch.value_targets,
+                alpha=module.alpha,
+                vf_clip_param=config.vf_clip_param,
             )
-            vf_loss = 0.5 * (torch.pow(values - targets, 2.0) + torch.pow(own - targets, 2.0))
         else:
-            values = module.compute_values(batch, embeddings=embeddings)
-            vf_loss = torch.pow(values - targets, 2.0)
-        vf_loss_clipped = torch.clamp(vf_loss, 0, config.vf_clip_param)
-
-        entropy_coeff = self.entropy_coeff_schedulers_per_module[module_id].get_current_value()
-        total = masked_mean(
-            -surrogate + config.vf_loss_coeff * vf_loss_clipped - entropy_coeff * entropy
+            critic = single_critic_terms(
+                module.compute_values(batch, embeddings=embeddings),
+                ppo_batch.value_targets,
+                vf_clip_param=config.vf_clip_param,
+            )
+        total = ppo_objective(
+            policy,
+            critic,
+            mask,
+            vf_loss_coeff=config.vf_loss_coeff,
+            entropy_coeff=self.entropy_coeff_schedulers_per_module[module_id].get_current_value(),
+            kl_coeff=self.curr_kl_coeffs_per_module[module_id] if config.use_kl_loss else None,
         )
-        if config.use_kl_loss:
-            total = total + self.curr_kl_coeffs_per_module[module_id] * kl_old
 
         logged: dict[str, Any] = {}
         if self.target_policy is not None:
             # β · KL(π_θ ‖ π_target) (§III.B objective; §VI.A "PPO + KL").
-            target_dist = dist_cls.from_logits(self.target_policy(batch[Columns.OBS]))
-            kl_target = masked_mean(curr_dist.kl(target_dist))
+            target = dist_cls.from_logits(self.target_policy(batch[Columns.OBS]))
+            kl_target = kl_to_target(current, target, mask)
             total = total + self.beta * kl_target
             logged[metrics.KL_TARGET] = kl_target
-        total = total + self.extra_loss(module_id, module, batch, fwd_out, masked_mean, logged)
+        total = total + self.extra_loss(module_id, module, batch, fwd_out, mask, logged)
 
         self.metrics.log_dict(
             {
-                POLICY_LOSS_KEY: -masked_mean(surrogate),
-                VF_LOSS_KEY: masked_mean(vf_loss_clipped),
-                LEARNER_RESULTS_VF_LOSS_UNCLIPPED_KEY: masked_mean(vf_loss),
-                LEARNER_RESULTS_VF_EXPLAINED_VAR_KEY: explained_variance(targets, values),
-                ENTROPY_KEY: masked_mean(entropy),
-                LEARNER_RESULTS_KL_KEY: kl_old,
+                POLICY_LOSS_KEY: -masked_mean(policy.surrogate, mask),
+                VF_LOSS_KEY: masked_mean(critic.vf_loss_clipped, mask),
+                LEARNER_RESULTS_VF_LOSS_UNCLIPPED_KEY: masked_mean(critic.vf_loss, mask),
+                LEARNER_RESULTS_VF_EXPLAINED_VAR_KEY: explained_variance(
+                    ppo_batch.value_targets, critic.values
+                ),
+                ENTROPY_KEY: masked_mean(policy.entropy, mask),
+                LEARNER_RESULTS_KL_KEY: policy.kl_old,
                 **logged,
             },
             key=module_id,
             window=1,
         )
         return total
+
+    def ppo_batch(self, module_id: ModuleID, module: Any, batch: dict[str, Any]) -> PPOBatch:
+        """The loss's view of an RLlib module batch; ``is_reverse`` (from the direction column,
+        :func:`~bidirpen_ray.connectors.add_direction_column`) for the dual-value module only."""
+        dual = isinstance(module, DualValuePPOTorchRLModule)
+        return PPOBatch(
+            actions=batch[Columns.ACTIONS],
+            old_logp=batch[Columns.ACTION_LOGP],
+            advantages=self.policy_advantages(module_id, batch),
+            value_targets=batch[Postprocessing.VALUE_TARGETS],
+            loss_mask=batch.get(Columns.LOSS_MASK),
+            is_reverse=batch[IS_REVERSE] > 0.5 if dual else None,
+        )
 
     def policy_advantages(self, module_id: ModuleID, batch: dict[str, Any]) -> torch.Tensor:
         """The advantages the surrogate uses: A'_t from GAE on the shaped rewards."""
@@ -201,7 +218,7 @@ class BidirPPOTorchLearner(PPOTorchLearner):
         module: Any,
         batch: dict[str, Any],
         fwd_out: dict[str, Any],
-        masked_mean: Any,
+        loss_mask: torch.Tensor | None,
         logged: dict[str, Any],
     ) -> torch.Tensor:
         """Hook for subclasses (PPO-Lagrangian's cost critic); adds nothing here."""

@@ -7,6 +7,8 @@ can train each head on its own direction's episodes.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -16,12 +18,41 @@ from ray.rllib.core.rl_module.apis.value_function_api import ValueFunctionAPI
 from ray.rllib.utils.annotations import override
 from torch import nn
 
-#: ``model_config`` key of α, the forward head's weight in V_C.
-ALPHA_KEY = "bidirpen_alpha"
-#: ``model_config`` key of the initial log std of a free (state-independent) Gaussian policy.
-INITIAL_LOG_STD_KEY = "bidirpen_initial_log_std"
-#: Index of each head in ``value_heads``.
-FORWARD_HEAD, REVERSE_HEAD = 0, 1
+from bidirpen_ray.algorithms.bidir_ppo.losses import combined_value
+
+#: The one ``model_config`` key of this module: its :class:`DualValueSettings`.
+DUAL_VALUE_SETTINGS_KEY = "bidirpen_dual_value"
+
+
+@dataclass(frozen=True)
+class DualValueSettings:
+    """What the module reads of the experiment, resolved by the builder (no defaults here: the
+    schema holds them).
+
+    Attributes:
+        alpha: α of V_C (``curriculum.alpha``; 1 where one reward critic serves, V_C = V_F).
+        initial_log_std: ``algorithm.initial_log_std`` with ``auto`` resolved by the task's
+            action space; ``None`` keeps RLlib's initialisation.
+    """
+
+    alpha: float
+    initial_log_std: float | None
+
+
+def dual_value_settings(model_config: Mapping[str, Any]) -> DualValueSettings:
+    """The :class:`DualValueSettings` in a module's ``model_config``.
+
+    Raises:
+        ValueError: There is none (the config was not built by this package's builders).
+    """
+    settings = model_config.get(DUAL_VALUE_SETTINGS_KEY)
+    if not isinstance(settings, DualValueSettings):
+        raise ValueError(
+            f"model_config[{DUAL_VALUE_SETTINGS_KEY!r}] must be DualValueSettings (α of V_C, "
+            f"§III.C), got {type(settings).__name__}; build the config with "
+            "bidirpen_ray.runtime.bridge.build_algorithm_config"
+        )
+    return settings
 
 
 class DualValuePPOTorchRLModule(DefaultPPOTorchRLModule):
@@ -30,24 +61,18 @@ class DualValuePPOTorchRLModule(DefaultPPOTorchRLModule):
     @override(DefaultPPOTorchRLModule)
     def setup(self) -> None:
         super().setup()
-        if ALPHA_KEY not in self.model_config:
-            # α's default and range live in the schema (curriculum.alpha) only.
-            raise ValueError(
-                f"model_config lacks {ALPHA_KEY!r} (α of V_C, §III.C); build the config with "
-                "bidirpen_ray.runtime.bridge.build_algorithm_config"
-            )
-        self.alpha = float(self.model_config[ALPHA_KEY])
+        settings = dual_value_settings(self.model_config)
+        self.alpha = settings.alpha
         # V_F is the stock head (so inherited code that touches `self.vf` stays correct);
         # V_R is a second head of the same architecture. Both registered in a ModuleList.
         self.value_heads = nn.ModuleList(
             [self.vf, self.catalog.build_vf_head(framework=self.framework)]
         )
-        initial_log_std = self.model_config.get(INITIAL_LOG_STD_KEY)
-        if initial_log_std is not None and hasattr(self.pi, "log_std"):
+        if settings.initial_log_std is not None and hasattr(self.pi, "log_std"):
             # RLlib's free-log-std head starts at log σ = 0 (σ = 1, i.e. nearly uniform over a
             # [-1, 1] action box); a smaller σ keeps early episodes near the policy's mean.
             with torch.no_grad():
-                self.pi.log_std.fill_(float(initial_log_std))
+                self.pi.log_std.fill_(float(settings.initial_log_std))
                 # The mean starts near 0 too (last layer × 0.01, zero bias: the actor init of
                 # CleanRL's and ManiSkill's PPO baselines); RLlib's default init gives means
                 # of |μ| ≈ 0.1–0.2, enough to knock a held cube out of the gripper.
@@ -69,14 +94,12 @@ class DualValuePPOTorchRLModule(DefaultPPOTorchRLModule):
     def compute_direction_values(
         self, batch: dict[str, Any], embeddings: torch.Tensor | None = None
     ) -> torch.Tensor:
-        """``[N, 2]``: column 0 is V_F(s), column 1 is V_R(s)."""
+        """``[N, 2]``: V_F(s) in column ``FORWARD_HEAD``, V_R(s) in ``REVERSE_HEAD`` (see
+        :mod:`~bidirpen_ray.algorithms.bidir_ppo.losses`)."""
         if embeddings is None:
             embeddings = self.critic_embeddings(batch)
         return torch.cat([head(embeddings) for head in self.value_heads], dim=-1)
 
     @override(ValueFunctionAPI)
     def compute_values(self, batch: dict[str, Any], embeddings: Any | None = None) -> torch.Tensor:
-        values = self.compute_direction_values(batch, embeddings)
-        return (
-            self.alpha * values[..., FORWARD_HEAD] + (1.0 - self.alpha) * values[..., REVERSE_HEAD]
-        )
+        return combined_value(self.compute_direction_values(batch, embeddings), self.alpha)

@@ -13,11 +13,18 @@ from typing import Any
 
 import torch
 from ray.rllib.connectors.learner import GeneralAdvantageEstimation
+from ray.rllib.core.columns import Columns
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.typing import ModuleID
 
 from bidirpen_ray import metrics
+from bidirpen_ray.algorithms.bidir_ppo.losses import (
+    cost_value_loss,
+    lagrangian_advantages,
+    updated_multiplier,
+)
 from bidirpen_ray.algorithms.bidir_ppo.torch.bidir_ppo_torch_learner import BidirPPOTorchLearner
+from bidirpen_ray.algorithms.ppo_lagrangian.ppo_lagrangian import lagrangian_settings
 from bidirpen_ray.connectors.cost_advantage_estimation import (
     COST_ADVANTAGES,
     COST_VALUE_TARGETS,
@@ -33,7 +40,7 @@ class PPOLagrangianTorchLearner(BidirPPOTorchLearner):
     @override(BidirPPOTorchLearner)
     def build(self) -> None:
         super().build()
-        self.lagrangian = self.learner_spec.lagrangian
+        self.lagrangian = lagrangian_settings(self.config)
         if self._learner_connector is not None and self.penalty is not None:
             self._learner_connector.insert_after(
                 GeneralAdvantageEstimation,
@@ -50,8 +57,7 @@ class PPOLagrangianTorchLearner(BidirPPOTorchLearner):
         if COST_ADVANTAGES not in batch:
             return reward_adv
         lam = self._multiplier(module_id).detach()
-        combined: torch.Tensor = (reward_adv - lam * batch[COST_ADVANTAGES]) / (1.0 + lam)
-        return combined
+        return lagrangian_advantages(reward_adv, batch[COST_ADVANTAGES], lam)
 
     @override(BidirPPOTorchLearner)
     def extra_loss(
@@ -60,13 +66,13 @@ class PPOLagrangianTorchLearner(BidirPPOTorchLearner):
         module: Any,
         batch: dict[str, Any],
         fwd_out: dict[str, Any],
-        masked_mean: Any,
+        loss_mask: torch.Tensor | None,
         logged: dict[str, Any],
     ) -> torch.Tensor:
         if COST_VALUE_TARGETS not in batch:
             return torch.zeros((), device=self._device)
-        cost_values = module.compute_cost_values(batch, fwd_out.get("embeddings"))
-        cost_vf_loss = masked_mean(torch.pow(cost_values - batch[COST_VALUE_TARGETS], 2.0))
+        cost_values = module.compute_cost_values(batch, fwd_out.get(Columns.EMBEDDINGS))
+        cost_vf_loss = cost_value_loss(cost_values, batch[COST_VALUE_TARGETS], loss_mask)
         logged[metrics.COST_VF_LOSS] = cost_vf_loss
         logged[metrics.LAGRANGE_MULTIPLIER] = self._multiplier(module_id).detach().clone()
         vf_coeff = float(self.config.get_config_for_module(module_id).vf_loss_coeff)
@@ -87,6 +93,13 @@ class PPOLagrangianTorchLearner(BidirPPOTorchLearner):
         episode_cost = float(self.metrics.peek(key))
         for module_id in self.module.keys():  # noqa: SIM118 -- MultiRLModule is not a dict
             lam = self._multiplier(module_id)
-            step = self.lagrangian.multiplier_lr * (episode_cost - self.lagrangian.cost_limit)
-            lam.copy_(torch.clamp(lam + step, 0.0, self.lagrangian.multiplier_max))
+            lam.copy_(
+                updated_multiplier(
+                    lam,
+                    episode_cost,
+                    cost_limit=self.lagrangian.cost_limit,
+                    multiplier_lr=self.lagrangian.multiplier_lr,
+                    multiplier_max=self.lagrangian.multiplier_max,
+                )
+            )
             self.metrics.log_value((module_id, metrics.LAGRANGE_MULTIPLIER), float(lam), window=1)

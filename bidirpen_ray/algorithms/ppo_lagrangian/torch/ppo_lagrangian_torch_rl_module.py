@@ -6,6 +6,7 @@ but it is saved in every checkpoint and synced to the EnvRunners with the weight
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import torch
@@ -14,9 +15,26 @@ from ray.rllib.utils.annotations import override
 from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module import (
     DualValuePPOTorchRLModule,
 )
+from bidirpen_ray.config.schema import LagrangianConfig
 
-#: ``model_config`` key of λ_L's initial value.
-INITIAL_MULTIPLIER_KEY = "bidirpen_initial_multiplier"
+#: ``model_config`` key of the experiment's ``algorithm.lagrangian`` section (λ_L's start).
+LAGRANGIAN_SETTINGS_KEY = "bidirpen_lagrangian"
+
+
+def lagrangian_module_settings(model_config: Mapping[str, Any]) -> LagrangianConfig:
+    """The ``algorithm.lagrangian`` section in a module's ``model_config``.
+
+    Raises:
+        ValueError: There is none (the config was not built by this package's builders).
+    """
+    settings = model_config.get(LAGRANGIAN_SETTINGS_KEY)
+    if not isinstance(settings, LagrangianConfig):
+        raise ValueError(
+            f"model_config[{LAGRANGIAN_SETTINGS_KEY!r}] must be the experiment's "
+            f"algorithm.lagrangian section (LagrangianConfig), got {type(settings).__name__}; "
+            "build the config with bidirpen_ray.runtime.bridge.build_algorithm_config"
+        )
+    return settings
 
 
 class PPOLagrangianTorchRLModule(DualValuePPOTorchRLModule):
@@ -26,8 +44,8 @@ class PPOLagrangianTorchRLModule(DualValuePPOTorchRLModule):
     def setup(self) -> None:
         super().setup()
         self.cost_vf = self.catalog.build_vf_head(framework=self.framework)
-        initial = float(self.model_config.get(INITIAL_MULTIPLIER_KEY, 0.0))
-        self.register_buffer("lagrange_multiplier", torch.tensor(initial))
+        initial = lagrangian_module_settings(self.model_config).initial_multiplier
+        self.register_buffer("lagrange_multiplier", torch.tensor(float(initial)))
 
     @override(DualValuePPOTorchRLModule)
     def get_non_inference_attributes(self) -> list[str]:
