@@ -55,9 +55,7 @@ from ray.rllib.utils.metrics import (
 )
 
 from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_rl_module import (
-    CRITIC_HIDDENS_KEY,
-    ENSEMBLE_SIZE_KEY,
-    LAYER_NORM_KEY,
+    RLPD_SETTINGS_KEY,
     BidirRLPDTorchRLModule,
 )
 from bidirpen_ray.algorithms.bidir_rlpd.transition_table import (
@@ -67,6 +65,7 @@ from bidirpen_ray.algorithms.bidir_rlpd.transition_table import (
 from bidirpen_ray.algorithms.bidir_sac.bidir_sac import BidirSAC, BidirSACConfig
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import policy_penalty_is_active
 from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.config.schema import RLPDConfig
 from bidirpen_ray.curriculum.callback import CurriculumCallback, curriculum_callback
 from bidirpen_ray.demos.maniskill_format import load_demos
 from bidirpen_ray.specs import DemoSpec
@@ -78,36 +77,19 @@ class BidirRLPDConfig(BidirSACConfig):
     """``BidirSACConfig`` plus RLPD's settings (Ball et al. 2023; RFCL's ManiSkill configs).
 
     Attributes:
-        critic_ensemble_size: E, number of Q-networks (RLPD: 10).
-        critic_subset_size: M, target = min over a random M-subset of the target nets (RLPD: 2).
-        critic_layer_norm: LayerNorm after every hidden layer of each Q-net (RLPD: on).
-        critic_hiddens: The critic's hidden widths; None: the actor's ``fcnet_hiddens``.
-        demo_fraction: Share of each train batch drawn from the demonstrations (RLPD: 0.5).
-        demos: The demo dataset (:class:`~bidirpen_ray.specs.DemoSpec`); None is allowed only
-            with ``demo_fraction = 0``.
-        num_demos: The first ``num_demos`` demos of it fill the offline table.
-        utd_ratio: Gradient (critic) steps per sampled env step, > 0; fractional ratios carry
-            over between training steps.
-        actor_update_every: The actor and α update on every k-th critic step.
-        backup_entropy: Subtract α log π(a'|s') in the critic target (SAC); RFCL: off.
-        distill_weight: β of §VI.B's distillation term: β · E_demo[−log π_θ(a_demo|s)] is added
-            to the actor loss on the batch's demo rows (KL(π_teacher ‖ π_θ) up to the teacher's
-            constant entropy, the demonstrator as teacher); 0 turns it off (RLPD/RFCL).
+        rlpd_settings: The experiment's ``algorithm.rlpd``
+            (:class:`~bidirpen_ray.config.schema.RLPDConfig`, every default and range there),
+            read through :attr:`rlpd`; the RL module gets it through ``model_config``
+            (:func:`~bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_rl_module.
+            rlpd_settings_from`) and the learner through this config.
+        demos: The demo dataset of the offline half (:class:`~bidirpen_ray.specs.DemoSpec`);
+            None is allowed only with ``demo_fraction = 0``.
     """
 
     def __init__(self, algo_class: type | None = None) -> None:
         super().__init__(algo_class=algo_class or BidirRLPD)
-        self.critic_ensemble_size = 10
-        self.critic_subset_size = 2
-        self.critic_layer_norm = True
-        self.critic_hiddens: list[int] | None = None
-        self.demo_fraction = 0.5
+        self.rlpd_settings: RLPDConfig | None = None
         self.demos: DemoSpec | None = None
-        self.num_demos = 20
-        self.utd_ratio = 1.0
-        self.actor_update_every = 1
-        self.backup_entropy = False
-        self.distill_weight = 0.0
         # RLPD's ensemble replaces SAC's twin Q.
         self.twin_q = False
 
@@ -115,38 +97,32 @@ class BidirRLPDConfig(BidirSACConfig):
     def training(
         self,
         *,
-        critic_ensemble_size: int | Any = NotProvided,
-        critic_subset_size: int | Any = NotProvided,
-        critic_layer_norm: bool | Any = NotProvided,
-        critic_hiddens: list[int] | Any | None = NotProvided,
-        demo_fraction: float | Any = NotProvided,
+        rlpd_settings: RLPDConfig | Any = NotProvided,
         demos: DemoSpec | Any | None = NotProvided,
-        num_demos: int | Any = NotProvided,
-        utd_ratio: float | Any = NotProvided,
-        actor_update_every: int | Any = NotProvided,
-        backup_entropy: bool | Any = NotProvided,
-        distill_weight: float | Any = NotProvided,
         **kwargs: Any,
     ) -> Any:
-        """BidirSAC's ``training()`` plus RLPD's settings (see the class attributes)."""
+        """BidirSAC's ``training()`` plus ``rlpd_settings`` and ``demos``."""
         super().training(**kwargs)
-        settings = {
-            "critic_ensemble_size": critic_ensemble_size,
-            "critic_subset_size": critic_subset_size,
-            "critic_layer_norm": critic_layer_norm,
-            "critic_hiddens": critic_hiddens,
-            "demo_fraction": demo_fraction,
-            "demos": demos,
-            "num_demos": num_demos,
-            "utd_ratio": utd_ratio,
-            "actor_update_every": actor_update_every,
-            "backup_entropy": backup_entropy,
-            "distill_weight": distill_weight,
-        }
-        for name, value in settings.items():
-            if value is not NotProvided:
-                setattr(self, name, value)
+        if rlpd_settings is not NotProvided:
+            self.rlpd_settings = rlpd_settings
+        if demos is not NotProvided:
+            self.demos = demos
         return self
+
+    @property
+    def rlpd(self) -> RLPDConfig:
+        """The experiment's ``algorithm.rlpd``.
+
+        Raises:
+            ValueError: ``rlpd_settings`` was not given.
+        """
+        if not isinstance(self.rlpd_settings, RLPDConfig):
+            raise ValueError(
+                f"{type(self).__name__}.rlpd_settings must be the experiment's algorithm.rlpd "
+                f"(an RLPDConfig), got {type(self.rlpd_settings).__name__}; build the config "
+                "with bidirpen_ray.runtime.bridge.build_algorithm_config"
+            )
+        return self.rlpd_settings
 
     @override(BidirSACConfig)
     def get_default_rl_module_spec(self) -> RLModuleSpec:
@@ -167,44 +143,14 @@ class BidirRLPDConfig(BidirSACConfig):
     @property
     @override(BidirSACConfig)
     def _model_config_auto_includes(self) -> dict[str, Any]:
-        return super()._model_config_auto_includes | {
-            ENSEMBLE_SIZE_KEY: self.critic_ensemble_size,
-            LAYER_NORM_KEY: self.critic_layer_norm,
-            CRITIC_HIDDENS_KEY: self.critic_hiddens,
-        }
+        return super()._model_config_auto_includes | {RLPD_SETTINGS_KEY: self.rlpd_settings}
 
     @override(BidirSACConfig)
     def validate(self) -> None:
-        """BidirSAC's checks plus RLPD's; every violation is a ``ValueError``."""
+        """BidirSAC's checks plus what the schema cannot see (RLlib's ``twin_q``, the spaces,
+        the demo dataset); every violation is a ``ValueError``. Ranges are the schema's."""
         super().validate()
-        if self.critic_ensemble_size < 2:
-            raise ValueError(f"critic_ensemble_size must be >= 2, got {self.critic_ensemble_size}")
-        if not 1 <= self.critic_subset_size <= self.critic_ensemble_size:
-            raise ValueError(
-                f"critic_subset_size must lie in [1, critic_ensemble_size = "
-                f"{self.critic_ensemble_size}], got {self.critic_subset_size}"
-            )
-        if not 0.0 <= self.demo_fraction <= 1.0:
-            raise ValueError(f"demo_fraction must lie in [0, 1], got {self.demo_fraction}")
-        if self.num_demos < 1:
-            raise ValueError(f"num_demos must be >= 1, got {self.num_demos}")
-        if not self.utd_ratio > 0:
-            raise ValueError(
-                f"utd_ratio must be > 0 (gradient steps per env step), got {self.utd_ratio}"
-            )
-        if self.actor_update_every < 1:
-            raise ValueError(f"actor_update_every must be >= 1, got {self.actor_update_every}")
-        if not self.distill_weight >= 0:
-            raise ValueError(f"distill_weight must be >= 0, got {self.distill_weight}")
-        if self.distill_weight > 0 and self.demo_fraction == 0:
-            raise ValueError(
-                "distill_weight > 0 needs demo rows in the batch: set demo_fraction > 0 "
-                "or distill_weight to 0"
-            )
-        if self.n_step != 1:
-            raise ValueError(
-                f"BidirRLPD replays one-step transitions; n_step must be 1, got {self.n_step}"
-            )
+        rlpd = self.rlpd
         if self.twin_q:
             raise ValueError("BidirRLPD uses its critic ensemble; twin_q must be False")
         if self.action_space is not None and not isinstance(
@@ -214,7 +160,7 @@ class BidirRLPDConfig(BidirSACConfig):
                 "BidirRLPD supports Discrete or Box action spaces, got "
                 f"{type(self.action_space).__name__}"
             )
-        if self.demo_fraction > 0 and self.demos is None:
+        if rlpd.demo_fraction > 0 and self.demos is None:
             raise ValueError(
                 "demo_fraction > 0 needs demos (the DemoSpec of the experiment's demo file)"
             )
@@ -244,22 +190,20 @@ class BidirRLPD(BidirSAC):
         self.policy_columns = policy_term_columns(
             action_space,
             learner_spec(self.config.learner_config_dict).penalty,
-            self.config.policy_penalty,
+            self.config.sac.policy_penalty,
         )
-        self.online_table = TransitionTable(
-            int(str(self.config.replay_buffer_config.get("capacity", 100_000))),
-            seed=self.config.seed,
-        )
+        rlpd = self.config.rlpd
+        self.online_table = TransitionTable(self.config.sac.replay_capacity, seed=self.config.seed)
         self.demo_table = None
         self._update_credit = 0.0
         self._stage_two = False
-        if self.config.demo_fraction > 0 and self.config.demos is not None:
+        if rlpd.demo_fraction > 0 and self.config.demos is not None:
             from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_episodes_for
 
             spec = self.config.demos
             episodes = demo_episodes_for(
                 load_demos(spec.path, env_id=spec.env_id),
-                self.config.num_demos,
+                rlpd.num_demos,
                 learner_spec(self.config.learner_config_dict).penalty,
                 obs_space,
                 action_space,
@@ -271,7 +215,7 @@ class BidirRLPD(BidirSAC):
             self.demo_table.add(columns)
             logger.info(
                 "RLPD: %d demos of %s, %d transitions in the offline table",
-                self.config.num_demos,
+                rlpd.num_demos,
                 spec.path,
                 len(self.demo_table),
             )
@@ -330,7 +274,7 @@ class BidirRLPD(BidirSAC):
         """Demonstration transitions per train batch: round(demo_fraction · B)."""
         if self.demo_table is None:
             return 0
-        return round(self.config.demo_fraction * self.config.total_train_batch_size)
+        return round(self.config.rlpd.demo_fraction * self.config.total_train_batch_size)
 
     def symmetric_batch(self, num_updates: int) -> dict[str, np.ndarray]:
         """``num_updates`` train batches back to back (rows ``[k·B, (k+1)·B)`` are batch k),
@@ -357,7 +301,7 @@ class BidirRLPD(BidirSAC):
         """Gradient steps owed after ``env_steps`` more sampled steps: ``utd_ratio`` per env
         step, the fractional remainder carried to the next training step (UTD 0.5: one step
         per two env steps)."""
-        self._update_credit += self.config.utd_ratio * env_steps
+        self._update_credit += self.config.rlpd.utd_ratio * env_steps
         due = int(self._update_credit)
         self._update_credit -= due
         return due

@@ -6,7 +6,8 @@ The four configurations of Table I come from two switches:
   stores r' = r − ρ·p_t with every transition (``env_config[PENALTY_KEY]``), so the critic target
   ``y_t = r'_t + γ E[Q − α log π]`` of §VI.E is shaped; with ``policy_penalty`` the learner also
   adds the expected unused-action share of P_total to the policy loss
-  (:mod:`~bidirpen_ray.algorithms.bidir_sac.policy_penalty`). The learner reads the weights from
+  (:mod:`~bidirpen_ray.algorithms.bidir_sac.policy_penalty`, the losses in
+  :mod:`~bidirpen_ray.algorithms.bidir_sac.losses`). The learner reads the weights from
   the run's :class:`~bidirpen_ray.specs.LearnerSpec` (:mod:`bidirpen_ray.config.learner`).
 * bidirectional: a share 1 − λ of the episodes starts in reverse (the curriculum reset wrapper's
   demo-state starts, tagged ``is_reverse``). SAC keeps one critic -- the task is the same in
@@ -30,6 +31,7 @@ from ray.rllib.utils.annotations import override
 
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import POLICY_TERM_UNUSED_MODE
 from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
+from bidirpen_ray.config import schema
 from bidirpen_ray.config.learner import learner_spec
 from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY
 
@@ -52,12 +54,18 @@ def keeps_infos(buffer_type: object) -> bool:
 
 
 class BidirSACConfig(SACConfig):
-    """``SACConfig`` plus the §VI.E policy-penalty switch; learner :class:`BidirSACTorchLearner`.
+    """``SACConfig`` plus the experiment's SAC settings; learner :class:`BidirSACTorchLearner`.
+
+    RLlib's own SAC fields (learning rates, τ, n-step, batch size, replay) are set from
+    ``exp.algorithm.sac`` by the builder, where RLlib reads them; the rest of that section
+    travels whole.
 
     Attributes:
-        policy_penalty: Add ρ · E_π[P_total] to the policy loss (§VI.E); only acts when the
-            :class:`~bidirpen_ray.specs.LearnerSpec` has a penalty whose ``unused_mode`` is
-            ``off_reference``.
+        sac_settings: The experiment's ``algorithm.sac``
+            (:class:`~bidirpen_ray.config.schema.SACConfig`), read through :attr:`sac`; its
+            ``policy_penalty`` adds ρ · E_π[P_total] to the policy loss (§VI.E), acting only
+            when the :class:`~bidirpen_ray.specs.LearnerSpec` has a penalty whose
+            ``unused_mode`` is ``off_reference``.
         fast_transition_sampling: With replay type ``"EpisodeReplayBuffer"``, build the buffer
             as :class:`TransitionReplayBuffer` (same contents and transitions, ~3x faster
             sampling). A name, not the class, goes into ``replay_buffer_config``: RLlib 2.60's
@@ -72,7 +80,7 @@ class BidirSACConfig(SACConfig):
         # seeded run did not repeat.
         self.min_time_s_per_iteration = None
         self.min_sample_timesteps_per_iteration = 100
-        self.policy_penalty = True
+        self.sac_settings: schema.SACConfig | None = None
         self.fast_transition_sampling = True
         self.replay_buffer_config = {"type": "EpisodeReplayBuffer", "capacity": 100_000}
 
@@ -80,17 +88,32 @@ class BidirSACConfig(SACConfig):
     def training(
         self,
         *,
-        policy_penalty: bool | Any = NotProvided,
+        sac_settings: schema.SACConfig | Any = NotProvided,
         fast_transition_sampling: bool | Any = NotProvided,
         **kwargs: Any,
     ) -> Any:
-        """SAC's ``training()`` plus ``policy_penalty``, ``fast_transition_sampling``."""
+        """SAC's ``training()`` plus ``sac_settings``, ``fast_transition_sampling``."""
         super().training(**kwargs)
-        if policy_penalty is not NotProvided:
-            self.policy_penalty = bool(policy_penalty)
+        if sac_settings is not NotProvided:
+            self.sac_settings = sac_settings
         if fast_transition_sampling is not NotProvided:
             self.fast_transition_sampling = bool(fast_transition_sampling)
         return self
+
+    @property
+    def sac(self) -> schema.SACConfig:
+        """The experiment's ``algorithm.sac``.
+
+        Raises:
+            ValueError: ``sac_settings`` was not given.
+        """
+        if not isinstance(self.sac_settings, schema.SACConfig):
+            raise ValueError(
+                f"{type(self).__name__}.sac_settings must be the experiment's algorithm.sac (a "
+                f"schema SACConfig), got {type(self.sac_settings).__name__}; build the config "
+                "with bidirpen_ray.runtime.bridge.build_algorithm_config"
+            )
+        return self.sac_settings
 
     @override(SACConfig)
     def get_default_learner_class(self) -> Any:
@@ -106,8 +129,10 @@ class BidirSACConfig(SACConfig):
 
     @override(SACConfig)
     def validate(self) -> None:
-        """SAC's checks plus the penalty contract; every violation is a ``ValueError``."""
+        """SAC's checks plus the settings and the penalty contract; every violation is a
+        ``ValueError``. Ranges are the schema's (:mod:`bidirpen_ray.config.schema`)."""
         super().validate()
+        policy_penalty = self.sac.policy_penalty
         buffer_type = self.replay_buffer_config.get("type")
         if not keeps_infos(buffer_type):
             raise ValueError(
@@ -126,7 +151,7 @@ class BidirSACConfig(SACConfig):
                 f"{env_penalty!r} vs {penalty!r}"
             )
         if (
-            self.policy_penalty
+            policy_penalty
             and penalty is not None
             and penalty.unused_mode != POLICY_TERM_UNUSED_MODE
         ):

@@ -26,8 +26,9 @@ def sac_model_config(exp: ExperimentConfig) -> dict[str, Any]:
 
 
 def shared_sac_settings(exp: ExperimentConfig, replay_buffer_type: str) -> dict[str, Any]:
-    """``SACConfig.training`` kwargs from ``exp.algorithm.sac`` and ``gamma`` -- what every
-    SAC-family config (ours and RLlib's stock one) takes from the experiment."""
+    """RLlib's own ``SACConfig.training`` fields from ``exp.algorithm.sac`` and ``gamma`` --
+    what every SAC-family config (ours and RLlib's stock one) takes from the experiment, under
+    RLlib's names, where RLlib's algorithm and learner read them."""
     sac = exp.algorithm.sac
     return {
         "gamma": exp.algorithm.gamma,
@@ -46,10 +47,11 @@ def shared_sac_settings(exp: ExperimentConfig, replay_buffer_type: str) -> dict[
 
 
 def sac_training(config: ConfigT, exp: ExperimentConfig) -> ConfigT:
-    """Apply ``exp.algorithm.sac`` (§VI.E; paper defaults §V) and the learner's spec."""
+    """Apply ``exp.algorithm.sac`` (§VI.E; paper defaults §V): RLlib's fields from it, the
+    section itself whole (``sac_settings``), and the learner's spec."""
     config.training(
         **shared_sac_settings(exp, EPISODE_REPLAY_BUFFER),
-        policy_penalty=exp.algorithm.sac.policy_penalty,
+        sac_settings=exp.algorithm.sac,
     )
     config.rl_module(model_config=sac_model_config(exp))
     config.learners(learner_config_dict=learner_config_dict(exp))

@@ -1,4 +1,6 @@
-"""Learner of RLPD (Ball et al. 2023 "Efficient Online RL with Offline Data"; §VI.B).
+"""Learner of RLPD (Ball et al. 2023 "Efficient Online RL with Offline Data"; §VI.B): an adapter
+from RLlib's batches to the pure losses of :mod:`~bidirpen_ray.algorithms.bidir_rlpd.losses` and
+:mod:`~bidirpen_ray.algorithms.bidir_sac.losses` (docs/method.md §VI.B, §VI.E).
 
 One gradient step per minibatch; :class:`~bidirpen_ray.algorithms.bidir_rlpd.BidirRLPD` hands
 the learner ``n`` minibatches at once (``utd_ratio`` updates per env step, fractional allowed), so
@@ -23,22 +25,22 @@ one ``update()`` call takes ``n`` steps. Per step:
 3. Polyak update of every target member after the step's optimizer steps (τ), so ``n`` steps in
    one call also make ``n`` target updates.
 
-Kept off the per-step path, measured with ``scripts/bench_sac_update.py`` (docs/benchmarks.md):
-RLlib's ``apply_gradients`` checks every gradient tensor with its own ``isfinite().all()`` (one
-synchronising check per parameter), here one check covers all of them; Polyak is one
-``torch._foreach_lerp_``; and the diagnostics (losses, Q statistics, batch shares -- all
-``window=1`` values, of which only the last survives the reduce) are logged on the last gradient
-step of each ``update()`` call only, with the step counters summed over the call.
+Kept off the per-step path, measured with ``scripts/bench_sac_learner.py`` (docs/benchmarks.md):
+one finiteness check covers all gradients and Polyak is one ``torch._foreach_lerp_``
+(:mod:`~bidirpen_ray.algorithms.optim_utils`); and the diagnostics (losses, Q statistics, batch
+shares -- all ``window=1`` values, of which only the last survives the reduce) are logged on the
+last gradient step of each ``update()`` call only, with the step counters summed over the call.
 
 The paper's distillation objective ``KL(π_teacher ‖ π_θ) − λ P_total`` (§VI.B) is read as RLPD's
 RL objective on demonstration + online data: the demos play the teacher, entering through the
 symmetric batches; P_total enters through r' and the policy term. With ``distill_weight`` β > 0
 the KL is also there literally: for the demonstrator as teacher, ``E_{s,a∼teacher}[KL(π_teacher ‖
 π_θ)] = E[−log π_θ(a|s)] + const``, so β times the mean negative log-likelihood of the batch's
-demo actions joins the actor loss (demo actions are clipped to ``1 − DISTILL_ACTION_MARGIN`` of
-the box, where the tanh squash is invertible). For continuous actions the scale is held fixed in
-that term (the gradient reaches the location only): SAC's temperature keeps the entropy at its
-target, and a term that also narrowed σ made α climb steadily (1.0 → 1.37 in 3k PushCube updates).
+demo actions joins the actor loss (:mod:`~bidirpen_ray.algorithms.bidir_rlpd.losses`: demo
+actions are clipped to ``1 − DISTILL_ACTION_MARGIN`` of the box, where the tanh squash is
+invertible). For continuous actions the scale is held fixed in that term (the gradient reaches
+the location only): SAC's temperature keeps the entropy at its target, and a term that also
+narrowed σ made α climb steadily (1.0 → 1.37 in 3k PushCube updates).
 """
 
 from __future__ import annotations
@@ -61,47 +63,35 @@ from ray.rllib.algorithms.sac.sac_learner import (
     TD_ERROR_MEAN_KEY,
 )
 from ray.rllib.core.columns import Columns
-from ray.rllib.core.learner.learner import POLICY_LOSS_KEY, Learner
+from ray.rllib.core.learner.learner import POLICY_LOSS_KEY
+from ray.rllib.core.learner.torch.torch_learner import TorchLearner
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.metrics import ALL_MODULES, NUM_TARGET_UPDATES
 from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
 
 from bidirpen_ray import metrics
+from bidirpen_ray.algorithms.bidir_rlpd import losses as rlpd_losses
 from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_rl_module import (
     LOGP_NEXT,
     QF_ENSEMBLE_PREDS,
     QF_ENSEMBLE_TARGET_NEXT,
 )
-from bidirpen_ray.algorithms.bidir_sac.torch.bidir_sac_torch_learner import BidirSACTorchLearner
-from bidirpen_ray.connectors.add_info_column_to_batch import IS_DEMO
+from bidirpen_ray.algorithms.bidir_sac import losses
+from bidirpen_ray.algorithms.bidir_sac.torch.bidir_sac_torch_learner import (
+    ALPHA_LOSS_KEY,
+    BidirSACTorchLearner,
+    transitions_from_batch,
+)
+from bidirpen_ray.algorithms.optim_utils import checked_gradients, polyak_lerp_
+from bidirpen_ray.config.schema import RLPDConfig
 
-ALPHA_LOSS_KEY = "alpha_loss"
-#: Demo actions are clipped this far (as a share of the half-width) inside the action box before
-#: ``log π``: the tanh squash is not invertible on the boundary, and motion-planning demos sit on
-#: it (PushCube's gripper action is exactly 1).
-DISTILL_ACTION_MARGIN = 1e-3
 logger = logging.getLogger(__name__)
-
-
-def polyak(main_net: torch.nn.Module, target_net: torch.nn.Module, tau: float) -> None:
-    """θ' ← (1 − τ) θ' + τ θ for every parameter, as one fused ``_foreach_lerp_`` (RLlib's
-    ``update_target_network`` makes a state-dict copy per call)."""
-    with torch.no_grad():
-        torch._foreach_lerp_(list(target_net.parameters()), list(main_net.parameters()), tau)
-
-
-def subset_min_target(
-    target_all: torch.Tensor, subset_size: int, generator: torch.Generator | None = None
-) -> torch.Tensor:
-    """``min_{i∈𝒵} Q'_i``: the minimum over a uniformly random subset 𝒵 of the members (axis 0)
-    of size ``subset_size`` (REDQ, Chen et al. 2021; RLPD's M = 2)."""
-    subset = torch.randperm(target_all.shape[0], generator=generator, device=target_all.device)
-    return target_all[subset[:subset_size]].min(dim=0).values
 
 
 class BidirRLPDTorchLearner(BidirSACTorchLearner):
     """RLPD's ensemble critic, UTD and actor schedule on top of the BidirSAC learner's penalty
-    parts; discrete and continuous (Box) actions."""
+    parts; discrete and continuous (Box) actions. Its settings are ``config.rlpd``
+    (the experiment's ``algorithm.rlpd``)."""
 
     @override(BidirSACTorchLearner)
     def build(self) -> None:
@@ -171,60 +161,67 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
     ) -> TensorType:
         """Critic loss, plus actor and α losses on actor steps (module docstring)."""
         module = self._module[module_id].unwrapped()
+        settings: RLPDConfig = config.rlpd
         self.gradient_steps += 1
-        self._update_actor = self.gradient_steps % int(config.actor_update_every) == 0
+        self._update_actor = self.gradient_steps % settings.actor_update_every == 0
         alpha = torch.exp(self.curr_log_alpha[module_id])
+        transitions = transitions_from_batch(batch, config.gamma)
 
         # 1. Critic: REDQ target from a random subset of the target ensemble.
-        q_all = fwd_out[QF_ENSEMBLE_PREDS]  # [E, B, A] discrete, [E, B] continuous
-        next_q = subset_min_target(fwd_out[QF_ENSEMBLE_TARGET_NEXT], config.critic_subset_size)
         if module.discrete:
-            probs_next = fwd_out[ACTION_PROBS_NEXT]
-            soft = next_q
-            if config.backup_entropy:
-                soft = next_q - alpha.detach() * fwd_out[ACTION_LOG_PROBS_NEXT]
-            next_v = (probs_next * soft).sum(-1)
-            actions = batch[Columns.ACTIONS].to(dtype=torch.int64)
-            index = actions.view(1, -1, 1).expand(q_all.shape[0], -1, 1)
-            q_taken = q_all.gather(-1, index).squeeze(-1)  # [E, B]
+            policy = losses.DiscretePolicy(
+                fwd_out[ACTION_PROBS],
+                fwd_out[ACTION_LOG_PROBS],
+                fwd_out[ACTION_PROBS_NEXT],
+                fwd_out[ACTION_LOG_PROBS_NEXT],
+            )
+            critic = rlpd_losses.discrete_ensemble_critic_loss(
+                fwd_out[QF_ENSEMBLE_PREDS],
+                fwd_out[QF_ENSEMBLE_TARGET_NEXT],
+                policy,
+                transitions,
+                alpha,
+                subset_size=settings.critic_subset_size,
+                backup_entropy=settings.backup_entropy,
+            )
         else:
-            next_v = next_q
-            if config.backup_entropy:
-                next_v = next_q - alpha.detach() * fwd_out[LOGP_NEXT]
-            q_taken = q_all
-        not_done = 1.0 - batch[Columns.TERMINATEDS].float()
-        n_step = batch.get("n_step", 1)
-        target = (batch[Columns.REWARDS] + config.gamma**n_step * not_done * next_v).detach()
-        squared = (q_taken - target) ** 2
-        if "weights" in batch:
-            squared = batch["weights"].to(q_taken.dtype) * squared
-        critic_loss = squared.mean()
-        self._temp_losses[(module_id, QF_LOSS_KEY)] = critic_loss
+            critic = rlpd_losses.continuous_ensemble_critic_loss(
+                fwd_out[QF_ENSEMBLE_PREDS],
+                fwd_out[QF_ENSEMBLE_TARGET_NEXT],
+                fwd_out[LOGP_NEXT],
+                transitions,
+                alpha,
+                subset_size=settings.critic_subset_size,
+                backup_entropy=settings.backup_entropy,
+            )
+        self._temp_losses[(module_id, QF_LOSS_KEY)] = critic.loss
         self._call_counts["critic"] += 1
         self._call_counts["actor"] += int(self._update_actor)
         if self._log_now:
-            self._log_critic_step(module_id, batch, q_taken, target, critic_loss)
+            self._log_critic_step(module_id, transitions, critic)
         if not self._update_actor:
-            return critic_loss
-        return critic_loss + self._actor_and_alpha_losses(module_id, module, batch, fwd_out, config)
+            return critic.loss
+        actor_and_alpha = self._actor_and_alpha_losses(
+            module_id, module, batch, transitions, fwd_out, settings, alpha
+        )
+        return critic.loss + actor_and_alpha
 
     def _log_critic_step(
         self,
         module_id: ModuleID,
-        batch: dict[str, Any],
-        q_taken: torch.Tensor,
-        target: torch.Tensor,
-        critic_loss: torch.Tensor,
+        transitions: losses.Transitions,
+        critic: rlpd_losses.EnsembleCriticLoss,
     ) -> None:
+        q_taken, target = critic.q_taken, critic.target
         critic_stats = {
-            QF_LOSS_KEY: critic_loss,
+            QF_LOSS_KEY: critic.loss,
             QF_MEAN_KEY: q_taken.mean(),
             QF_MAX_KEY: q_taken.max(),
             QF_MIN_KEY: q_taken.min(),
             TD_ERROR_MEAN_KEY: (q_taken.mean(0) - target).abs().mean(),
         }
-        if IS_DEMO in batch:
-            critic_stats[metrics.RLPD_BATCH_DEMO_FRACTION] = batch[IS_DEMO].float().mean()
+        if transitions.is_demo is not None:
+            critic_stats[metrics.RLPD_BATCH_DEMO_FRACTION] = transitions.is_demo.float().mean()
         self.metrics.log_dict(critic_stats, key=module_id, window=1)
         for name, key in (
             ("critic", metrics.RLPD_CRITIC_UPDATES),
@@ -241,32 +238,33 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         module_id: ModuleID,
         module: Any,
         batch: dict[str, Any],
+        transitions: losses.Transitions,
         fwd_out: dict[str, Any],
-        config: Any,
+        settings: RLPDConfig,
+        alpha: torch.Tensor,
     ) -> TensorType:
-        """2. Actor on the ensemble mean, plus §VI.E's policy penalty; then the temperature."""
-        alpha = torch.exp(self.curr_log_alpha[module_id])
+        """2. Actor on the ensemble mean, plus §VI.E's policy penalty and §VI.B's distillation
+        term; then the temperature."""
         q_all = fwd_out[QF_ENSEMBLE_PREDS]
         if module.discrete:
             probs, log_probs = fwd_out[ACTION_PROBS], fwd_out[ACTION_LOG_PROBS]
-            q_mean = q_all.mean(0).detach()
-            policy_loss = (probs * (alpha.detach() * log_probs - q_mean)).sum(-1).mean()
-            term = self.policy_penalty_term(batch, probs)
-            logp = (probs * log_probs).sum(-1)  # −entropy per state
+            policy_loss = losses.discrete_actor_loss(probs, log_probs, q_all.mean(0), alpha)
+            term = self.discrete_policy_term(probs, transitions)
+            logp = losses.expected_log_prob(probs, log_probs)  # −entropy per state
         else:
             logits = fwd_out[Columns.ACTION_DIST_INPUTS]
             dist = module.get_train_action_dist_cls().from_logits(logits)
             actions_pi, logp = dist.rsample_and_logp()
             q_pi = module.q_for_actor(batch[Columns.OBS], actions_pi).mean(0)
-            policy_loss = (alpha.detach() * logp - q_pi).mean()
-            term = self.continuous_policy_penalty_term(batch, logits)
+            policy_loss = losses.continuous_actor_loss(logp, q_pi, alpha)
+            term = self.continuous_policy_term(logits, transitions)
         if term is not None:
             policy_loss = policy_loss + term
-        distill = self._distill_loss(module, config, batch, fwd_out)
+        distill = self.distill_loss(module, settings, transitions, fwd_out)
         if distill is not None:
             policy_loss = policy_loss + distill
-        alpha_loss = -torch.mean(
-            self.curr_log_alpha[module_id] * (logp.detach() + self.target_entropy[module_id])
+        alpha_loss = losses.temperature_loss(
+            self.curr_log_alpha[module_id], logp, self.target_entropy[module_id]
         )
         self._temp_losses[(module_id, POLICY_LOSS_KEY)] = policy_loss
         self._temp_losses[(module_id, ALPHA_LOSS_KEY)] = alpha_loss
@@ -284,34 +282,23 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         return policy_loss + alpha_loss
 
     @staticmethod
-    def _distill_loss(
-        module: Any, config: Any, batch: dict[str, Any], fwd_out: dict[str, Any]
+    def distill_loss(
+        module: Any,
+        settings: RLPDConfig,
+        transitions: losses.Transitions,
+        fwd_out: dict[str, Any],
     ) -> torch.Tensor | None:
         """§VI.B: ``β · mean_{demo rows} −log π(a_demo|s)`` (module docstring); None when β is 0
         or the batch has no demo rows."""
-        beta = float(config.distill_weight)
-        if beta <= 0 or IS_DEMO not in batch:
-            return None
-        demo = batch[IS_DEMO] > 0.5
-        if not bool(demo.any()):
-            return None
-        actions = batch[Columns.ACTIONS][demo]
+        beta = float(settings.distill_weight)
         if module.discrete:
-            log_probs = fwd_out[ACTION_LOG_PROBS][demo]
-            nll = -log_probs.gather(-1, actions.to(torch.int64).view(-1, 1)).squeeze(-1)
-        else:
-            loc, log_std = fwd_out[Columns.ACTION_DIST_INPUTS][demo].chunk(2, -1)
-            # The teacher moves the location only: with the scale in the gradient the NLL would
-            # shrink σ below SAC's target entropy, and α would rise without bound to undo it.
-            logits = torch.cat([loc, log_std.detach()], -1)
-            dist = module.get_train_action_dist_cls().from_logits(logits)
-            low, high = dist.low, dist.high
-            half = (torch.as_tensor(high) - torch.as_tensor(low)) / 2.0
-            middle = (torch.as_tensor(high) + torch.as_tensor(low)) / 2.0
-            bound = half * (1.0 - DISTILL_ACTION_MARGIN)
-            inside = torch.clamp(actions.to(logits.dtype) - middle, -bound, bound) + middle
-            nll = -dist.logp(inside)
-        return beta * nll.mean()
+            return rlpd_losses.discrete_distill_loss(fwd_out[ACTION_LOG_PROBS], transitions, beta)
+        return rlpd_losses.continuous_distill_loss(
+            fwd_out[Columns.ACTION_DIST_INPUTS],
+            transitions,
+            beta,
+            module.get_train_action_dist_cls().from_logits,
+        )
 
     @override(BidirSACTorchLearner)
     def compute_loss_for_module(
@@ -344,44 +331,39 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
         """
         for optim in self._optimizer_parameters:
             optim.zero_grad(set_to_none=True)
-        losses = []
+        losses_now = []
         for module_id in set(loss_per_module) - {ALL_MODULES}:
             for optim_name, _ in self.get_optimizers_for_module(module_id):
                 loss = self._temp_losses.pop((module_id, f"{optim_name}_loss"), None)
                 if loss is not None:
-                    losses.append(loss)
+                    losses_now.append(loss)
         self._temp_losses.clear()
-        if not losses:
+        if not losses_now:
             return {}
-        torch.stack(losses).sum().backward()
+        torch.stack(losses_now).sum().backward()
         return {pid: p.grad for pid, p in self._params.items() if p.grad is not None}
 
     @override(BidirSACTorchLearner)
     def apply_gradients(self, gradients_dict: ParamDict) -> None:
-        """The optimizer steps, then this step's Polyak update of the target ensemble.
-
-        RLlib's version checks each gradient with its own ``isfinite().all()``; here one check
-        over all gradient norms decides, with RLlib's semantics: non-finite gradients are
-        zeroed (``torch_skip_nan_gradients`` off) or the step is skipped (on). Learning-rate
-        schedules take RLlib's own path.
-        """
+        """The optimizer steps after one finiteness check over all gradients (RLlib's
+        meaning of ``torch_skip_nan_gradients``,
+        :func:`~bidirpen_ray.algorithms.optim_utils.checked_gradients`), then this step's
+        Polyak update of the target ensemble (one ``torch._foreach_lerp_``); a skipped step
+        moves no target. Learning-rate schedules take RLlib's own path for the step."""
         if self._lr_scheduler_classes is not None:
-            super().apply_gradients(gradients_dict)
-        else:
-            grads = list(gradients_dict.values())
-            finite = bool(torch.isfinite(torch.stack(torch._foreach_norm(grads))).all())
-            if not finite and self.config.torch_skip_nan_gradients:
-                logger.warning("non-finite gradients: this gradient step is skipped")
-                return
-            for pid, grad in gradients_dict.items():
-                self._params[pid].grad = grad if finite else torch.nan_to_num(grad)
+            TorchLearner.apply_gradients(self, gradients_dict)
+        elif checked_gradients(
+            self._params, gradients_dict, skip_non_finite=self.config.torch_skip_nan_gradients
+        ):
             for module_id, optimizer_names in self._module_optimizers.items():
                 for optimizer_name in optimizer_names:
                     self.get_optimizer(module_id, optimizer_name).step()
+        else:
+            return
         for module_id, module in self.module._rl_modules.items():
             tau = self.config.get_config_for_module(module_id).tau
             for main_net, target_net in module.unwrapped().get_target_network_pairs():
-                polyak(main_net, target_net, tau)
+                polyak_lerp_(main_net, target_net, tau)
             if self._log_now:
                 self.metrics.log_value(
                     (module_id, NUM_TARGET_UPDATES), self._target_updates + 1, reduce="lifetime_sum"
@@ -392,6 +374,6 @@ class BidirRLPDTorchLearner(BidirSACTorchLearner):
 
     @override(BidirSACTorchLearner)
     def after_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
-        # Targets moved once per gradient step in apply_gradients; skip DQN's once-per-call
-        # update, keep the base Learner's (schedulers).
-        Learner.after_gradient_based_update(self, timesteps=timesteps)
+        # Targets moved once per gradient step in apply_gradients; skip the SAC learner's
+        # once-per-call update, keep the learning-rate schedules.
+        TorchLearner.after_gradient_based_update(self, timesteps=timesteps)

@@ -1,7 +1,7 @@
 """RL module of RLPD (Ball et al. 2023, §VI.B): SAC's actor and a batched LayerNorm critic ensemble.
 
-Forward passes (``E`` = ``critic_ensemble_size``, one batched network for all members,
-:class:`~bidirpen_ray.algorithms.bidir_rlpd.torch.batched_ensemble.BatchedEnsembleMLP`)::
+Forward passes (``E`` = ``algorithm.rlpd.critic_ensemble_size``, one batched network for all
+members, :class:`~bidirpen_ray.algorithms.bidir_rlpd.torch.batched_ensemble.BatchedEnsembleMLP`)::
 
     discrete actions (grid maze):
     [obs]        -> [pi_encoder] -> [pi]            -> action logits
@@ -24,6 +24,7 @@ only.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import gymnasium as gym
@@ -45,12 +46,12 @@ from ray.rllib.utils.annotations import override
 from torch import nn
 
 from bidirpen_ray.algorithms.bidir_rlpd.torch.batched_ensemble import BatchedEnsembleMLP
+from bidirpen_ray.config.schema import RLPDConfig
 
-#: ``model_config`` keys (set from :class:`BidirRLPDConfig` via its model-config auto-includes).
-ENSEMBLE_SIZE_KEY = "critic_ensemble_size"
-LAYER_NORM_KEY = "critic_layer_norm"
-#: ``model_config`` key: the critic's hidden widths (None: the actor's ``fcnet_hiddens``).
-CRITIC_HIDDENS_KEY = "critic_hiddens"
+#: ``model_config`` key of the run's RLPD settings (``exp.algorithm.rlpd``, set from
+#: :class:`~bidirpen_ray.algorithms.bidir_rlpd.BidirRLPDConfig` via its model-config
+#: auto-includes); read back with :func:`rlpd_settings_from`.
+RLPD_SETTINGS_KEY = "bidirpen_rlpd_settings"
 
 #: ``forward_train`` outputs: every member's Q and target Q' (``[E, B, A]`` discrete,
 #: ``[E, B]`` continuous).
@@ -58,6 +59,23 @@ QF_ENSEMBLE_PREDS = "qf_ensemble_preds"
 QF_ENSEMBLE_TARGET_NEXT = "qf_ensemble_target_next"
 #: ``forward_train`` output (continuous): log π(a'|s') of the next action the target used.
 LOGP_NEXT = "logp_next_resampled"
+
+
+def rlpd_settings_from(model_config: Mapping[str, Any]) -> RLPDConfig:
+    """The :class:`~bidirpen_ray.config.schema.RLPDConfig` in an RL module's ``model_config``.
+
+    Raises:
+        ValueError: ``model_config`` holds none (the module was not built from a
+            ``BidirRLPDConfig`` with ``rlpd_settings``).
+    """
+    settings = model_config.get(RLPD_SETTINGS_KEY)
+    if not isinstance(settings, RLPDConfig):
+        raise ValueError(
+            f"model_config[{RLPD_SETTINGS_KEY!r}] must be the experiment's algorithm.rlpd "
+            f"(an RLPDConfig), got {type(settings).__name__}; build the module from a "
+            "BidirRLPDConfig with rlpd_settings (bidirpen_ray.algorithms.bidir_rlpd.builder)"
+        )
+    return settings
 
 
 def _log_probs(logits: torch.Tensor) -> torch.Tensor:
@@ -72,9 +90,12 @@ def _flat(x: torch.Tensor) -> torch.Tensor:
 class BidirRLPDTorchRLModule(DefaultSACTorchRLModule):
     """SAC actor (RLlib's catalog) + an ``E``-member batched LayerNorm Q ensemble.
 
+    Its settings are the experiment's ``algorithm.rlpd`` (:func:`rlpd_settings_from`): the
+    ensemble size, ``layer_norm`` and ``critic_hidden_sizes`` (None: the actor's widths).
+
     Raises:
         ValueError: an action space that is neither ``Discrete`` nor a 1-D ``Box``, a non-flat
-            observation space, or an ensemble size below 2.
+            observation space, or no RLPD settings in ``model_config``.
     """
 
     @override(DefaultSACTorchRLModule)
@@ -93,14 +114,11 @@ class BidirRLPDTorchRLModule(DefaultSACTorchRLModule):
                 f"BidirRLPD needs a flat Box observation space, got {self.observation_space}"
             )
         self.twin_q = False
-        self.ensemble_size = int(self.model_config.get(ENSEMBLE_SIZE_KEY, 10))
-        if self.ensemble_size < 2:
-            raise ValueError(f"{ENSEMBLE_SIZE_KEY} must be >= 2, got {self.ensemble_size}")
-        self.critic_layer_norm = bool(self.model_config.get(LAYER_NORM_KEY, True))
+        self.settings = rlpd_settings_from(self.model_config)
         self.pi_encoder = self.catalog.build_encoder(framework=self.framework)
         self.pi = self.catalog.build_pi_head(framework=self.framework)
         if not self.inference_only:
-            hidden = self.model_config.get(CRITIC_HIDDENS_KEY) or [
+            hidden = self.settings.critic_hidden_sizes or [
                 *self.model_config.get("fcnet_hiddens", [256, 256]),
                 *self.model_config.get("head_fcnet_hiddens", []),
             ]
@@ -110,11 +128,11 @@ class BidirRLPDTorchRLModule(DefaultSACTorchRLModule):
             else:
                 in_dim, out_dim = obs_dim + int(self.action_space.shape[0]), 1
             self.qf_ensemble = BatchedEnsembleMLP(
-                self.ensemble_size,
+                self.settings.critic_ensemble_size,
                 in_dim,
                 list(hidden),
                 out_dim,
-                layer_norm=self.critic_layer_norm,
+                layer_norm=self.settings.layer_norm,
                 activation=str(self.model_config.get("fcnet_activation", "relu")),
             )
 
