@@ -4,30 +4,30 @@ The ManiSkill3 adapter is not imported here (it pulls in SAPIEN); it adds its ta
 ``ENV_REGISTRY`` itself.
 """
 
+from bidirpen_ray.envs.grid_layouts import LAYOUTS, MazeLayout, resolve_layout
 from bidirpen_ray.envs.grid_maze import (
+    OBS_DIM,
+    OBS_DIRECTION,
+    POSITION_SLICE,
+    GridMazeEnv,
+    cell_features,
+)
+from bidirpen_ray.envs.grid_paths import (
     ACTION_INDEX,
     ACTION_NAMES,
     DIRECTIONS,
     INVERSE_ACTION,
-    LAYOUTS,
     MOVES,
     NUM_ACTIONS,
-    OBS_DIM,
-    OBS_DIRECTION,
-    POSITION_SLICE,
     UNREACHABLE,
     Cell,
     Direction,
-    GridMazeEnv,
-    MazeLayout,
     Move,
     bfs_distances,
-    cell_features,
     next_cell,
     optimal_action_mask,
     optimal_path,
     path_actions,
-    resolve_layout,
 )
 from bidirpen_ray.envs.registry import (
     ENV_CONFIG_KWARGS_KEY,

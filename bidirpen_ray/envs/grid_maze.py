@@ -24,27 +24,15 @@ is ``(0,0) → (4,4)`` here. Every part of the step is deterministic; only reset
 seeded RNG (the ``reverse_step`` direction with probability ``reverse_probability``, and optional
 random starts).
 
-Movement rules (shared by both directions, so the move graph is undirected and one BFS per target
-serves both):
-
-* moving into a wall or off the grid leaves the agent where it is;
-* a diagonal move is refused (agent stays) when **both** orthogonal neighbours it passes between
-  are walls, i.e. the agent may not squeeze through the corner of two diagonally touching walls.
-  With one orthogonal neighbour free the diagonal move is allowed. Off-grid never counts here:
-  if the diagonal target is on the grid so are both orthogonal neighbours. The rule is symmetric
-  under inverting the move (the same two cells are passed), which keeps reverse dynamics the exact
-  inverse of forward dynamics.
+Movement rules (walls, the grid edge, the corner rule) and the BFS references live in
+:mod:`bidirpen_ray.envs.grid_paths`; the layouts in :mod:`bidirpen_ray.envs.grid_layouts`.
 """
 
 from __future__ import annotations
 
-import functools
-import itertools
 import logging
-from collections import deque
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
-from typing import Any, Final, Literal, NamedTuple, SupportsFloat, SupportsInt, TypeAlias
+from typing import Any, Final, Literal, SupportsFloat, SupportsInt, TypeAlias
 
 import gymnasium as gym
 import numpy as np
@@ -53,59 +41,29 @@ from numpy.typing import NDArray
 
 from bidirpen_ray import info_keys
 from bidirpen_ray.envs.demo_state_env import DEMO_STATE_OPTION
+from bidirpen_ray.envs.grid_layouts import FREE, GOAL, START, WALL, MazeLayout, resolve_layout
+from bidirpen_ray.envs.grid_paths import (
+    NUM_ACTIONS,
+    UNREACHABLE,
+    Cell,
+    Direction,
+    apply_delta,
+    as_cell,
+    bfs_distances,
+    check_direction,
+    move_delta,
+    optimal_action_mask,
+    optimal_path,
+    path_actions,
+)
 
 logger = logging.getLogger(__name__)
-
-Cell: TypeAlias = tuple[int, int]
-"""A grid cell ``(row, col)``, 0-indexed, row 0 at the top."""
-
-Direction: TypeAlias = Literal["forward", "reverse"]
-"""Episode direction (§III.C): forward from the start, reverse from the goal."""
-
-DIRECTIONS: Final[tuple[Direction, ...]] = ("forward", "reverse")
-
-WALL: Final = "#"
-FREE: Final = "."
-START: Final = "S"
-GOAL: Final = "G"
-_LAYOUT_CHARS: Final = frozenset({WALL, FREE, START, GOAL})
-
-UNREACHABLE: Final = -1
-"""Value of :func:`bfs_distances` at walls and at free cells not connected to the target."""
 
 CONTROL_MODE: Final = "grid_moves"
 """``control_mode`` of the grid's action set (the eight moves), as recorded in its demos."""
 AGENT_CELL: Final = "agent_cell"
 """Key of the agent's cell in a grid env state (a demo's ``env_states``, ``int64[2]``)."""
 
-
-class Move(NamedTuple):
-    """One of the eight grid moves (§III.D: "up, down, left, right, diagonal")."""
-
-    name: str
-    dr: int
-    dc: int
-
-
-MOVES: Final[tuple[Move, ...]] = (
-    Move("up", -1, 0),
-    Move("down", 1, 0),
-    Move("left", 0, -1),
-    Move("right", 0, 1),
-    Move("up_left", -1, -1),
-    Move("up_right", -1, 1),
-    Move("down_left", 1, -1),
-    Move("down_right", 1, 1),
-)
-"""Action ``i`` of ``Discrete(8)`` moves by ``(MOVES[i].dr, MOVES[i].dc)`` in a forward episode."""
-
-NUM_ACTIONS: Final = len(MOVES)
-ACTION_NAMES: Final[tuple[str, ...]] = tuple(m.name for m in MOVES)
-ACTION_INDEX: Final[Mapping[str, int]] = {m.name: i for i, m in enumerate(MOVES)}
-INVERSE_ACTION: Final[tuple[int, ...]] = tuple(
-    next(j for j, n in enumerate(MOVES) if (n.dr, n.dc) == (-m.dr, -m.dc)) for m in MOVES
-)
-"""``INVERSE_ACTION[a]``: the action whose forward move is ``-δ(a)`` (``down_right → up_left``)."""
 
 # Observation layout. Exposed so penalty configs can name the deviation features φ(s) as an
 # obs slice (§III.B) without hard-coding numbers.
@@ -123,351 +81,6 @@ POSITION_SLICE: Final = slice(OBS_ROW, OBS_COL + 1)
 """Obs slice holding the normalized position, the φ(s) of the deviation penalty (§III.B)."""
 
 
-def _as_cell(value: Any, what: str = "cell") -> Cell:
-    """Coerce ``(r, c)`` given as tuple, list or array (YAML gives lists) to a ``Cell``."""
-    try:
-        row, col = value
-        cell = (int(row), int(col))
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{what} must be a pair (row, col) of integers, got {value!r}") from err
-    if cell != (row, col):
-        raise ValueError(f"{what} must hold integers, got {value!r}")
-    return cell
-
-
-@dataclass(frozen=True)
-class MazeLayout:
-    """A parsed, validated maze given as ASCII rows.
-
-    Characters: ``'#'`` wall, ``'.'`` free, ``'S'`` start (free), ``'G'`` goal (free). Rows must
-    be non-empty and of equal width; exactly one ``S`` and one ``G``; ``G`` must be reachable from
-    ``S`` under the movement rules of this module. Otherwise ``ValueError`` names the problem.
-
-    Equality and hashing use ``rows`` only, so equal mazes share the BFS caches below.
-
-    Attributes:
-        rows: The ASCII rows, top row first.
-        name: Label used in messages and ``repr``; not part of equality.
-        height: Number of rows ``H``.
-        width: Number of columns ``W``.
-        start: The ``S`` cell.
-        goal: The ``G`` cell.
-        walls: The ``'#'`` cells.
-
-    Example:
-        >>> layout = MazeLayout(("S.#", "..G"))
-        >>> layout.start, layout.goal, layout.height, layout.width
-        ((0, 0), (1, 2), 2, 3)
-    """
-
-    rows: tuple[str, ...]
-    name: str = field(default="custom", compare=False)
-    height: int = field(init=False, compare=False)
-    width: int = field(init=False, compare=False)
-    start: Cell = field(init=False, compare=False)
-    goal: Cell = field(init=False, compare=False)
-    walls: frozenset[Cell] = field(init=False, compare=False, repr=False)
-
-    def __post_init__(self) -> None:
-        # Accept any sequence of strings (lists from YAML) but store a tuple: the layout is a
-        # cache key for the BFS helpers and must be immutable and hashable.
-        if isinstance(self.rows, str):
-            raise ValueError(f"maze layout {self.name!r}: rows must be a sequence of strings")
-        rows = tuple(self.rows)
-        object.__setattr__(self, "rows", rows)
-        for r, row in enumerate(rows):
-            if not isinstance(row, str):
-                raise ValueError(f"maze layout {self.name!r}: row {r} is not a string: {row!r}")
-        if not rows or not rows[0]:
-            raise ValueError(f"maze layout {self.name!r}: needs at least one non-empty row")
-        width = len(rows[0])
-        specials: dict[str, list[Cell]] = {START: [], GOAL: []}
-        walls: set[Cell] = set()
-        for r, row in enumerate(rows):
-            if len(row) != width:
-                raise ValueError(
-                    f"maze layout {self.name!r}: not rectangular, row {r} has width {len(row)}, "
-                    f"row 0 has width {width}"
-                )
-            for c, char in enumerate(row):
-                if char not in _LAYOUT_CHARS:
-                    raise ValueError(
-                        f"maze layout {self.name!r}: unknown character {char!r} at ({r}, {c}); "
-                        f"allowed: {sorted(_LAYOUT_CHARS)}"
-                    )
-                if char == WALL:
-                    walls.add((r, c))
-                elif char in specials:
-                    specials[char].append((r, c))
-        for char, label in ((START, "start"), (GOAL, "goal")):
-            if len(specials[char]) != 1:
-                raise ValueError(
-                    f"maze layout {self.name!r}: needs exactly one {label} cell {char!r}, "
-                    f"found {len(specials[char])} at {specials[char]}"
-                )
-        object.__setattr__(self, "height", len(rows))
-        object.__setattr__(self, "width", width)
-        object.__setattr__(self, "start", specials[START][0])
-        object.__setattr__(self, "goal", specials[GOAL][0])
-        object.__setattr__(self, "walls", frozenset(walls))
-        if bfs_distances(self, self.goal)[self.start] == UNREACHABLE:
-            raise ValueError(
-                f"maze layout {self.name!r}: goal {self.goal} is not reachable from start "
-                f"{self.start}"
-            )
-
-    @classmethod
-    def from_spec(
-        cls,
-        size: Sequence[int],
-        walls: Iterable[Sequence[int]] = (),
-        start: Sequence[int] = (0, 0),
-        goal: Sequence[int] | None = None,
-        name: str = "custom",
-    ) -> MazeLayout:
-        """Build a layout from a size and wall list instead of ASCII rows.
-
-        Args:
-            size: ``(H, W)``, both ≥ 1.
-            walls: Wall cells ``(r, c)``; duplicates are fine.
-            start: Start cell, default the top-left corner.
-            goal: Goal cell, default the bottom-right corner ``(H-1, W-1)``.
-            name: Label for messages.
-
-        Raises:
-            ValueError: Bad size, a cell off the grid, start/goal on a wall or equal, or the goal
-                unreachable.
-        """
-        height, width = _as_cell(size, "size")
-        if height < 1 or width < 1:
-            raise ValueError(f"maze layout {name!r}: size must be positive, got {(height, width)}")
-        start_cell = _as_cell(start, "start")
-        goal_cell = (height - 1, width - 1) if goal is None else _as_cell(goal, "goal")
-        wall_cells = {_as_cell(w, "wall") for w in walls}
-        for label, cell in [("start", start_cell), ("goal", goal_cell)] + [
-            ("wall", w) for w in sorted(wall_cells)
-        ]:
-            if not (0 <= cell[0] < height and 0 <= cell[1] < width):
-                raise ValueError(
-                    f"maze layout {name!r}: {label} {cell} is off the {height}x{width} grid"
-                )
-        for label, cell in (("start", start_cell), ("goal", goal_cell)):
-            if cell in wall_cells:
-                raise ValueError(f"maze layout {name!r}: {label} {cell} is on a wall")
-        if start_cell == goal_cell:
-            raise ValueError(f"maze layout {name!r}: start and goal are the same cell {goal_cell}")
-        grid = [
-            [WALL if (r, c) in wall_cells else FREE for c in range(width)] for r in range(height)
-        ]
-        grid[start_cell[0]][start_cell[1]] = START
-        grid[goal_cell[0]][goal_cell[1]] = GOAL
-        return cls(tuple("".join(row) for row in grid), name=name)
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        """``(H, W)``."""
-        return (self.height, self.width)
-
-    def in_bounds(self, cell: Cell) -> bool:
-        """Whether ``cell`` lies on the grid."""
-        return 0 <= cell[0] < self.height and 0 <= cell[1] < self.width
-
-    def is_free(self, cell: Cell) -> bool:
-        """Whether ``cell`` is on the grid and not a wall."""
-        return self.in_bounds(cell) and cell not in self.walls
-
-    def free_cells(self) -> list[Cell]:
-        """All non-wall cells in row-major order."""
-        return [
-            (r, c)
-            for r in range(self.height)
-            for c in range(self.width)
-            if (r, c) not in self.walls
-        ]
-
-
-def _check_direction(direction: str) -> Direction:
-    if direction not in DIRECTIONS:
-        raise ValueError(f"direction must be one of {list(DIRECTIONS)}, got {direction!r}")
-    return direction
-
-
-def _move_delta(action: int, direction: Direction) -> Cell:
-    move = MOVES[action]
-    # reverse_step (§III.E): the same action index moves by the inverted delta.
-    sign = -1 if direction == "reverse" else 1
-    return (sign * move.dr, sign * move.dc)
-
-
-def _apply_delta(layout: MazeLayout, cell: Cell, delta: Cell) -> Cell:
-    target = (cell[0] + delta[0], cell[1] + delta[1])
-    if not layout.is_free(target):
-        return cell
-    row_wall = (cell[0] + delta[0], cell[1]) in layout.walls
-    col_wall = (cell[0], cell[1] + delta[1]) in layout.walls
-    # Corner rule (module docstring): a diagonal may not pass between two walls.
-    if delta[0] != 0 and delta[1] != 0 and row_wall and col_wall:
-        return cell
-    return target
-
-
-def next_cell(
-    layout: MazeLayout, cell: Sequence[int], action: int, direction: Direction = "forward"
-) -> Cell:
-    """One deterministic transition: the cell reached from ``cell`` by ``action``.
-
-    Forward moves by ``δ(a)``; reverse (the paper's ``reverse_step``, §III.E) by ``-δ(a)``.
-    Blocked moves (wall, off-grid, corner cut) leave the agent in place.
-
-    Example:
-        >>> open5 = LAYOUTS["open5"]
-        >>> next_cell(open5, (2, 2), ACTION_INDEX["down_right"], "forward")
-        (3, 3)
-        >>> next_cell(open5, (2, 2), ACTION_INDEX["down_right"], "reverse")
-        (1, 1)
-    """
-    if not 0 <= int(action) < NUM_ACTIONS:
-        raise ValueError(f"action must be in [0, {NUM_ACTIONS}), got {action!r}")
-    return _apply_delta(
-        layout, _as_cell(cell), _move_delta(int(action), _check_direction(direction))
-    )
-
-
-@functools.lru_cache(maxsize=1024)
-def _bfs_table(layout: MazeLayout, target: Cell) -> NDArray[np.int64]:
-    dist = np.full(layout.shape, UNREACHABLE, dtype=np.int64)
-    dist[target] = 0
-    queue: deque[Cell] = deque([target])
-    while queue:
-        cell = queue.popleft()
-        for move in MOVES:
-            # The move graph is undirected (corner rule is symmetric), so distances *from* the
-            # target equal distances *to* it, in either direction's dynamics.
-            nxt = _apply_delta(layout, cell, (move.dr, move.dc))
-            if dist[nxt] == UNREACHABLE:
-                dist[nxt] = dist[cell] + 1
-                queue.append(nxt)
-    # Cached and shared between callers: make accidental in-place edits fail loudly.
-    dist.flags.writeable = False
-    return dist
-
-
-def bfs_distances(layout: MazeLayout, target: Sequence[int]) -> NDArray[np.int64]:
-    """Shortest-path move counts to ``target`` from every cell, shape ``[H, W]``.
-
-    Walls and cells not connected to ``target`` hold ``UNREACHABLE`` (-1). Distances are the same
-    under forward and reverse dynamics (the move set is closed under inversion). Cached per
-    ``(layout, target)``; the returned array is read-only.
-
-    Raises:
-        ValueError: ``target`` is a wall or off the grid.
-
-    Example:
-        >>> int(bfs_distances(LAYOUTS["open5"], (4, 4))[0, 0])
-        4
-    """
-    cell = _as_cell(target, "target")
-    if not layout.is_free(cell):
-        raise ValueError(f"target {cell} is a wall or off the grid of maze {layout.name!r}")
-    return _bfs_table(layout, cell)
-
-
-@functools.lru_cache(maxsize=1024)
-def _action_mask_table(layout: MazeLayout, target: Cell, direction: Direction) -> NDArray[np.bool_]:
-    dist = _bfs_table(layout, target)
-    table = np.zeros((*layout.shape, NUM_ACTIONS), dtype=bool)
-    for cell in layout.free_cells():
-        d = dist[cell]
-        if d <= 0:  # at the target or disconnected from it: no action is "optimal"
-            continue
-        for a in range(NUM_ACTIONS):
-            nxt = _apply_delta(layout, cell, _move_delta(a, direction))
-            table[cell][a] = dist[nxt] == d - 1
-    table.flags.writeable = False
-    return table
-
-
-def optimal_action_mask(
-    layout: MazeLayout, cell: Sequence[int], target: Sequence[int], direction: Direction
-) -> NDArray[np.bool_]:
-    """The set ``A*_t`` of optimal actions at ``cell`` as ``bool[8]`` (§VI.D ``a_t ∉ A*``).
-
-    An action is optimal when its direction-adjusted move (``+δ(a)`` forward, ``-δ(a)`` reverse)
-    reduces the BFS distance to ``target`` by exactly one. At the target itself, and at cells not
-    connected to it, the mask is all ``False``: the episode is over there (or can never end), so
-    there is no action to prefer; the unused-action penalty must not be charged on such steps.
-
-    Example:
-        >>> m = optimal_action_mask(LAYOUTS["open5"], (0, 0), (4, 4), "forward")
-        >>> [ACTION_NAMES[a] for a in np.flatnonzero(m)]
-        ['down_right']
-    """
-    c = _as_cell(cell)
-    t = _as_cell(target, "target")
-    if not layout.is_free(t):
-        raise ValueError(f"target {t} is a wall or off the grid of maze {layout.name!r}")
-    if not layout.in_bounds(c):
-        raise ValueError(f"cell {c} is off the grid of maze {layout.name!r}")
-    return _action_mask_table(layout, t, _check_direction(direction))[c].copy()
-
-
-@functools.lru_cache(maxsize=1024)
-def _optimal_path(layout: MazeLayout, start: Cell, goal: Cell) -> tuple[Cell, ...]:
-    dist = _bfs_table(layout, goal)
-    if dist[start] == UNREACHABLE:
-        raise ValueError(f"{goal} is not reachable from {start} in maze {layout.name!r}")
-    mask = _action_mask_table(layout, goal, "forward")
-    path = [start]
-    cell = start
-    while cell != goal:
-        # Deterministic tie-break: the lowest action index among the optimal ones, i.e.
-        # orthogonal moves before diagonal ones, in MOVES order.
-        action = int(np.argmax(mask[cell]))
-        cell = _apply_delta(layout, cell, _move_delta(action, "forward"))
-        path.append(cell)
-    return tuple(path)
-
-
-def optimal_path(layout: MazeLayout, start: Sequence[int], goal: Sequence[int]) -> list[Cell]:
-    """A shortest forward path ``[start, …, goal]`` (the reference ``τ*_F``, §III.C–D).
-
-    Its length is ``bfs_distances(layout, goal)[start] + 1`` cells. Ties are broken by taking, at
-    each cell, the optimal action with the lowest index in ``MOVES``, so the path is a pure
-    function of its arguments.
-
-    Raises:
-        ValueError: ``start`` or ``goal`` is a wall/off-grid, or ``goal`` is unreachable.
-
-    Example:
-        >>> optimal_path(LAYOUTS["open5"], (0, 0), (4, 4))
-        [(0, 0), (1, 1), (2, 2), (3, 3), (4, 4)]
-    """
-    s = _as_cell(start, "start")
-    g = _as_cell(goal, "goal")
-    for label, cell in (("start", s), ("goal", g)):
-        if not layout.is_free(cell):
-            raise ValueError(f"{label} {cell} is a wall or off the grid of maze {layout.name!r}")
-    return list(_optimal_path(layout, s, g))
-
-
-def path_actions(path: Sequence[Sequence[int]], direction: Direction) -> NDArray[np.int64]:
-    """The actions that walk ``path`` cell by cell under ``direction``'s dynamics.
-
-    Raises:
-        ValueError: Two consecutive cells are not one move apart.
-    """
-    sign = -1 if _check_direction(direction) == "reverse" else 1
-    by_delta = {(sign * m.dr, sign * m.dc): i for i, m in enumerate(MOVES)}
-    cells = [_as_cell(p) for p in path]
-    actions = []
-    for a, b in itertools.pairwise(cells):
-        delta = (b[0] - a[0], b[1] - a[1])
-        if delta not in by_delta:
-            raise ValueError(f"cells {a} and {b} are not one move apart")
-        actions.append(by_delta[delta])
-    return np.asarray(actions, dtype=np.int64)
-
-
 def cell_features(layout: MazeLayout, cells: Any) -> NDArray[np.float32]:
     """Normalized ``(row/(H-1), col/(W-1))`` of ``cells`` (shape ``[..., 2]``), as in the obs.
 
@@ -480,81 +93,6 @@ def cell_features(layout: MazeLayout, cells: Any) -> NDArray[np.float32]:
     # max(·, 1) keeps 1-row / 1-column mazes finite (their only coordinate is 0).
     scale = np.array([max(layout.height - 1, 1), max(layout.width - 1, 1)], dtype=np.float64)
     return (arr / scale).astype(np.float32)
-
-
-LAYOUTS: Final[Mapping[str, MazeLayout]] = {
-    # §III.D: the paper's 5x5 example, (1,1) → (5,5) 1-indexed; the optimal path is the diagonal.
-    "open5": MazeLayout(
-        (
-            "S....",
-            ".....",
-            ".....",
-            ".....",
-            "....G",
-        ),
-        name="open5",
-    ),
-    # A serpentine with two dead-end pockets. The only passage from row 2 to row 4 is column 0,
-    # so the optimal path runs right, left, right (20 moves, see tests). The pocket at (3, 7)
-    # would be a 12-move shortcut from (2, 6) if diagonal moves could cut the corner between the
-    # walls (2, 7) and (3, 6); the corner rule forbids it. The room at the lower left is a
-    # dead end.
-    "maze8": MazeLayout(
-        (
-            "S.......",
-            "######.#",
-            ".......#",
-            ".######.",
-            "........",
-            ".#####.#",
-            "...#....",
-            "...#...G",
-        ),
-        name="maze8",
-    ),
-    # Longer corridors, several dead ends and two routes of different length, so a greedy
-    # "head for the goal" policy gets trapped and exploration from the start alone is slow.
-    # Long corridors, dead ends and a loop: from the middle there is a short way down through
-    # (8, 5) and a long one round the left side. The optimal path is 34 moves against a
-    # Chebyshev distance of 11, and it first leads away from the goal (up and right, then back
-    # left), so forward exploration from the start alone rarely finds the goal.
-    "maze12": MazeLayout(
-        (
-            "S....#......",
-            "####.#.####.",
-            "...#.#.#....",
-            ".#.#...#.###",
-            ".#.#####....",
-            ".#.....####.",
-            ".#####.#....",
-            ".....#.#.###",
-            "####.....#..",
-            "...#.#####.#",
-            ".#...#......",
-            ".###...####G",
-        ),
-        name="maze12",
-    ),
-}
-"""Preset layouts by name (the registry's ``GridMaze-*`` ids point here)."""
-
-
-def resolve_layout(layout: MazeLayout | str | Sequence[str]) -> MazeLayout:
-    """Turn a preset name, ASCII rows or a ``MazeLayout`` into a ``MazeLayout``.
-
-    Raises:
-        ValueError: Unknown preset name (the message lists the valid ones) or invalid rows.
-    """
-    if isinstance(layout, MazeLayout):
-        return layout
-    if isinstance(layout, str):
-        try:
-            return LAYOUTS[layout]
-        except KeyError:
-            raise ValueError(
-                f"unknown maze layout {layout!r}; valid presets: {sorted(LAYOUTS)}"
-            ) from None
-    return MazeLayout(tuple(layout))
 
 
 class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
@@ -734,10 +272,10 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
             u = float(self.np_random.random())
             direction: Direction = "reverse" if u < self._reverse_probability else "forward"
         else:
-            direction = _check_direction(direction_opt)
+            direction = check_direction(direction_opt)
 
         if options.get("start_cell") is not None:
-            forward_start = _as_cell(options["start_cell"], "start_cell")
+            forward_start = as_cell(options["start_cell"], "start_cell")
             if not self.layout.is_free(forward_start):
                 raise ValueError(f"start_cell {forward_start} is a wall or off the grid")
             if bfs_distances(self.layout, self.layout.goal)[forward_start] <= 0:
@@ -819,7 +357,7 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
             raise ValueError(
                 f"a grid demo state must be a mapping with {AGENT_CELL!r}, got {state!r}"
             )
-        cell = _as_cell(np.asarray(state[AGENT_CELL]).tolist(), AGENT_CELL)
+        cell = as_cell(np.asarray(state[AGENT_CELL]).tolist(), AGENT_CELL)
         if not self.layout.is_free(cell):
             raise ValueError(
                 f"demo state cell {cell} is a wall or off the grid of {self.layout.name!r}"
@@ -839,7 +377,7 @@ class GridMazeEnv(gym.Env[NDArray[np.float32], np.int64]):
         a = int(action)
         if not self.action_space.contains(a):
             raise ValueError(f"action must be in [0, {NUM_ACTIONS}), got {action!r}")
-        self._position = _apply_delta(self.layout, self._position, _move_delta(a, self._direction))
+        self._position = apply_delta(self.layout, self._position, move_delta(a, self._direction))
         self._actions_taken[a] = True
         self._elapsed_steps += 1
         terminated = self._position == self._target

@@ -21,7 +21,7 @@ from bidirpen_ray import metrics
 from bidirpen_ray.config import VARIANTS, load_config
 from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors import RAW_REWARDS, episode_penalties
-from bidirpen_ray.envs.grid_maze import ACTION_INDEX
+from bidirpen_ray.envs.grid_paths import ACTION_INDEX
 from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
 from bidirpen_ray.runtime.env_factory import make_training_env
 from bidirpen_ray.training import train

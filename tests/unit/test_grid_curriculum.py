@@ -12,13 +12,9 @@ from bidirpen_ray.config import load_config
 from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.curriculum.reset_wrapper import CurriculumResetWrapper, build_curricula
 from bidirpen_ray.envs.demo_state_env import DemoStateEnv
-from bidirpen_ray.envs.grid_maze import (
-    AGENT_CELL,
-    LAYOUTS,
-    GridMazeEnv,
-    optimal_action_mask,
-    optimal_path,
-)
+from bidirpen_ray.envs.grid_layouts import LAYOUTS
+from bidirpen_ray.envs.grid_maze import AGENT_CELL, GridMazeEnv
+from bidirpen_ray.envs.grid_paths import optimal_action_mask, optimal_path
 from bidirpen_ray.envs.registry import make_env
 from bidirpen_ray.runtime.bridge import curriculum_settings, env_config_for
 from bidirpen_ray.runtime.env_factory import make_training_env

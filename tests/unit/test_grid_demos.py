@@ -14,13 +14,8 @@ from bidirpen_ray.config.demos import demo_path_for, demo_spec_for, prepare_demo
 from bidirpen_ray.demos.cache import default_demo_path, ensure_demos
 from bidirpen_ray.demos.grid_demos import write_grid_demos
 from bidirpen_ray.demos.maniskill_format import DemoFileError, load_demos
-from bidirpen_ray.envs.grid_maze import (
-    CONTROL_MODE,
-    GridMazeEnv,
-    bfs_distances,
-    next_cell,
-    optimal_action_mask,
-)
+from bidirpen_ray.envs.grid_maze import CONTROL_MODE, GridMazeEnv
+from bidirpen_ray.envs.grid_paths import bfs_distances, next_cell, optimal_action_mask
 from bidirpen_ray.envs.registry import make_env
 from bidirpen_ray.specs import DemoSpec
 

@@ -10,7 +10,7 @@ from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 from bidirpen_ray.config import load_config
 from bidirpen_ray.connectors import RAW_REWARDS, PenaltyRewardShaping, episode_penalties
 from bidirpen_ray.connectors.penalty_reward_shaping import give_writable_rewards
-from bidirpen_ray.envs.grid_maze import ACTION_INDEX
+from bidirpen_ray.envs.grid_paths import ACTION_INDEX
 from bidirpen_ray.runtime.bridge import env_config_for
 from bidirpen_ray.runtime.env_factory import make_training_env
 

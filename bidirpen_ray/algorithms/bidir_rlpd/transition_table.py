@@ -3,7 +3,7 @@
 RLPD takes many gradient steps per env step (``utd_ratio``), each on a fresh batch of B
 single-step transitions. Building those batches the RLlib way -- one ``SingleAgentEpisode`` per
 sampled transition, then the learner connector pipeline walking every one of them in Python --
-costs tens of milliseconds per batch of 256 (``scripts/bench_sac_update.py``), as much as the
+costs tens of milliseconds per batch of 256 (``scripts/bench_sac_learner.py``), as much as the
 gradient step itself at RFCL's network sizes. Here each transition is turned into columns once,
 when its episode enters the buffer, with the same info reading the connector pieces do
 (:mod:`bidirpen_ray.connectors.add_transition_penalty_to_batch`, the direction and demo tags of
