@@ -1,8 +1,10 @@
-"""The algorithm registry: algorithm name -> the function building its RLlib config.
+"""The algorithm registry: algorithm name -> the function building its RLlib config, nothing else.
 
 Each entry is ``"module:function"`` and imported only when asked for, because each algorithm pulls
-in its own RLlib parts (SAC's replay buffers, PPO's GAE connectors). The names are the schema's
-``ALGORITHM_NAMES`` (config validation refuses any other); ``tests/unit`` checks both agree.
+in its own RLlib parts (SAC's replay buffers, PPO's GAE connectors). What an algorithm *is* (its
+settings, where its penalty is computed, its demos, the tasks it supports) is its entry in
+:mod:`bidirpen_ray.config.catalogue`; the names here are the catalogue's, in its order
+(``tests/unit`` checks both agree).
 """
 
 from __future__ import annotations
@@ -20,10 +22,10 @@ if TYPE_CHECKING:
 #: (training hyper-parameters and RL module).
 ALGORITHM_BUILDERS: dict[str, str] = {
     "ppo": "bidirpen_ray.algorithms.bidir_ppo.builder:bidir_ppo_config",
-    "ppo_kl": "bidirpen_ray.algorithms.bidir_ppo.builder:bidir_ppo_config",
-    "ppo_lagrangian": "bidirpen_ray.algorithms.ppo_lagrangian.builder:ppo_lagrangian_config",
     "sac": "bidirpen_ray.algorithms.bidir_sac.builder:bidir_sac_config",
     "rlpd": "bidirpen_ray.algorithms.bidir_rlpd.builder:bidir_rlpd_config",
+    "ppo_lagrangian": "bidirpen_ray.algorithms.ppo_lagrangian.builder:ppo_lagrangian_config",
+    "ppo_kl": "bidirpen_ray.algorithms.bidir_ppo.builder:bidir_ppo_config",
     "rllib_sac": "bidirpen_ray.algorithms.rllib_sac.builder:rllib_sac_config",
     "dp": "bidirpen_ray.algorithms.diffusion_policy.builder:diffusion_policy_config",
     "tdmpc2": "bidirpen_ray.algorithms.tdmpc2.builder:tdmpc2_config",
