@@ -44,7 +44,7 @@ class Categorical:
         return torch.distributions.kl_divergence(self.dist, other.dist)
 
 
-def close(actual: torch.Tensor, expected: list[float] | float) -> None:
+def close(actual: torch.Tensor, expected: list[list[float]] | list[float] | float) -> None:
     torch.testing.assert_close(actual, torch.tensor(expected), rtol=1e-6, atol=1e-6)
 
 
