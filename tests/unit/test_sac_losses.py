@@ -113,7 +113,7 @@ def test_discrete_actor_loss_by_hand_and_q_gets_no_gradient() -> None:
 def test_continuous_actor_loss_by_hand() -> None:
     logp = torch.tensor([-1.0, -2.0], requires_grad=True)
     loss = losses.continuous_actor_loss(logp, torch.tensor([3.0, 5.0]), torch.tensor([0.5]))
-    assert float(loss) == pytest.approx(((-0.5 - 3.0) + (-1.0 - 5.0)) / 2)
+    assert float(loss.detach()) == pytest.approx(((-0.5 - 3.0) + (-1.0 - 5.0)) / 2)
     loss.backward()
     assert logp.grad is not None
     torch.testing.assert_close(logp.grad, torch.tensor([0.25, 0.25]))
