@@ -124,13 +124,13 @@ def test_temperature_loss_moves_alpha_towards_the_target_entropy() -> None:
     log_prob = torch.tensor([-1.0, -3.0])  # entropy 2 on average
     loss = losses.temperature_loss(log_alpha, log_prob, -1.0)
     # −mean(ln 0.5 · (−1 − 1, −3 − 1)) = 3 · ln 0.5
-    assert float(loss) == pytest.approx(3 * LN(0.5), rel=1e-6)
+    assert float(loss.detach()) == pytest.approx(3 * LN(0.5), rel=1e-6)
     loss.backward()
     assert log_alpha.grad is not None
     # Entropy above the target: the gradient is +3, so a descent step lowers α.
     assert float(log_alpha.grad) == pytest.approx(3.0)
     low_entropy = losses.temperature_loss(log_alpha, torch.tensor([1.0, 1.0]), -1.0)
-    assert float(low_entropy) == pytest.approx(0.0, abs=1e-7)  # entropy −1 = target
+    assert float(low_entropy.detach()) == pytest.approx(0.0, abs=1e-7)  # entropy −1 = target
 
 
 def test_discrete_sac_step_by_hand() -> None:
