@@ -61,6 +61,10 @@ class Case:
     config: str
     overrides: tuple[str, ...]
     episodes: int
+    #: False for a run that does not repeat even on one machine (RLlib's stock SAC: its
+    #: iterations end on wall-clock time and its prioritized replay draws from an unseeded
+    #: generator); such a case is run and printed, but its comparison cannot prove anything.
+    repeats: bool = True
 
 
 def _variant(penalty: bool, bidirectional: bool) -> tuple[str, ...]:
@@ -114,6 +118,7 @@ CASES: dict[str, Case] = {
             *_variant(False, False),
         ),
         20,
+        repeats=False,
     ),
     "ppo-pushcube": Case(
         "tune_configs/pickcube.yaml",
@@ -253,7 +258,11 @@ def _compare(found: list[dict[str, Any]], reference_path: Path) -> int:
             logger.info("%-22s new case (no reference)", row["case"])
             continue
         diff = [k for k in keys if before.get(k) != row.get(k)]
-        if diff:
+        if not CASES[row["case"]].repeats:
+            logger.info(
+                "%-22s not comparable (the run does not repeat on one machine)", row["case"]
+            )
+        elif diff:
             moved += 1
             logger.info(
                 "%-22s MOVED %s",

@@ -119,14 +119,14 @@ def build_learner(name: str, sizes: Sizes, args: argparse.Namespace, ensemble: i
         if args.rlpd_actor_freq is not None:
             overrides.append(f"algorithm.rlpd.actor_update_every={args.rlpd_actor_freq}")
         config = project_config("rlpd", sizes, [*overrides, *args.set])
-        freq = int(config.actor_update_every)
+        rlpd = config.rlpd
         plain = PlainSpec(
-            ensemble=config.critic_ensemble_size,
-            subset=config.critic_subset_size,
-            layer_norm=config.critic_layer_norm,
+            ensemble=rlpd.critic_ensemble_size,
+            subset=rlpd.critic_subset_size,
+            layer_norm=rlpd.layer_norm,
             batched=True,
-            actor_update_freq=freq,
-            backup_entropy=bool(getattr(config, "backup_entropy", False)),
+            actor_update_freq=rlpd.actor_update_every,
+            backup_entropy=rlpd.backup_entropy,
             gamma=config.gamma,
         )
     else:
@@ -142,7 +142,7 @@ def build_learner(name: str, sizes: Sizes, args: argparse.Namespace, ensemble: i
         from bidirpen_ray.algorithms.bidir_rlpd.bidir_rlpd import policy_term_columns
 
         columns_kwargs = policy_term_columns(
-            act_space, learner.penalty, bool(config.policy_penalty)
+            act_space, learner.penalty, config.sac.policy_penalty
         )
     return RLlibLearner(name, group, learner, plain, columns_kwargs)
 
