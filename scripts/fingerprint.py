@@ -62,8 +62,9 @@ class Case:
     overrides: tuple[str, ...]
     episodes: int
     #: False for a run that does not repeat even on one machine (RLlib's stock SAC: its
-    #: iterations end on wall-clock time and its prioritized replay draws from an unseeded
-    #: generator); such a case is run and printed, but its comparison cannot prove anything.
+    #: iterations end on wall-clock time, and with that bound removed two seeded runs still
+    #: differed here, 1628 and 1619 env steps); such a case is run and printed, but its
+    #: comparison cannot prove anything.
     repeats: bool = True
 
 
