@@ -40,6 +40,7 @@ from bidirpen_ray.algorithms.tdmpc2.losses import (
 )
 from bidirpen_ray.algorithms.tdmpc2.planner import MPPIConfig, MPPIPlanner
 from bidirpen_ray.algorithms.tdmpc2.world_model import WorldModel, WorldModelSizes
+from bidirpen_ray.config.schema import AlgorithmSettings, TDMPC2Settings
 
 logger = logging.getLogger("bench_tdmpc2")
 
@@ -47,6 +48,8 @@ logger = logging.getLogger("bench_tdmpc2")
 HANSEN_SIZES = {"latent_dim": 512, "enc_dim": 256, "mlp_dim": 512}
 #: Hansen et al.'s MPPI.
 HANSEN_MPPI = {"iterations": 6, "num_samples": 512, "num_elites": 64, "num_pi_trajs": 24}
+#: The project's discount γ (``algorithm.gamma``): the planner's and the TD targets'.
+DISCOUNT = AlgorithmSettings().gamma
 
 
 def parse_args() -> argparse.Namespace:
@@ -94,8 +97,9 @@ def bench_plan(args: argparse.Namespace) -> None:
     print(f"plan: one env, {args.threads} thread(s), median of {args.rounds} x {args.calls} calls")
     for name, sizes, mppi in cases:
         torch.manual_seed(0)
-        model = WorldModel(WorldModelSizes(args.obs_dim, args.act_dim, **sizes)).eval()
-        config = MPPIConfig(**mppi)
+        settings = TDMPC2Settings(**sizes, **mppi)
+        model = WorldModel(WorldModelSizes.of(settings, args.obs_dim, args.act_dim)).eval()
+        config = MPPIConfig.of(settings, discount=DISCOUNT)
         planner = MPPIPlanner(config, args.act_dim)
         episode = functools.partial(
             plan_episode, model, planner, torch.randn(1, args.obs_dim), args.calls
@@ -123,13 +127,15 @@ class Updater:
     """One TD-MPC2 update as the learner makes it: the world-model loss and an Adam step
     (gradient norm clipped at 20), the policy-prior loss and its own Adam step, the target EMA."""
 
-    def __init__(self, model: WorldModel) -> None:
-        self.model, self.coefficients, self.scale = model, LossCoefficients(), RunningScale()
+    def __init__(self, model: WorldModel, settings: TDMPC2Settings) -> None:
+        self.model, self.settings = model, settings
+        self.coefficients = LossCoefficients.of(settings, discount=DISCOUNT)
+        self.scale = RunningScale(settings.tau)
         self.policy_params = list(model.policy.parameters())
         ids = {id(p) for p in self.policy_params}
         self.model_params = [p for p in model.parameters() if p.requires_grad and id(p) not in ids]
-        self.model_opt = torch.optim.Adam(self.model_params, lr=3e-4)
-        self.policy_opt = torch.optim.Adam(self.policy_params, lr=3e-4, eps=1e-5)
+        self.model_opt = torch.optim.Adam(self.model_params, lr=settings.lr)
+        self.policy_opt = torch.optim.Adam(self.policy_params, lr=settings.lr, eps=1e-5)
 
     def __call__(self, batch: SubTrajectories, n: int) -> None:
         for _ in range(n):
@@ -145,17 +151,18 @@ class Updater:
             pi_loss.backward()
             torch.nn.utils.clip_grad_norm_(self.policy_params, 20.0)
             self.policy_opt.step()
-            self.model.soft_update_target(0.01)
+            self.model.soft_update_target(self.settings.tau)
 
 
 def bench_update(args: argparse.Namespace) -> None:
-    horizon = MPPIConfig().horizon
+    horizon = TDMPC2Settings().horizon
     print(f"update: batch {args.batch}, horizon {horizon}, {args.threads} thread(s)")
     batch = random_batch(args, horizon)
     for name, sizes in (("small model", {}), ("Hansen 5M model", HANSEN_SIZES)):
         torch.manual_seed(0)
-        model = WorldModel(WorldModelSizes(args.obs_dim, args.act_dim, **sizes))  # type: ignore[arg-type]
-        run = functools.partial(Updater(model), batch, args.updates)
+        settings = TDMPC2Settings(**sizes)
+        model = WorldModel(WorldModelSizes.of(settings, args.obs_dim, args.act_dim))
+        run = functools.partial(Updater(model, settings), batch, args.updates)
         run()  # warm-up
         rate = args.updates / median_seconds(run, args.rounds)
         print(f"  {name:32s} {rate:7.1f} updates/s  ({parameters(model):.2f} M parameters)")

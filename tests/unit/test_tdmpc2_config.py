@@ -67,11 +67,21 @@ def test_defaults_build_the_small_model_and_quarter_mppi() -> None:
         None, ["algorithm.name=tdmpc2", "env.name=PushCube-v1", "curriculum.bidirectional=true"]
     )
     config = tdmpc2_config(exp)
-    assert config.model_sizes["latent_dim"] == 64
-    assert config.model_sizes["activation"] == "silu"
+    assert config.tdmpc2_settings is exp.algorithm.tdmpc2  # handed whole
+    assert config.tdmpc2_settings.latent_dim == 64
+    assert config.tdmpc2_settings.activation == "silu"
     assert config.mppi_config.num_samples == 128
     assert config.mppi_config.iterations == 4
     assert config.mppi_config.horizon == 3
     assert config.mppi_config.discount == exp.algorithm.gamma
     assert config.bidirectional
     assert config.alpha == exp.curriculum.alpha
+    assert config.lr == exp.algorithm.tdmpc2.lr
+    assert config.train_batch_size_per_learner == exp.algorithm.tdmpc2.batch_size
+
+
+def test_a_config_without_the_settings_is_refused_with_what_to_do() -> None:
+    from bidirpen_ray.algorithms.tdmpc2.tdmpc2 import TDMPC2Config
+
+    with pytest.raises(ValueError, match="tdmpc2_config"):
+        TDMPC2Config().tdmpc2  # noqa: B018

@@ -1,4 +1,7 @@
-"""TD-MPC2's Ray-free parts (§VI.D): two-hot targets, the world model, its losses and MPPI."""
+"""TD-MPC2's Ray-free parts (§VI.D): two-hot targets, the world model, its losses and MPPI.
+
+Sizes, planner and loss weights come from ``algorithm.tdmpc2`` (:class:`TDMPC2Settings`, the
+schema's defaults unless a test says otherwise)."""
 
 from __future__ import annotations
 
@@ -21,8 +24,11 @@ from bidirpen_ray.algorithms.tdmpc2.world_model import (
     WorldModel,
     WorldModelSizes,
 )
+from bidirpen_ray.config.schema import TDMPC2Settings
 
 OBS, ACT, H, B = 6, 2, 3, 64
+#: The schema's defaults, and its discount γ (``algorithm.gamma``).
+DEFAULTS, GAMMA = TDMPC2Settings(), 0.99
 
 
 # -- two-hot -------------------------------------------------------------------------------------
@@ -83,18 +89,32 @@ def test_the_drawn_q_heads_alone_give_what_the_whole_ensemble_gives() -> None:
         assert torch.allclose(model.q_heads(za, members), model.q_heads(za)[members], atol=1e-5)
 
 
-def test_sizes_refuse_what_cannot_be_built() -> None:
+def test_the_schema_refuses_sizes_that_cannot_be_built() -> None:
     with pytest.raises(ValueError, match="multiple of simnorm_dim"):
-        WorldModelSizes(OBS, ACT, latent_dim=20, simnorm_dim=8)
+        TDMPC2Settings(latent_dim=20, simnorm_dim=8)
     with pytest.raises(ValueError, match="num_q"):
-        WorldModelSizes(OBS, ACT, num_q=1)
-    with pytest.raises(ValueError, match="activation is one of"):
-        WorldModelSizes(OBS, ACT, activation="gelu")
+        TDMPC2Settings(num_q=1)
+    with pytest.raises(ValueError, match="activation"):
+        TDMPC2Settings(activation="gelu")  # type: ignore[arg-type]
 
 
-def _model(seed: int = 0, **sizes: object) -> WorldModel:
+def test_sizes_take_the_model_fields_of_the_settings() -> None:
+    settings = TDMPC2Settings(latent_dim=32, enc_dim=48, mlp_dim=40, num_q=3, activation="mish")
+    sizes = WorldModelSizes.of(settings, OBS, ACT, num_directions=2)
+    assert (sizes.obs_dim, sizes.action_dim, sizes.num_directions) == (OBS, ACT, 2)
+    assert (sizes.latent_dim, sizes.enc_dim, sizes.mlp_dim) == (32, 48, 40)
+    assert (sizes.simnorm_dim, sizes.num_q, sizes.num_bins) == (8, 3, settings.num_bins)
+    assert sizes.activation == "mish"
+    with pytest.raises(ValueError, match="num_directions is 1 or 2"):
+        WorldModelSizes.of(settings, OBS, ACT, num_directions=3)
+
+
+def _model(seed: int = 0, num_directions: int = 1, **settings: object) -> WorldModel:
     torch.manual_seed(seed)
-    return WorldModel(WorldModelSizes(OBS, ACT, latent_dim=32, enc_dim=64, mlp_dim=64, **sizes))  # type: ignore[arg-type]
+    small = TDMPC2Settings.model_validate(
+        {"latent_dim": 32, "enc_dim": 64, "mlp_dim": 64, **settings}
+    )
+    return WorldModel(WorldModelSizes.of(small, OBS, ACT, num_directions=num_directions))
 
 
 def _known_system_batch(seed: int = 0) -> SubTrajectories:
@@ -114,7 +134,8 @@ def _known_system_batch(seed: int = 0) -> SubTrajectories:
 
 
 def test_latent_prediction_and_reward_errors_fall_on_a_fixed_batch() -> None:
-    model, batch, c = _model(), _known_system_batch(), LossCoefficients()
+    model, batch = _model(), _known_system_batch()
+    c = LossCoefficients.of(DEFAULTS, discount=GAMMA)
     optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
 
     def reward_error() -> float:
@@ -149,7 +170,7 @@ def test_latent_prediction_and_reward_errors_fall_on_a_fixed_batch() -> None:
 def test_each_direction_s_q_heads_learn_from_their_own_episodes_only() -> None:
     model = _model(num_directions=2)
     batch = _known_system_batch()._replace(direction=torch.zeros(B, dtype=torch.long))
-    world_model_loss(model, batch, LossCoefficients()).total.backward()
+    world_model_loss(model, batch, LossCoefficients.of(DEFAULTS, GAMMA)).total.backward()
     grad = model.q_heads.out.weight.grad  # the only nonzero one at init (zeroed output)
     assert grad is not None
     num_q = model.sizes.num_q
@@ -186,11 +207,11 @@ def test_soft_update_moves_the_target_by_tau() -> None:
 
 
 def test_the_policy_prior_loss_trains_the_policy_and_leaves_the_q_heads() -> None:
-    model, c = _model(), LossCoefficients()
+    model, c = _model(), LossCoefficients.of(DEFAULTS, discount=GAMMA)
     with torch.no_grad():
         model.q_heads.out.weight.normal_()  # a Q with a slope in the action
     latents = model.encode(torch.randn(H + 1, B, OBS)).detach()
-    loss = policy_prior_loss(model, latents, RunningScale(), c, alpha=1.0)
+    loss = policy_prior_loss(model, latents, RunningScale(DEFAULTS.tau), c, alpha=1.0)
     loss.backward()
     assert all(p.grad is None for p in model.q_heads.parameters())
     assert any(
@@ -232,7 +253,11 @@ def test_mppi_actions_lie_in_bounds_and_its_plan_beats_its_initial_samples() -> 
     torch.manual_seed(0)
     goal = torch.tensor([1.0, -0.5])
     planner = MPPIPlanner(
-        MPPIConfig(horizon=3, iterations=6, num_samples=128, num_elites=16, num_pi_trajs=8), ACT
+        MPPIConfig.of(
+            TDMPC2Settings(horizon=3, iterations=6, num_samples=128, num_elites=16, num_pi_trajs=8),
+            discount=GAMMA,
+        ),
+        ACT,
     )
     z = torch.zeros(4, ACT)
     plan = planner.plan(QuadraticModel(goal), z, explore=True, with_value=True)
@@ -248,7 +273,7 @@ def test_mppi_actions_lie_in_bounds_and_its_plan_beats_its_initial_samples() -> 
 @pytest.mark.parametrize("activation", ["silu", "mish"])
 def test_mppi_plans_with_the_world_model_in_bounds(activation: str) -> None:
     model = _model(activation=activation).eval()
-    planner = MPPIPlanner(MPPIConfig(), ACT)
+    planner = MPPIPlanner(MPPIConfig.of(DEFAULTS, discount=GAMMA), ACT)
     z = model.encode(torch.randn(3, OBS))
     first = planner.plan(model, z, with_value=True)
     second = planner.plan(model, z, warm_start=first.mean, explore=False, with_value=True)
@@ -266,15 +291,26 @@ def test_the_warm_start_is_the_plan_one_step_on() -> None:
     assert torch.equal(shifted[:, 2], torch.zeros(1, 4))
 
 
+def test_the_planner_takes_the_planning_fields_of_the_settings() -> None:
+    settings = TDMPC2Settings(horizon=5, iterations=2, num_samples=32, num_elites=4, min_std=0.1)
+    config = MPPIConfig.of(settings, discount=0.9)
+    assert (config.horizon, config.iterations, config.num_samples) == (5, 2, 32)
+    assert (config.num_elites, config.num_pi_trajs) == (4, settings.num_pi_trajs)
+    assert (config.temperature, config.min_std, config.max_std) == (0.5, 0.1, 2.0)
+    assert config.discount == 0.9
+
+
 @pytest.mark.parametrize(
     ("fields", "message"),
     [
         ({"horizon": 0}, "horizon must be >= 1"),
         ({"num_samples": 0, "num_elites": 0, "num_pi_trajs": 0}, "num_samples must be >= 1"),
-        ({"num_samples": 8, "num_elites": 9, "num_pi_trajs": 0}, "num_elites must be in"),
+        ({"num_samples": 8, "num_elites": 9, "num_pi_trajs": 0}, "num_elites must lie in"),
         ({"iterations": 0}, "iterations must be >= 1"),
     ],
 )
-def test_mppi_settings_that_cannot_plan_are_refused(fields: dict[str, int], message: str) -> None:
+def test_the_schema_refuses_mppi_settings_that_cannot_plan(
+    fields: dict[str, int], message: str
+) -> None:
     with pytest.raises(ValueError, match=message):
-        MPPIConfig(**fields)
+        TDMPC2Settings(**fields)

@@ -4,29 +4,52 @@ from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
+import pytest
 import torch
 
 from bidirpen_ray.algorithms.tdmpc2.torch.tdmpc2_torch_rl_module import (
-    MPPI_KEY,
+    ALPHA_KEY,
+    DIRECTIONS_KEY,
+    DISCOUNT_KEY,
     PLAN_MEAN,
-    SIZES_KEY,
     STARTED,
+    TDMPC2_SETTINGS_KEY,
     TDMPC2TorchRLModule,
 )
+from bidirpen_ray.config.schema import TDMPC2Settings
 
 OBS_DIM = 5
 ACTION_BOX = gym.spaces.Box(np.array([-2.0, 0.0], np.float32), np.array([2.0, 0.5], np.float32))
 
 
-def _module() -> TDMPC2TorchRLModule:
+#: A small model and planner (the schema's defaults elsewhere).
+SMALL = TDMPC2Settings(
+    latent_dim=16,
+    enc_dim=16,
+    mlp_dim=16,
+    num_samples=16,
+    num_elites=4,
+    num_pi_trajs=2,
+    iterations=2,
+)
+
+
+def _model_config(**overrides: object) -> dict[str, object]:
+    return {
+        TDMPC2_SETTINGS_KEY: SMALL,
+        DISCOUNT_KEY: 0.99,
+        DIRECTIONS_KEY: 1,
+        ALPHA_KEY: 1.0,
+        **overrides,
+    }
+
+
+def _module(**overrides: object) -> TDMPC2TorchRLModule:
     torch.manual_seed(0)
     return TDMPC2TorchRLModule(
         observation_space=gym.spaces.Box(-10, 10, (OBS_DIM,), np.float32),
         action_space=ACTION_BOX,
-        model_config={
-            SIZES_KEY: {"latent_dim": 16, "enc_dim": 16, "mlp_dim": 16},
-            MPPI_KEY: {"num_samples": 16, "num_elites": 4, "num_pi_trajs": 2, "iterations": 2},
-        },
+        model_config=_model_config(**overrides),
     )
 
 
@@ -68,3 +91,24 @@ def test_unit_box_round_trip() -> None:
     module = _module()
     unit = torch.rand(10, 2) * 2 - 1
     assert torch.allclose(module.to_unit_actions(module.to_env_actions(unit)), unit, atol=1e-6)
+
+
+def test_the_module_is_built_from_the_settings_and_the_curriculum_it_is_handed() -> None:
+    module = _module(**{DIRECTIONS_KEY: 2, ALPHA_KEY: 0.25, DISCOUNT_KEY: 0.9})
+    assert module.world_model.sizes.latent_dim == SMALL.latent_dim
+    assert module.world_model.sizes.num_directions == 2
+    assert module.alpha == 0.25
+    assert (module.mppi.num_samples, module.mppi.iterations) == (16, 2)
+    assert module.mppi.discount == 0.9
+
+
+@pytest.mark.parametrize("missing", [TDMPC2_SETTINGS_KEY, DISCOUNT_KEY, DIRECTIONS_KEY, ALPHA_KEY])
+def test_a_module_without_its_settings_says_what_is_missing(missing: str) -> None:
+    config = _model_config()
+    del config[missing]
+    with pytest.raises(ValueError, match=missing):
+        TDMPC2TorchRLModule(
+            observation_space=gym.spaces.Box(-10, 10, (OBS_DIM,), np.float32),
+            action_space=ACTION_BOX,
+            model_config=config,
+        )

@@ -1,7 +1,7 @@
 """TD-MPC2's losses (Hansen et al. 2024, §3.2–3.3; paper §VI.D). Ray-free.
 
 On a batch of sub-trajectories ``s_0 … s_H``, ``a_0 … a_{H−1}``, ``r'_0 … r'_{H−1}`` (r' the
-shaped reward r − ρ·p_t of DESIGN.md, computed before the data reach the buffer):
+shaped reward r − ρ·p_t of docs/method.md, "TD-MPC2", computed before the data reach the buffer):
 
 * the latent rollout ``z_0 = h(s_0)``, ``z_{t+1} = d(z_t, a_t)``;
 * **consistency**: ``Σ_t ρ^t ‖z_{t+1} − sg(h(s_{t+1}))‖²`` (mean over latent dims);
@@ -10,32 +10,51 @@ shaped reward r − ρ·p_t of DESIGN.md, computed before the data reach the buf
   with ``z'_t = sg(h(s_{t+1}))`` and ``Q̄`` the EMA target (min of two heads drawn at random); with
   two directions each direction's heads learn from its own episodes and bootstrap from its own
   target heads;
-* weighted ``20 · consistency + 0.1 · reward + 0.1 · value``, each divided by H;
+* weighted ``c_cons · consistency + c_rew · reward + c_val · value`` (Hansen et al.: 20, 0.1,
+  0.1), each divided by H;
 * the **policy prior**: ``−Σ_t ρ^t (Q_C(z_t, π(z_t)) / S + β_H · H[π(·|z_t)])`` on detached
   latents, with ``S`` the running 5th–95th percentile range of Q (:class:`RunningScale`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import NamedTuple
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 from torch.nn import functional
 
 from bidirpen_ray.algorithms.tdmpc2.world_model import WorldModel
 
+if TYPE_CHECKING:
+    from bidirpen_ray.config.schema import TDMPC2Settings
+
 
 @dataclass(frozen=True)
 class LossCoefficients:
-    """Hansen et al.'s defaults."""
+    """The loss weights of ``algorithm.tdmpc2`` (:meth:`of`; their defaults and ranges live in
+    :class:`~bidirpen_ray.config.schema.TDMPC2Settings`, Hansen et al.'s) and the TD targets'
+    discount γ (``algorithm.gamma``).
 
-    consistency: float = 20.0
-    reward: float = 0.1
-    value: float = 0.1
-    rho: float = 0.5
-    discount: float = 0.99
-    entropy: float = 1e-4
+    Attributes:
+        consistency_coef / reward_coef / value_coef: the world model's three terms.
+        entropy_coef: β_H of the policy prior's entropy bonus.
+        rho: ρ, the decay of every term over the horizon (not the penalty's ρ).
+        discount: γ of the TD targets.
+    """
+
+    consistency_coef: float
+    reward_coef: float
+    value_coef: float
+    entropy_coef: float
+    rho: float
+    discount: float
+
+    @classmethod
+    def of(cls, settings: TDMPC2Settings, discount: float) -> LossCoefficients:
+        """The losses' view of ``algorithm.tdmpc2`` (same field names) with γ."""
+        weights = {f.name for f in fields(cls)} - {"discount"}
+        return cls(**{name: getattr(settings, name) for name in weights}, discount=discount)
 
 
 class SubTrajectories(NamedTuple):
@@ -113,15 +132,16 @@ def world_model_loss(
     per_head = (mask * value_ce).sum(dim=(3, 4)) / mask.sum(dim=(3, 4)).clamp(min=1)
     value = (weights * per_head).sum(-1).sum(0).mean()  # Σ_t ρ^t, Σ directions, mean heads
     consistency, reward, value = consistency / horizon, reward / horizon, value / horizon
-    total = c.consistency * consistency + c.reward * reward + c.value * value
+    total = c.consistency_coef * consistency + c.reward_coef * reward + c.value_coef * value
     return WorldModelLoss(total, consistency, reward, value, torch.stack(latents).detach())
 
 
 class RunningScale:
     """The running 5th–95th percentile range of Q that normalises the policy prior's loss
-    (Hansen et al.): an EMA with rate ``tau``, never below 1 when used."""
+    (Hansen et al.): an EMA with rate ``tau`` (``algorithm.tdmpc2.tau``), never below 1 when
+    used."""
 
-    def __init__(self, tau: float = 0.01) -> None:
+    def __init__(self, tau: float) -> None:
         self.tau = tau
         self.value = torch.ones(())
 
@@ -147,5 +167,5 @@ def policy_prior_loss(
         model.q_heads.requires_grad_(True)
     scale.update(q[0])
     entropy = -sample.log_prob
-    objective = (scale(q) + c.entropy * entropy).mean(dim=(1, 2))
+    objective = (scale(q) + c.entropy_coef * entropy).mean(dim=(1, 2))
     return -(rho_weights(latents.shape[0], c.rho, q) * objective).mean()

@@ -17,10 +17,13 @@ Written here: no maintained library plans with a learned latent model in PyTorch
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import NamedTuple, Protocol
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 import torch
+
+if TYPE_CHECKING:
+    from bidirpen_ray.config.schema import TDMPC2Settings
 
 
 class LatentModel(Protocol):
@@ -39,44 +42,25 @@ class LatentModel(Protocol):
 
 @dataclass(frozen=True)
 class MPPIConfig:
-    """MPPI's settings. Defaults: Hansen et al.'s horizon and temperature with a quarter of their
-    samples, elites and policy trajectories (512, 64, 24) and 4 of their 6 iterations, for the
-    per-step latency goal on one CPU thread (``scripts/bench_tdmpc2.py``, docs/benchmarks.md:
-    4 iterations plan in ~18 ms instead of ~28 and trained PushCube-v1 as well as 6)."""
+    """MPPI's settings: the planning fields of ``algorithm.tdmpc2`` (:meth:`of`; their defaults
+    and ranges live in :class:`~bidirpen_ray.config.schema.TDMPC2Settings`) and the discount γ
+    (``algorithm.gamma``)."""
 
-    horizon: int = 3
-    iterations: int = 4
-    num_samples: int = 128
-    num_elites: int = 16
-    num_pi_trajs: int = 6
-    temperature: float = 0.5
-    min_std: float = 0.05
-    max_std: float = 2.0
-    discount: float = 0.99
+    horizon: int
+    iterations: int
+    num_samples: int
+    num_elites: int
+    num_pi_trajs: int
+    temperature: float
+    min_std: float
+    max_std: float
+    discount: float
 
-    def __post_init__(self) -> None:
-        if self.horizon < 1:
-            raise ValueError(f"planning horizon must be >= 1, got {self.horizon}")
-        if self.iterations < 1:
-            raise ValueError(f"planning iterations must be >= 1, got {self.iterations}")
-        if self.num_samples < 1:
-            raise ValueError(f"planning num_samples must be >= 1, got {self.num_samples}")
-        if not 1 <= self.num_elites <= self.num_samples:
-            raise ValueError(
-                f"planning num_elites must be in [1, num_samples={self.num_samples}], "
-                f"got {self.num_elites}"
-            )
-        if not 0 <= self.num_pi_trajs <= self.num_samples:
-            raise ValueError(
-                f"planning num_pi_trajs must be in [0, num_samples={self.num_samples}], "
-                f"got {self.num_pi_trajs}"
-            )
-        if not 0 < self.min_std <= self.max_std:
-            raise ValueError(
-                f"planning needs 0 < min_std <= max_std, got {self.min_std}, {self.max_std}"
-            )
-        if self.temperature <= 0:
-            raise ValueError(f"planning temperature must be > 0, got {self.temperature}")
+    @classmethod
+    def of(cls, settings: TDMPC2Settings, discount: float) -> MPPIConfig:
+        """The planner's view of ``algorithm.tdmpc2`` (same field names) with γ."""
+        planning = {f.name for f in fields(cls)} - {"discount"}
+        return cls(**{name: getattr(settings, name) for name in planning}, discount=discount)
 
 
 class Plan(NamedTuple):

@@ -1,4 +1,4 @@
-"""TD-MPC2 with bidirectional penalties (§VI.D; DESIGN.md "Diffusion Policy and TD-MPC2").
+"""TD-MPC2 with bidirectional penalties (§VI.D; docs/method.md, "TD-MPC2").
 
 Hansen et al.'s TD-MPC2 learns an implicit world model (encoder, latent dynamics, reward head, Q
 ensemble, policy prior) and acts by MPPI planning in its latent space. One training step
@@ -25,7 +25,6 @@ join the buffer as forward episodes before the first sample. Off by default (REA
 from __future__ import annotations
 
 import logging
-from dataclasses import asdict
 from typing import Any
 
 import gymnasium as gym
@@ -59,12 +58,13 @@ from bidirpen_ray.algorithms.tdmpc2.torch.tdmpc2_torch_learner import (
 )
 from bidirpen_ray.algorithms.tdmpc2.torch.tdmpc2_torch_rl_module import (
     ALPHA_KEY,
-    MPPI_KEY,
-    SIZES_KEY,
+    DIRECTIONS_KEY,
+    DISCOUNT_KEY,
+    TDMPC2_SETTINGS_KEY,
     TDMPC2TorchRLModule,
 )
-from bidirpen_ray.algorithms.tdmpc2.world_model import WorldModelSizes
 from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.config.schema import TDMPC2Settings
 from bidirpen_ray.specs import DemoSpec
 
 logger = logging.getLogger(__name__)
@@ -80,50 +80,34 @@ _COUNTERS_STATE = "tdmpc2_counters"
 
 
 class TDMPC2Config(AlgorithmConfig):
-    """TD-MPC2's settings (Hansen et al. 2024; sizes for 2 CPU cores, README "Method").
+    """TD-MPC2's RLlib config (Hansen et al. 2024; §VI.D).
 
     Attributes:
-        model_sizes: :class:`~bidirpen_ray.algorithms.tdmpc2.world_model.WorldModelSizes`
-            fields other than the spaces' dims (``num_directions`` is set from the curriculum).
-        mppi: :class:`~bidirpen_ray.algorithms.tdmpc2.planner.MPPIConfig` fields (its
-            ``discount`` is ``gamma``).
-        consistency_coef / reward_coef / value_coef / entropy_coef: the loss weights.
-        rho: ρ of the loss's decay over the horizon (Hansen et al.: 0.5; not the penalty's ρ).
-        enc_lr_scale: the encoder's learning-rate factor.
-        tau: the target Q heads' EMA rate (and the Q scale's).
-        utd_ratio: gradient updates per env step.
-        seed_steps: env steps of uniform actions before planning and learning start.
-        buffer_capacity: env steps kept in the replay.
-        rollout_steps_per_iteration: env steps sampled per ``train()`` call (over all runners).
-        alpha: the forward Q heads' weight in Q_C when bidirectional.
-        bidirectional: two directions of Q heads (the curriculum samples reverse starts).
-        demos / seed_demos: the demo dataset and how many of its demos seed the replay.
+        tdmpc2_settings: ``algorithm.tdmpc2``, whole (:class:`~bidirpen_ray.config.schema.
+            TDMPC2Settings`: model sizes, MPPI, loss weights, replay, update ratio); read
+            through :attr:`tdmpc2`. The module gets it in its ``model_config``, the learner
+            through this config. ``None`` until :func:`~bidirpen_ray.algorithms.tdmpc2.builder.
+            tdmpc2_config` sets it; :meth:`validate` refuses ``None``.
+        bidirectional: two directions of Q heads (``curriculum.bidirectional``: the curriculum
+            samples reverse starts).
+        alpha: the forward Q heads' weight in Q_C when bidirectional (``curriculum.alpha``).
+        demos: the demo dataset whose first ``algorithm.tdmpc2.seed_demos`` demos seed the replay.
+
+    ``bidirectional`` and ``alpha`` are ``None`` until the builder sets them from the
+    experiment's curriculum; :meth:`validate` refuses ``None``. RLlib's own ``lr``, ``gamma`` and
+    ``train_batch_size_per_learner`` carry ``algorithm.tdmpc2.lr``, ``algorithm.gamma`` (the
+    TD targets' and the planner's γ) and ``algorithm.tdmpc2.batch_size``.
     """
 
     def __init__(self, algo_class: type | None = None) -> None:
         super().__init__(algo_class=algo_class or TDMPC2)
-        self.model_sizes: dict[str, Any] = {}
-        self.mppi: dict[str, Any] = {}
-        self.consistency_coef = 20.0
-        self.reward_coef = 0.1
-        self.value_coef = 0.1
-        self.entropy_coef = 1e-4
-        self.rho = 0.5
-        self.enc_lr_scale = 0.3
-        self.tau = 0.01
-        self.utd_ratio = 1.0
-        self.seed_steps = 1000
-        self.buffer_capacity = 1_000_000
-        self.rollout_steps_per_iteration = 200
-        self.alpha = 0.5
-        self.bidirectional = False
+        self.tdmpc2_settings: TDMPC2Settings | None = None
+        self.bidirectional: bool | None = None
+        self.alpha: float | None = None
         self.demos: DemoSpec | None = None
-        self.seed_demos = 0
-        self.lr = 3e-4
-        self.gamma = 0.99
+        # Hansen et al.'s gradient clipping, per optimizer (no experiment sets it).
         self.grad_clip = 20.0
         self.grad_clip_by = "global_norm"
-        self.train_batch_size_per_learner = 256
         self.batch_mode = "truncate_episodes"
         # The module emits env actions itself (planned in [−1, 1], mapped to the box).
         self.normalize_actions = False
@@ -132,54 +116,44 @@ class TDMPC2Config(AlgorithmConfig):
     def training(
         self,
         *,
-        model_sizes: dict[str, Any] | Any = NotProvided,
-        mppi: dict[str, Any] | Any = NotProvided,
-        consistency_coef: float | Any = NotProvided,
-        reward_coef: float | Any = NotProvided,
-        value_coef: float | Any = NotProvided,
-        entropy_coef: float | Any = NotProvided,
-        rho: float | Any = NotProvided,
-        enc_lr_scale: float | Any = NotProvided,
-        tau: float | Any = NotProvided,
-        utd_ratio: float | Any = NotProvided,
-        seed_steps: int | Any = NotProvided,
-        buffer_capacity: int | Any = NotProvided,
-        rollout_steps_per_iteration: int | Any = NotProvided,
-        alpha: float | Any = NotProvided,
+        tdmpc2_settings: TDMPC2Settings | Any = NotProvided,
         bidirectional: bool | Any = NotProvided,
+        alpha: float | Any = NotProvided,
         demos: DemoSpec | Any | None = NotProvided,
-        seed_demos: int | Any = NotProvided,
         **kwargs: Any,
     ) -> Any:
-        """``AlgorithmConfig.training`` plus TD-MPC2's settings (class attributes)."""
+        """``AlgorithmConfig.training`` plus ``algorithm.tdmpc2`` (whole), the curriculum's
+        switch and α, and the demos."""
         super().training(**kwargs)
-        settings = {
-            "model_sizes": model_sizes,
-            "mppi": mppi,
-            "consistency_coef": consistency_coef,
-            "reward_coef": reward_coef,
-            "value_coef": value_coef,
-            "entropy_coef": entropy_coef,
-            "rho": rho,
-            "enc_lr_scale": enc_lr_scale,
-            "tau": tau,
-            "utd_ratio": utd_ratio,
-            "seed_steps": seed_steps,
-            "buffer_capacity": buffer_capacity,
-            "rollout_steps_per_iteration": rollout_steps_per_iteration,
-            "alpha": alpha,
-            "bidirectional": bidirectional,
-            "demos": demos,
-            "seed_demos": seed_demos,
-        }
-        for name, value in settings.items():
-            if value is not NotProvided:
-                setattr(self, name, value)
+        if tdmpc2_settings is not NotProvided:
+            self.tdmpc2_settings = tdmpc2_settings
+        if bidirectional is not NotProvided:
+            self.bidirectional = bidirectional
+        if alpha is not NotProvided:
+            self.alpha = alpha
+        if demos is not NotProvided:
+            self.demos = demos
         return self
 
     @property
+    def tdmpc2(self) -> TDMPC2Settings:
+        """``algorithm.tdmpc2``; a clear error where the config was not built from an
+        experiment."""
+        if self.tdmpc2_settings is None:
+            raise ValueError(
+                "TDMPC2Config has no algorithm.tdmpc2 settings: build it with tdmpc2_config(exp), "
+                "or pass training(tdmpc2_settings=...)"
+            )
+        return self.tdmpc2_settings
+
+    @property
+    def num_directions(self) -> int:
+        """Directions of Q heads: 2 when bidirectional."""
+        return 2 if self.bidirectional else 1
+
+    @property
     def mppi_config(self) -> MPPIConfig:
-        return MPPIConfig(**{**self.mppi, "discount": self.gamma})
+        return MPPIConfig.of(self.tdmpc2, discount=self.gamma)
 
     @override(AlgorithmConfig)
     def get_default_rl_module_spec(self) -> RLModuleSpec:
@@ -198,27 +172,25 @@ class TDMPC2Config(AlgorithmConfig):
     @property
     @override(AlgorithmConfig)
     def _model_config_auto_includes(self) -> dict[str, Any]:
-        sizes = {**self.model_sizes, "num_directions": 2 if self.bidirectional else 1}
         return super()._model_config_auto_includes | {
-            SIZES_KEY: sizes,
-            MPPI_KEY: asdict(self.mppi_config),
+            TDMPC2_SETTINGS_KEY: self.tdmpc2,
+            DISCOUNT_KEY: self.gamma,
+            DIRECTIONS_KEY: self.num_directions,
             ALPHA_KEY: self.alpha if self.bidirectional else 1.0,
         }
 
     @override(AlgorithmConfig)
     def validate(self) -> None:
-        """RLlib's checks plus TD-MPC2's; every violation is a ``ValueError``."""
+        """RLlib's checks plus what ``algorithm.tdmpc2``'s schema cannot see; every violation is
+        a ``ValueError``."""
         super().validate()
-        self.mppi_config  # noqa: B018 -- MPPIConfig checks horizon, samples, elites
-        WorldModelSizes(obs_dim=1, action_dim=1, **self.model_sizes)  # checks the sizes
-        if self.utd_ratio <= 0:
-            raise ValueError(f"TD-MPC2's utd_ratio must be > 0, got {self.utd_ratio}")
-        if self.seed_steps < self.mppi_config.horizon:
+        self.tdmpc2  # noqa: B018 -- refuses a config without algorithm.tdmpc2
+        if self.bidirectional is None or self.alpha is None:
             raise ValueError(
-                f"TD-MPC2's seed_steps ({self.seed_steps}) must be >= the planning horizon "
-                f"({self.mppi_config.horizon}): the first update needs one window"
+                "TDMPC2Config needs the curriculum's bidirectional switch and alpha: build it "
+                "with tdmpc2_config(exp), or pass training(bidirectional=..., alpha=...)"
             )
-        if self.seed_demos > 0 and self.demos is None:
+        if self.tdmpc2.seed_demos > 0 and self.demos is None:
             raise ValueError("TD-MPC2's seed_demos > 0 needs a demo dataset (DemoSpec)")
         if self.action_space is not None and not isinstance(self.action_space, gym.spaces.Box):
             raise ValueError(
@@ -250,13 +222,12 @@ class TDMPC2(Algorithm):
         super().setup(config)
         obs_space, action_space = self.env_runner_group.get_spaces()[INPUT_ENV_SINGLE_SPACES]
         self.action_space = action_space
-        self.buffer = SubTrajectoryBuffer(
-            self.config.mppi_config.horizon, self.config.buffer_capacity
-        )
+        settings = self.config.tdmpc2
+        self.buffer = SubTrajectoryBuffer(settings.horizon, settings.buffer_capacity)
         self.rng = np.random.default_rng(self.config.seed)
         self.updates = 0
         self.planning = False
-        if self.config.seed_demos > 0:
+        if settings.seed_demos > 0:
             self._seed_with_demos(obs_space, action_space)
 
     def _seed_with_demos(self, obs_space: gym.Space[Any], action_space: gym.Space[Any]) -> None:
@@ -268,7 +239,7 @@ class TDMPC2(Algorithm):
         penalty = learner_spec(self.config.learner_config_dict).penalty
         episodes = demo_episodes_for(
             load_demos(spec.path, env_id=spec.env_id),
-            self.config.seed_demos,
+            self.config.tdmpc2.seed_demos,
             penalty,
             obs_space,
             action_space,
@@ -296,7 +267,7 @@ class TDMPC2(Algorithm):
             np.asarray(episode.get_rewards(), dtype=np.float32),
             done=episode.is_done,
             terminated=episode.is_terminated,
-            direction=int(reverse and self.config.bidirectional),
+            direction=int(reverse and self.config.num_directions == 2),
         )
 
     def _sync_weights(self) -> None:
@@ -325,7 +296,8 @@ class TDMPC2(Algorithm):
     def training_step(self) -> None:
         if not self.config.enable_env_runner_and_connector_v2:
             raise ValueError("TD-MPC2 runs on RLlib's new API stack only")
-        episodes = sample_env_steps(self, self.config.rollout_steps_per_iteration)
+        settings = self.config.tdmpc2
+        episodes = sample_env_steps(self, settings.rollout_steps_per_iteration)
         new_steps = 0
         for episode in episodes:
             self._add(episode)
@@ -335,12 +307,12 @@ class TDMPC2(Algorithm):
             (ENV_RUNNER_RESULTS, NUM_ENV_STEPS_SAMPLED_LIFETIME), default=0
         )
         updates = 0
-        if env_steps >= self.config.seed_steps and self.buffer.num_windows() > 0:
+        if env_steps >= settings.seed_steps and self.buffer.num_windows() > 0:
             if not self.planning:
-                updates = max(1, round(self.config.seed_steps * self.config.utd_ratio))
+                updates = max(1, round(settings.seed_steps * settings.utd_ratio))
                 self._start_planning()
             else:
-                updates = max(1, round(new_steps * self.config.utd_ratio))
+                updates = max(1, round(new_steps * settings.utd_ratio))
         timesteps = {NUM_ENV_STEPS_SAMPLED_LIFETIME: env_steps}
         with self.metrics.log_time((TIMERS, LEARNER_UPDATE_TIMER)):
             for _ in range(updates):

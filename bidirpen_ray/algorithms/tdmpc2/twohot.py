@@ -35,7 +35,7 @@ class TwoHot:
         vmax: Highest bin, in symlog space (TD-MPC2: +10).
     """
 
-    def __init__(self, num_bins: int = 101, vmin: float = -10.0, vmax: float = 10.0) -> None:
+    def __init__(self, num_bins: int, vmin: float, vmax: float) -> None:
         if num_bins < 2:
             raise ValueError(f"two-hot targets need >= 2 bins, got {num_bins}")
         if not vmin < vmax:

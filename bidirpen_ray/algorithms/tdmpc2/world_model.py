@@ -15,7 +15,7 @@ Targets bootstrap from an EMA copy of the Q ensemble (:meth:`WorldModel.soft_upd
 ``reduce="min"`` takes the smaller of two heads drawn at random (Hansen et al.'s ``min``),
 ``"avg"`` their mean.
 
-Bidirectional learning (DESIGN.md "Diffusion Policy and TD-MPC2", as §III.C does for PPO): with
+Bidirectional learning (docs/method.md, "TD-MPC2", as §III.C does for PPO): with
 ``num_directions = 2`` there are ``num_q`` Q heads per direction (forward, reverse), each trained
 on its own direction's episodes, and whatever acts (planning, the policy prior's loss) uses the
 mix ``Q_C = α Q_F + (1 − α) Q_R`` (:meth:`WorldModel.q_value`).
@@ -29,8 +29,8 @@ from __future__ import annotations
 
 import copy
 import math
-from dataclasses import dataclass
-from typing import NamedTuple
+from dataclasses import dataclass, fields
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 from torch import nn
@@ -38,46 +38,55 @@ from torch.nn import functional
 
 from bidirpen_ray.algorithms.tdmpc2.twohot import TwoHot
 
+if TYPE_CHECKING:
+    from bidirpen_ray.config.schema import TDMPC2Settings
+
 #: Index of each direction's Q heads (as the PPO module's value heads).
 FORWARD, REVERSE = 0, 1
 
 
 @dataclass(frozen=True)
 class WorldModelSizes:
-    """The sizes of :class:`WorldModel` (defaults: the small CPU model of README "Method";
-    Hansen et al.'s 5M-parameter model is ``latent_dim=512, enc_dim=256, mlp_dim=512``)."""
+    """The sizes of :class:`WorldModel`: the spaces' dims, the model fields of
+    ``algorithm.tdmpc2`` (:meth:`of`; their defaults and ranges live in
+    :class:`~bidirpen_ray.config.schema.TDMPC2Settings`), the number of directions, and Hansen et
+    al.'s constants that no experiment sets (encoder depth, two-hot support, Q dropout, the
+    policy's log-std range)."""
 
     obs_dim: int
     action_dim: int
-    latent_dim: int = 64
-    enc_dim: int = 128
+    latent_dim: int
+    enc_dim: int
+    mlp_dim: int
+    simnorm_dim: int
+    num_q: int
+    num_bins: int
+    activation: str
+    num_directions: int = 1
     num_enc_layers: int = 2
-    mlp_dim: int = 128
-    simnorm_dim: int = 8
-    num_q: int = 5
-    num_bins: int = 101
     vmin: float = -10.0
     vmax: float = 10.0
     q_dropout: float = 0.01
     log_std_min: float = -10.0
     log_std_max: float = 2.0
-    num_directions: int = 1
-    activation: str = "silu"
+
+    @classmethod
+    def of(
+        cls, settings: TDMPC2Settings, obs_dim: int, action_dim: int, num_directions: int = 1
+    ) -> WorldModelSizes:
+        """The model's view of ``algorithm.tdmpc2`` (same field names) for these spaces."""
+        model = {f.name for f in fields(cls)} & set(type(settings).model_fields)
+        return cls(
+            obs_dim=obs_dim,
+            action_dim=action_dim,
+            num_directions=num_directions,
+            **{name: getattr(settings, name) for name in model},
+        )
 
     def __post_init__(self) -> None:
-        make_activation(self.activation)  # refuses an unknown name
-        for name in ("obs_dim", "action_dim", "latent_dim", "enc_dim", "mlp_dim", "simnorm_dim"):
+        for name in ("obs_dim", "action_dim", "num_enc_layers"):
             if getattr(self, name) < 1:
                 raise ValueError(f"world model: {name} must be >= 1, got {getattr(self, name)}")
-        if self.latent_dim % self.simnorm_dim:
-            raise ValueError(
-                f"world model: latent_dim ({self.latent_dim}) must be a multiple of "
-                f"simnorm_dim ({self.simnorm_dim})"
-            )
-        if self.num_q < 2:
-            raise ValueError(f"world model: num_q must be >= 2 (two are drawn), got {self.num_q}")
-        if self.num_enc_layers < 1:
-            raise ValueError(f"world model: num_enc_layers must be >= 1, got {self.num_enc_layers}")
         if self.num_directions not in (1, 2):
             raise ValueError(f"world model: num_directions is 1 or 2, got {self.num_directions}")
 

@@ -1,18 +1,22 @@
-"""Learner of TD-MPC2 (Hansen et al. 2024; §VI.D): the joint world-model loss and the policy prior.
+"""Learner of TD-MPC2 (Hansen et al. 2024; §VI.D; docs/method.md, "TD-MPC2").
 
-A batch is ``B`` replayed sub-trajectories, batch first (RLlib splits and moves batches along
-their first axis): ``obs [B, H + 1, D]``, ``actions [B, H, A]`` (the [−1, 1] box), ``rewards
-[B, H]`` (already the shaped r' = r − ρ·p_t), ``terminated [B, H]`` and ``direction [B]``. The
-loss (:mod:`bidirpen_ray.algorithms.tdmpc2.losses`) is the world model's consistency / reward /
-value terms plus the policy prior's term on the detached latent rollout; the two touch disjoint
-parameters, so one backward pass gives each optimizer its own gradient:
+A thin adapter: a batch is ``B`` replayed sub-trajectories, batch first (RLlib splits and moves
+batches along their first axis): ``obs [B, H + 1, D]``, ``actions [B, H, A]`` (the [−1, 1] box),
+``rewards [B, H]`` (already the shaped r' = r − ρ·p_t), ``terminated [B, H]`` and
+``direction [B]``. :func:`sub_trajectories_of` turns it into the losses' time-first
+:class:`~bidirpen_ray.algorithms.tdmpc2.losses.SubTrajectories`, and
+:mod:`~bidirpen_ray.algorithms.tdmpc2.losses` computes the world model's consistency / reward /
+value terms plus the policy prior's term on the detached latent rollout (weights: ``algorithm.
+tdmpc2``, γ: ``algorithm.gamma``); the parts go to RLlib's metrics. The two losses touch
+disjoint parameters, so one backward pass gives each optimizer its own gradient:
 
 * ``encoder``: the encoder, at ``lr · enc_lr_scale`` (Hansen et al.: 0.3);
 * ``model``: dynamics, reward head and Q heads, at ``lr``;
 * ``policy``: the policy prior, at ``lr`` (Adam ε = 1e-5, as Hansen et al.).
 
 Gradients are clipped per optimizer (RLlib's ``grad_clip``, global norm; Hansen et al.: 20), and
-after every step the target Q heads move by ``tau`` (:meth:`after_gradient_based_update`).
+after every step the target Q heads move by ``algorithm.tdmpc2.tau``
+(:meth:`TDMPC2TorchLearner.after_gradient_based_update`).
 """
 
 from __future__ import annotations
@@ -50,6 +54,18 @@ POLICY_LOSS_KEY = "policy_loss"
 Q_SCALE_KEY = "q_scale"
 
 
+def sub_trajectories_of(batch: dict[str, Any], num_directions: int) -> SubTrajectories:
+    """The RLlib batch (batch first) as the losses' time-first sub-trajectories; the direction
+    only with two directions of Q heads."""
+    return SubTrajectories(
+        obs=batch[OBS].float().transpose(0, 1),
+        actions=batch[ACTIONS].float().transpose(0, 1),
+        rewards=batch[REWARDS].float().transpose(0, 1)[..., None],
+        terminated=batch[TERMINATED].float().transpose(0, 1)[..., None],
+        direction=batch[DIRECTION].long() if num_directions > 1 else None,
+    )
+
+
 class TDMPC2TorchLearner(TorchLearner):
     """TD-MPC2's losses, three optimizers and the target EMA (see the module docstring)."""
 
@@ -65,7 +81,7 @@ class TDMPC2TorchLearner(TorchLearner):
         policy = list(model.policy.parameters())
         mine = {id(p) for p in encoder + policy}
         rest = [p for p in model.parameters() if p.requires_grad and id(p) not in mine]
-        encoder_lr = config.lr * config.enc_lr_scale
+        encoder_lr = config.lr * config.tdmpc2.enc_lr_scale
         for name, params, lr, eps in (
             ("encoder", encoder, encoder_lr, 1e-8),
             ("model", rest, config.lr, 1e-8),
@@ -91,23 +107,11 @@ class TDMPC2TorchLearner(TorchLearner):
         module = self.module[module_id].unwrapped()
         assert isinstance(module, TDMPC2TorchRLModule)
         model = module.world_model
-        coefficients = LossCoefficients(
-            consistency=config.consistency_coef,
-            reward=config.reward_coef,
-            value=config.value_coef,
-            rho=config.rho,
-            discount=config.gamma,
-            entropy=config.entropy_coef,
-        )
-        windows = SubTrajectories(
-            obs=batch[OBS].float().transpose(0, 1),
-            actions=batch[ACTIONS].float().transpose(0, 1),
-            rewards=batch[REWARDS].float().transpose(0, 1)[..., None],
-            terminated=batch[TERMINATED].float().transpose(0, 1)[..., None],
-            direction=batch[DIRECTION].long() if model.sizes.num_directions > 1 else None,
-        )
+        settings = config.tdmpc2
+        coefficients = LossCoefficients.of(settings, discount=config.gamma)
+        windows = sub_trajectories_of(batch, model.sizes.num_directions)
         loss = world_model_loss(model, windows, coefficients)
-        scale = self.scales.setdefault(module_id, RunningScale(config.tau))
+        scale = self.scales.setdefault(module_id, RunningScale(settings.tau))
         pi_loss = policy_prior_loss(model, loss.latents, scale, coefficients, module.alpha)
         for key, value in (
             (CONSISTENCY_LOSS_KEY, loss.consistency),
@@ -123,9 +127,9 @@ class TDMPC2TorchLearner(TorchLearner):
     def after_gradient_based_update(self, *, timesteps: dict[str, Any]) -> None:
         """RLlib's bookkeeping, then the target Q heads' EMA step (τ)."""
         super().after_gradient_based_update(timesteps=timesteps)
-        for module_id, module in self.module._rl_modules.items():
+        for module_id, module in self.module.items():
             tdmpc2 = module.unwrapped()
             if isinstance(tdmpc2, TDMPC2TorchRLModule):
                 tdmpc2.world_model.soft_update_target(
-                    self.config.get_config_for_module(module_id).tau
+                    self.config.get_config_for_module(module_id).tdmpc2.tau
                 )

@@ -17,6 +17,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -27,15 +28,41 @@ from ray.rllib.utils.annotations import override
 
 from bidirpen_ray.algorithms.tdmpc2.planner import MPPIConfig, MPPIPlanner
 from bidirpen_ray.algorithms.tdmpc2.world_model import WorldModel, WorldModelSizes
+from bidirpen_ray.config.schema import TDMPC2Settings
 
-#: ``model_config`` keys (from :class:`~bidirpen_ray.algorithms.tdmpc2.tdmpc2.TDMPC2Config`).
-SIZES_KEY = "tdmpc2_sizes"
-MPPI_KEY = "tdmpc2_mppi"
+#: ``model_config`` keys (put there by :class:`~bidirpen_ray.algorithms.tdmpc2.tdmpc2.
+#: TDMPC2Config`): ``algorithm.tdmpc2`` whole (a :class:`~bidirpen_ray.config.schema.
+#: TDMPC2Settings`), the planner's discount γ (``algorithm.gamma``), the number of directions of
+#: Q heads (2 when bidirectional) and α of ``Q_C = α Q_F + (1 − α) Q_R`` (1 with one direction).
+TDMPC2_SETTINGS_KEY = "tdmpc2_settings"
+DISCOUNT_KEY = "tdmpc2_discount"
+DIRECTIONS_KEY = "tdmpc2_num_directions"
 ALPHA_KEY = "tdmpc2_alpha"
 
 #: The module's state.
 PLAN_MEAN = "plan_mean"
 STARTED = "started"
+
+
+def model_config_value(model_config: Mapping[str, Any], key: str) -> Any:
+    """``model_config[key]``; a clear error where TDMPC2Config did not put it there."""
+    if key not in model_config:
+        raise ValueError(
+            f"the TD-MPC2 module needs model_config[{key!r}] (TDMPC2Config puts it there; build "
+            "the config with tdmpc2_config)"
+        )
+    return model_config[key]
+
+
+def tdmpc2_settings_in(model_config: Mapping[str, Any]) -> TDMPC2Settings:
+    """``algorithm.tdmpc2`` from a module's ``model_config``."""
+    settings = model_config_value(model_config, TDMPC2_SETTINGS_KEY)
+    if not isinstance(settings, TDMPC2Settings):
+        raise TypeError(
+            f"model_config[{TDMPC2_SETTINGS_KEY!r}] must be a TDMPC2Settings, got "
+            f"{type(settings).__name__}"
+        )
+    return settings
 
 
 class TDMPC2TorchRLModule(TorchRLModule):
@@ -44,15 +71,20 @@ class TDMPC2TorchRLModule(TorchRLModule):
     @override(TorchRLModule)
     def setup(self) -> None:
         cfg = self.model_config
+        settings = tdmpc2_settings_in(cfg)
         self.obs_dim = int(np.prod(self.observation_space.shape))
         self.action_dim = int(np.prod(self.action_space.shape))
-        sizes = dict(cfg.get(SIZES_KEY) or {})
         self.world_model = WorldModel(
-            WorldModelSizes(obs_dim=self.obs_dim, action_dim=self.action_dim, **sizes)
+            WorldModelSizes.of(
+                settings,
+                self.obs_dim,
+                self.action_dim,
+                num_directions=int(model_config_value(cfg, DIRECTIONS_KEY)),
+            )
         )
-        self.mppi = MPPIConfig(**dict(cfg.get(MPPI_KEY) or {}))
+        self.mppi = MPPIConfig.of(settings, discount=float(model_config_value(cfg, DISCOUNT_KEY)))
         self.planner = MPPIPlanner(self.mppi, self.action_dim)
-        self.alpha = float(cfg.get(ALPHA_KEY, 1.0))
+        self.alpha = float(model_config_value(cfg, ALPHA_KEY))
         low = torch.as_tensor(self.action_space.low, dtype=torch.float32).reshape(-1)
         high = torch.as_tensor(self.action_space.high, dtype=torch.float32).reshape(-1)
         self.register_buffer("action_low", low.clone())
