@@ -138,9 +138,9 @@ def test_import_reader_sees_every_form(
     assert (line, expected) in _imports(probe, here="bidirpen_ray.envs.probe")
 
 
-def test_algorithm_registry_covers_the_schema_names() -> None:
+def test_algorithm_registry_covers_the_catalogue() -> None:
     """Every name config validation accepts has a builder, and no builder is unreachable."""
     from bidirpen_ray.algorithms.registry import ALGORITHM_BUILDERS
-    from bidirpen_ray.config.schema import ALGORITHM_NAMES
+    from bidirpen_ray.config.catalogue import ALGORITHM_NAMES
 
-    assert sorted(ALGORITHM_BUILDERS) == sorted(ALGORITHM_NAMES)
+    assert list(ALGORITHM_BUILDERS) == list(ALGORITHM_NAMES)
