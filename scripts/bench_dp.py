@@ -55,6 +55,7 @@ from bidirpen_ray.algorithms.diffusion_policy.windows import (
     WEIGHTS,
 )
 from bidirpen_ray.config.loader import load_config
+from bidirpen_ray.config.schema import DiffusionPolicySettings
 
 logger = logging.getLogger("bench_dp")
 
@@ -95,9 +96,9 @@ def dp_config(args: argparse.Namespace) -> DiffusionPolicyConfig:
 
 def random_windows(n: int, config: DiffusionPolicyConfig, args: argparse.Namespace) -> dict:
     rng = np.random.default_rng(0)
-    shape_a = (n, config.prediction_horizon, args.act_dim)
+    shape_a = (n, config.dp.prediction_horizon, args.act_dim)
     return {
-        OBS: rng.standard_normal((n, config.obs_horizon, args.obs_dim)).astype(np.float32),
+        OBS: rng.standard_normal((n, config.dp.obs_horizon, args.obs_dim)).astype(np.float32),
         ACTIONS: rng.uniform(-1, 1, shape_a).astype(np.float32),
         REFERENCE_ACTIONS: np.zeros(shape_a, np.float32),
         HAS_REFERENCE: np.zeros(n, np.float32),
@@ -114,6 +115,7 @@ def plain_step(
     obs: torch.Tensor,
     actions: torch.Tensor,
     step: int,
+    ema_power: float,
 ) -> float:
     """One DDPM ε-prediction step on a batch, then the EMA (plain PyTorch)."""
     t = torch.randint(0, len(alphas_cumprod), (len(actions),))
@@ -124,7 +126,7 @@ def plain_step(
     optimizer.zero_grad()
     loss.backward()
     optimizer.step()
-    update_ema(ema, net, ema_decay(step))
+    update_ema(ema, net, ema_decay(step, ema_power))
     return float(loss.detach())
 
 
@@ -151,7 +153,7 @@ def bench_train(args: argparse.Namespace, config: DiffusionPolicyConfig) -> None
     net = copy.deepcopy(module.noise_net)
     ema = copy.deepcopy(net).requires_grad_(False)
     optimizer = torch.optim.AdamW(
-        net.parameters(), lr=config.lr, betas=(0.95, 0.999), weight_decay=config.weight_decay
+        net.parameters(), lr=config.lr, betas=(0.95, 0.999), weight_decay=config.dp.weight_decay
     )
     abar = module.schedule.alphas_cumprod.to(torch.float32)
     obs = torch.as_tensor(windows[OBS][:batch_size])
@@ -170,7 +172,9 @@ def bench_train(args: argparse.Namespace, config: DiffusionPolicyConfig) -> None
     def plain() -> None:
         for _ in range(args.steps):
             counter["step"] += 1
-            plain_step(net, ema, optimizer, abar, obs, actions, counter["step"])
+            plain_step(
+                net, ema, optimizer, abar, obs, actions, counter["step"], config.dp.ema_power
+            )
 
     def learner_batch() -> None:
         for _ in range(args.steps):
@@ -200,7 +204,7 @@ def bench_train(args: argparse.Namespace, config: DiffusionPolicyConfig) -> None
             rates[name].append(args.steps / timed(cases[name]))
     params = sum(p.numel() for p in net.parameters())
     print(
-        f"train: obs {args.obs_dim} act {args.act_dim} down_dims {config.down_dims} batch "
+        f"train: obs {args.obs_dim} act {args.act_dim} down_dims {config.dp.down_dims} batch "
         f"{batch_size} ({params / 1e6:.2f} M parameters), {args.threads} thread(s), "
         f"{args.rounds} rounds of {args.steps} steps"
     )
@@ -240,21 +244,21 @@ def bench_profile(args: argparse.Namespace, config: DiffusionPolicyConfig) -> No
     )
     net, ema = module.noise_net, module.ema_net
     optimizer = torch.optim.AdamW(
-        net.parameters(), lr=config.lr, betas=(0.95, 0.999), weight_decay=config.weight_decay
+        net.parameters(), lr=config.lr, betas=(0.95, 0.999), weight_decay=config.dp.weight_decay
     )
     windows = random_windows(config.train_batch_size_per_learner, config, args)
     obs, actions = torch.as_tensor(windows[OBS]), torch.as_tensor(windows[ACTIONS])
     abar = module.schedule.alphas_cumprod.to(torch.float32)
     for step in range(3):
-        plain_step(net, ema, optimizer, abar, obs, actions, step + 1)
+        plain_step(net, ema, optimizer, abar, obs, actions, step + 1, config.dp.ema_power)
     with profile() as prof:
         for step in range(args.steps):
-            plain_step(net, ema, optimizer, abar, obs, actions, step + 4)
+            plain_step(net, ema, optimizer, abar, obs, actions, step + 4, config.dp.ema_power)
     events = prof.key_averages()
     total = sum(e.self_cpu_time_total for e in events)
     print(
         f"profile: {args.steps} plain steps, batch {config.train_batch_size_per_learner}, "
-        f"down_dims {config.down_dims}, {args.threads} thread(s); share of self CPU time"
+        f"down_dims {config.dp.down_dims}, {args.threads} thread(s); share of self CPU time"
     )
     for group, keys in PROFILE_GROUPS.items():
         own = sum(
@@ -268,27 +272,33 @@ def bench_profile(args: argparse.Namespace, config: DiffusionPolicyConfig) -> No
 
 def bench_inference(args: argparse.Namespace, config: DiffusionPolicyConfig) -> None:
     from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_rl_module import (
+        DP_SETTINGS_KEY,
         DiffusionPolicyTorchRLModule,
     )
 
     model_config = config._model_config_auto_includes
     print(
-        f"inference: one env, chunk of {config.prediction_horizon} x {args.act_dim}, "
-        f"{config.action_horizon} executed per chunk, {args.threads} thread(s)"
+        f"inference: one env, chunk of {config.dp.prediction_horizon} x {args.act_dim}, "
+        f"{config.dp.action_horizon} executed per chunk, {args.threads} thread(s)"
     )
-    history = torch.randn(1, config.obs_horizon, args.obs_dim)
+    history = torch.randn(1, config.dp.obs_horizon, args.obs_dim)
     for steps in args.inference_steps:
         module = DiffusionPolicyTorchRLModule(
             observation_space=config.observation_space,
             action_space=config.action_space,
-            model_config={**model_config, "num_inference_steps": steps},
+            model_config={
+                **model_config,
+                DP_SETTINGS_KEY: DiffusionPolicySettings.model_validate(
+                    {**config.dp.model_dump(), "num_inference_steps": steps}
+                ),
+            },
         )
         module.sample_chunks(history)  # warm-up
         times = [timed(lambda m=module: m.sample_chunks(history)) for _ in range(args.chunks)]
         ms = 1000 * statistics.median(times)
         print(
             f"  DDIM {steps:3d} steps: {ms:7.1f} ms per chunk, "
-            f"{ms / config.action_horizon:6.2f} ms per env step"
+            f"{ms / config.dp.action_horizon:6.2f} ms per env step"
         )
 
 

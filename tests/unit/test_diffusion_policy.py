@@ -1,9 +1,10 @@
-"""Diffusion Policy's parts without Ray (§VI.C; DESIGN.md "Diffusion Policy and TD-MPC2").
+"""Diffusion Policy's parts without Ray (§VI.C; docs/method.md, "Diffusion Policy").
 
 The noise schedule against its closed form, the UNet's denoising loss falling on a fixed batch,
 sampled chunks inside the action box, chunked execution and its reset at episode start, the
-training windows (padding, short demos), the penalty weights and the auxiliary term by hand, and a
-save / restore round trip of the module.
+training windows (padding, short demos), the penalty weights and the auxiliary surrogate, the
+settings the module is built from, and a save / restore round trip of the module. The losses'
+hand-computed cases: ``test_diffusion_policy_losses.py``.
 """
 
 from __future__ import annotations
@@ -17,13 +18,20 @@ import pytest
 import torch
 
 from bidirpen_ray import penalties
+from bidirpen_ray.algorithms.diffusion_policy.losses import denoising_loss
 from bidirpen_ray.algorithms.diffusion_policy.noise_schedule import NoiseSchedule
-from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_learner import denoising_loss
+from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_learner import (
+    noise_prediction_of,
+    windows_of,
+)
 from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_rl_module import (
     ACTION_QUEUE,
+    DP_SETTINGS_KEY,
     OBS_HISTORY,
     QUEUED,
+    SEED_KEY,
     DiffusionPolicyTorchRLModule,
+    dp_settings_in,
     ema_decay,
     from_unit_box,
     to_unit_box,
@@ -32,6 +40,7 @@ from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_rl_module import (
 from bidirpen_ray.algorithms.diffusion_policy.windows import (
     ACTIONS,
     HAS_REFERENCE,
+    IS_DEMO,
     OBS,
     REFERENCE_ACTIONS,
     WEIGHTS,
@@ -39,6 +48,7 @@ from bidirpen_ray.algorithms.diffusion_policy.windows import (
     episode_weight,
     episode_windows,
 )
+from bidirpen_ray.config.schema import DiffusionPolicySettings
 
 OBS_DIM, ACT_DIM = 5, 3
 ACTION_BOX = gym.spaces.Box(
@@ -56,25 +66,29 @@ def one_torch_thread() -> Iterator[None]:
     torch.set_num_threads(threads)
 
 
+#: A small UNet and short schedule (the schema's defaults elsewhere).
+SMALL = {
+    "obs_horizon": 2,
+    "action_horizon": 4,
+    "prediction_horizon": 8,
+    "num_diffusion_steps": 20,
+    "num_inference_steps": 5,
+    "down_dims": [16, 32],
+    "step_embed_dim": 16,
+    "kernel_size": 3,
+    "n_groups": 4,
+}
+
+
 def make_module(**overrides: object) -> DiffusionPolicyTorchRLModule:
-    config = {
-        "obs_horizon": 2,
-        "action_horizon": 4,
-        "prediction_horizon": 8,
-        "num_diffusion_steps": 20,
-        "num_inference_steps": 5,
-        "down_dims": [16, 32],
-        "step_embed_dim": 16,
-        "kernel_size": 3,
-        "n_groups": 4,
-        "seed": 0,
-        **overrides,
-    }
     torch.manual_seed(0)
     return DiffusionPolicyTorchRLModule(
         observation_space=gym.spaces.Box(-10, 10, (OBS_DIM,), np.float32),
         action_space=ACTION_BOX,
-        model_config=config,
+        model_config={
+            DP_SETTINGS_KEY: DiffusionPolicySettings.model_validate({**SMALL, **overrides}),
+            SEED_KEY: 0,
+        },
     )
 
 
@@ -135,19 +149,27 @@ def test_ddim_with_the_exact_noise_recovers_a_known_chunk() -> None:
 
 
 # -- network and loss ---------------------------------------------------------------------------
+def random_batch(n: int, seed: int) -> dict[str, torch.Tensor]:
+    """``n`` windows of random observations and chunks, weight 1, no a*."""
+    g = torch.Generator().manual_seed(seed)
+    return {
+        OBS: torch.randn(n, 2, OBS_DIM, generator=g),
+        ACTIONS: torch.rand(n, 8, ACT_DIM, generator=g) * 0.8 - 0.4,
+        REFERENCE_ACTIONS: torch.zeros(n, 8, ACT_DIM),
+        HAS_REFERENCE: torch.zeros(n),
+        WEIGHTS: torch.ones(n),
+        IS_DEMO: torch.ones(n),
+    }
+
+
 def test_denoising_loss_falls_on_a_fixed_batch() -> None:
     module = make_module()
     torch.manual_seed(2)
-    batch = {
-        "obs": torch.randn(32, 2, OBS_DIM),
-        "actions": torch.rand(32, 8, ACT_DIM) * 0.8 - 0.4,
-    }
-    weights = torch.ones(32)
+    batch = random_batch(32, seed=2)
     optimizer = torch.optim.Adam(module.noise_net.parameters(), lr=3e-3)
     losses = []
     for _ in range(150):
-        out = module._forward_train(batch)
-        loss = denoising_loss(out["noise_pred"], out["noise"], weights)
+        loss = denoising_loss(noise_prediction_of(module._forward_train(batch)), windows_of(batch))
         optimizer.zero_grad()
         loss.backward()
         optimizer.step()
@@ -157,13 +179,19 @@ def test_denoising_loss_falls_on_a_fixed_batch() -> None:
     assert last < 0.5 * first, (first, last)
 
 
-def test_penalty_weights_change_the_loss_as_stated() -> None:
-    """L_ε = Σ w_i e_i / Σ w_i with e_i the window's mean squared noise error (hand case)."""
-    noise = torch.zeros(2, 2, 1)
-    pred = torch.tensor([[[1.0], [1.0]], [[2.0], [0.0]]])  # e = 1.0 and 2.0
-    assert denoising_loss(pred, noise, torch.ones(2)).item() == pytest.approx(1.5)
-    w = torch.tensor([1.0, 0.5])
-    assert denoising_loss(pred, noise, w).item() == pytest.approx((1.0 + 0.5 * 2.0) / 1.5)
+def test_forward_train_noises_the_batch_chunks_as_the_forward_process() -> None:
+    """x_t = √ᾱ_t x_0 + √(1 − ᾱ_t) ε for the drawn t and ε, x_0 the normalised chunk."""
+    module = make_module()
+    batch = random_batch(6, seed=3)
+    prediction = noise_prediction_of(module._forward_train(batch))
+    x0 = module.normalized_actions(batch[ACTIONS])
+    abar = module.schedule.alphas_cumprod.to(torch.float32)[prediction.diffusion_t][:, None, None]
+    expected = abar.sqrt() * x0 + (1 - abar).sqrt() * prediction.noise
+    assert torch.allclose(prediction.noisy_actions, expected, atol=1e-6)
+    assert prediction.noise_pred.shape == prediction.noise.shape == x0.shape
+
+
+def test_penalty_weights_follow_the_episode_penalty() -> None:
     # exp(−ρ · P_total / T): ρ = 0.5, p = [1, 2, 3] over T = 3 steps -> exp(−1)
     assert episode_weight(np.array([1.0, 2.0, 3.0]), rho=0.5) == pytest.approx(math.exp(-1.0))
     assert episode_weight(np.zeros(4), rho=0.5) == 1.0
@@ -277,9 +305,10 @@ def test_normalisation_round_trip_and_constant_dimensions() -> None:
 
 
 def test_ema_decay_warms_up_and_update_moves_towards_the_online_net() -> None:
-    assert ema_decay(0) == 0.0
-    assert ema_decay(1) == pytest.approx(1 - 2**-0.75)
-    assert ema_decay(10**9) == 0.9999
+    assert ema_decay(0, power=0.75) == 0.0
+    assert ema_decay(1, power=0.75) == pytest.approx(1 - 2**-0.75)
+    assert ema_decay(1, power=0.5) == pytest.approx(1 - 2**-0.5)
+    assert ema_decay(10**9, power=0.75) == 0.9999
     online, ema = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
     before = ema.weight.detach().clone()
     update_ema(ema, online, 0.9)
@@ -336,8 +365,24 @@ def test_a_demo_shorter_than_the_prediction_horizon_is_padded() -> None:
     assert set(w[HAS_REFERENCE].tolist()) == {1.0}
 
 
-def test_horizons_are_checked() -> None:
-    with pytest.raises(ValueError, match="must be >= 1"):
-        Horizons(obs=2, action=0, prediction=16)
+def test_the_schema_refuses_horizons_the_windows_cannot_cut() -> None:
+    with pytest.raises(ValueError, match="greater than 0"):
+        DiffusionPolicySettings(action_horizon=0)
     with pytest.raises(ValueError, match="must not exceed"):
-        Horizons(obs=2, action=16, prediction=16)
+        DiffusionPolicySettings(obs_horizon=2, action_horizon=16, prediction_horizon=16)
+
+
+# -- settings ---------------------------------------------------------------------------------
+def test_the_module_is_built_from_the_dp_settings_it_is_handed() -> None:
+    module = make_module(num_inference_steps=3, down_dims=[8, 16, 32], n_groups=8)
+    assert module.horizons == Horizons(obs=2, action=4, prediction=8)
+    assert module.num_inference_steps == 3
+    assert module.schedule.num_steps == 20
+    assert module.sample_chunks(torch.zeros(1, 2, OBS_DIM)).shape == (1, 8, ACT_DIM)
+
+
+def test_a_module_without_dp_settings_says_what_is_missing() -> None:
+    with pytest.raises(ValueError, match=r"algorithm\.dp"):
+        dp_settings_in({SEED_KEY: 0})
+    with pytest.raises(TypeError, match="DiffusionPolicySettings"):
+        dp_settings_in({DP_SETTINGS_KEY: dict(SMALL)})

@@ -13,31 +13,16 @@ from bidirpen_ray.config.schema import ExperimentConfig
 
 
 def diffusion_policy_config(exp: ExperimentConfig) -> AlgorithmConfig:
-    """Diffusion Policy for ``algorithm.name: dp`` from ``exp.algorithm.dp``; the bridge adds env,
-    runners, callbacks and seed."""
+    """Diffusion Policy for ``algorithm.name: dp``, handed ``exp.algorithm.dp`` whole; the bridge
+    adds env, runners, callbacks and seed."""
     dp = exp.algorithm.dp
     config = DiffusionPolicyConfig().training(
-        obs_horizon=dp.obs_horizon,
-        action_horizon=dp.action_horizon,
-        prediction_horizon=dp.prediction_horizon,
-        num_diffusion_steps=dp.num_diffusion_steps,
-        num_inference_steps=dp.num_inference_steps,
-        down_dims=list(dp.down_dims),
-        step_embed_dim=dp.step_embed_dim,
-        kernel_size=dp.kernel_size,
-        n_groups=dp.n_groups,
-        lr=dp.lr,
-        weight_decay=dp.weight_decay,
-        train_batch_size_per_learner=dp.batch_size,
-        ema_power=dp.ema_power,
-        aux_temperature=dp.aux_temperature,
+        dp_settings=dp,
         demos=demo_spec_for(exp),
-        num_demos=dp.num_demos,
-        self_imitation=dp.self_imitation,
-        gradient_steps_per_iteration=dp.gradient_steps_per_iteration,
-        rollout_steps_per_iteration=dp.rollout_steps_per_iteration,
-        rollout_capacity=dp.rollout_capacity,
         control_mode=exp.env.control_mode,
+        # RLlib's own fields: the learner's optimiser schedule and minibatch size.
+        lr=dp.lr,
+        train_batch_size_per_learner=dp.batch_size,
     )
     # Fragments of about rollout_steps_per_iteration env steps per training step in all.
     envs = exp.env.num_envs_per_env_runner * max(1, exp.algorithm.num_env_runners)

@@ -1,4 +1,4 @@
-"""Diffusion Policy with bidirectional penalties (§VI.C; DESIGN.md "Diffusion Policy and TD-MPC2").
+"""Diffusion Policy with bidirectional penalties (§VI.C; docs/method.md, "Diffusion Policy").
 
 Chi et al.'s Diffusion Policy is imitation: DDPM over action chunks conditioned on the last
 observations, trained on demonstrations. One training step (:meth:`DiffusionPolicy.training_step`):
@@ -52,15 +52,8 @@ from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_learner import (
     DATASET_VERSION_KWARG,
 )
 from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_rl_module import (
-    ACTION_HORIZON_KEY,
-    DIFFUSION_STEPS_KEY,
-    DOWN_DIMS_KEY,
-    GROUPS_KEY,
-    INFERENCE_STEPS_KEY,
-    KERNEL_SIZE_KEY,
-    OBS_HORIZON_KEY,
-    PREDICTION_HORIZON_KEY,
-    STEP_EMBED_KEY,
+    DP_SETTINGS_KEY,
+    SEED_KEY,
     DiffusionPolicyTorchRLModule,
 )
 from bidirpen_ray.algorithms.diffusion_policy.windows import (
@@ -73,6 +66,7 @@ from bidirpen_ray.algorithms.diffusion_policy.windows import (
 )
 from bidirpen_ray.algorithms.sampling import sample_env_steps, sync_inference_weights
 from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.config.schema import DiffusionPolicySettings
 from bidirpen_ray.demos.maniskill_format import load_demos
 from bidirpen_ray.specs import DemoSpec, PenaltySpec
 
@@ -92,49 +86,27 @@ SUCCESSFUL_ROLLOUTS = "dp_successful_rollouts_added"
 
 
 class DiffusionPolicyConfig(AlgorithmConfig):
-    """Diffusion Policy's settings (Chi et al. 2023; ManiSkill's state-based baseline sizes).
+    """Diffusion Policy's RLlib config (Chi et al. 2023; §VI.C).
 
     Attributes:
-        obs_horizon / action_horizon / prediction_horizon: T_o, T_a, T_p (2, 8, 16).
-        num_diffusion_steps: T of the DDPM training schedule (100, squared cosine).
-        num_inference_steps: DDIM steps per sampled chunk.
-        down_dims / step_embed_dim / kernel_size / n_groups: the 1-D UNet.
-        weight_decay: AdamW's (Chi et al.: 1e-6).
-        ema_power: Chi et al.'s EMA warm-up power (0.75).
-        aux_temperature: κ of the auxiliary term's sigmoid surrogate (action units).
-        demos: The demo dataset (:class:`~bidirpen_ray.specs.DemoSpec`).
-        num_demos: The first ``num_demos`` demos of it are trained on.
-        self_imitation: Sample rollouts and add the successful ones (DESIGN.md); off: plain DP.
-        gradient_steps_per_iteration: Gradient steps per ``train()`` call.
-        rollout_steps_per_iteration: Self-imitation: whole episodes are sampled until at least
-            this many env steps were taken (over all EnvRunners).
-        rollout_capacity: At most this many rollout windows are kept (oldest dropped first).
+        dp_settings: ``algorithm.dp``, whole (:class:`~bidirpen_ray.config.schema.
+            DiffusionPolicySettings`: horizons, schedule, UNet, optimiser, EMA, self-imitation);
+            read through :attr:`dp`. The module gets it in its ``model_config``, the learner
+            through this config. ``None`` until :func:`~bidirpen_ray.algorithms.diffusion_policy.
+            builder.diffusion_policy_config` sets it; :meth:`validate` refuses ``None``.
+        demos: The demo dataset (:class:`~bidirpen_ray.specs.DemoSpec`); ``algorithm.dp.
+            num_demos`` of it are trained on.
         control_mode: The training env's controller (decides the chunk padding).
+
+    RLlib's own ``lr`` and ``train_batch_size_per_learner`` carry ``algorithm.dp.lr`` and
+    ``algorithm.dp.batch_size`` (the builder sets them).
     """
 
     def __init__(self, algo_class: type | None = None) -> None:
         super().__init__(algo_class=algo_class or DiffusionPolicy)
-        self.obs_horizon = 2
-        self.action_horizon = 8
-        self.prediction_horizon = 16
-        self.num_diffusion_steps = 100
-        self.num_inference_steps = 10
-        self.down_dims: list[int] = [32, 64, 128]
-        self.step_embed_dim = 64
-        self.kernel_size = 5
-        self.n_groups = 8
-        self.weight_decay = 1e-6
-        self.ema_power = 0.75
-        self.aux_temperature = 0.05
+        self.dp_settings: DiffusionPolicySettings | None = None
         self.demos: DemoSpec | None = None
-        self.num_demos = 100
-        self.self_imitation = True
-        self.gradient_steps_per_iteration = 100
-        self.rollout_steps_per_iteration = 100
-        self.rollout_capacity = 100_000
         self.control_mode: str | None = None
-        self.lr = 1e-4
-        self.train_batch_size_per_learner = 128
         # Fragments, assembled into whole episodes on the driver (EpisodeAssembler says why not
         # complete_episodes): a rollout joins the training set once its outcome is known.
         self.batch_mode = "truncate_episodes"
@@ -145,58 +117,35 @@ class DiffusionPolicyConfig(AlgorithmConfig):
     def training(
         self,
         *,
-        obs_horizon: int | Any = NotProvided,
-        action_horizon: int | Any = NotProvided,
-        prediction_horizon: int | Any = NotProvided,
-        num_diffusion_steps: int | Any = NotProvided,
-        num_inference_steps: int | Any = NotProvided,
-        down_dims: list[int] | Any = NotProvided,
-        step_embed_dim: int | Any = NotProvided,
-        kernel_size: int | Any = NotProvided,
-        n_groups: int | Any = NotProvided,
-        weight_decay: float | Any = NotProvided,
-        ema_power: float | Any = NotProvided,
-        aux_temperature: float | Any = NotProvided,
+        dp_settings: DiffusionPolicySettings | Any = NotProvided,
         demos: DemoSpec | Any = NotProvided,
-        num_demos: int | Any = NotProvided,
-        self_imitation: bool | Any = NotProvided,
-        gradient_steps_per_iteration: int | Any = NotProvided,
-        rollout_steps_per_iteration: int | Any = NotProvided,
-        rollout_capacity: int | Any = NotProvided,
         control_mode: str | Any | None = NotProvided,
         **kwargs: Any,
     ) -> Any:
-        """``AlgorithmConfig.training`` plus Diffusion Policy's settings (class attributes)."""
+        """``AlgorithmConfig.training`` plus ``algorithm.dp`` (whole), the demos and the
+        controller."""
         super().training(**kwargs)
-        settings = {
-            "obs_horizon": obs_horizon,
-            "action_horizon": action_horizon,
-            "prediction_horizon": prediction_horizon,
-            "num_diffusion_steps": num_diffusion_steps,
-            "num_inference_steps": num_inference_steps,
-            "down_dims": down_dims,
-            "step_embed_dim": step_embed_dim,
-            "kernel_size": kernel_size,
-            "n_groups": n_groups,
-            "weight_decay": weight_decay,
-            "ema_power": ema_power,
-            "aux_temperature": aux_temperature,
-            "demos": demos,
-            "num_demos": num_demos,
-            "self_imitation": self_imitation,
-            "gradient_steps_per_iteration": gradient_steps_per_iteration,
-            "rollout_steps_per_iteration": rollout_steps_per_iteration,
-            "rollout_capacity": rollout_capacity,
-            "control_mode": control_mode,
-        }
-        for name, value in settings.items():
-            if value is not NotProvided:
-                setattr(self, name, value)
+        if dp_settings is not NotProvided:
+            self.dp_settings = dp_settings
+        if demos is not NotProvided:
+            self.demos = demos
+        if control_mode is not NotProvided:
+            self.control_mode = control_mode
         return self
 
     @property
+    def dp(self) -> DiffusionPolicySettings:
+        """``algorithm.dp``; a clear error where the config was not built from an experiment."""
+        if self.dp_settings is None:
+            raise ValueError(
+                "DiffusionPolicyConfig has no algorithm.dp settings: build it with "
+                "diffusion_policy_config(exp), or pass training(dp_settings=...)"
+            )
+        return self.dp_settings
+
+    @property
     def horizons(self) -> Horizons:
-        return Horizons(self.obs_horizon, self.action_horizon, self.prediction_horizon)
+        return Horizons.of(self.dp)
 
     @override(AlgorithmConfig)
     def get_default_rl_module_spec(self) -> RLModuleSpec:
@@ -218,41 +167,18 @@ class DiffusionPolicyConfig(AlgorithmConfig):
     @override(AlgorithmConfig)
     def _model_config_auto_includes(self) -> dict[str, Any]:
         return super()._model_config_auto_includes | {
-            OBS_HORIZON_KEY: self.obs_horizon,
-            ACTION_HORIZON_KEY: self.action_horizon,
-            PREDICTION_HORIZON_KEY: self.prediction_horizon,
-            DIFFUSION_STEPS_KEY: self.num_diffusion_steps,
-            INFERENCE_STEPS_KEY: self.num_inference_steps,
-            DOWN_DIMS_KEY: list(self.down_dims),
-            STEP_EMBED_KEY: self.step_embed_dim,
-            KERNEL_SIZE_KEY: self.kernel_size,
-            GROUPS_KEY: self.n_groups,
-            "seed": self.seed,
+            DP_SETTINGS_KEY: self.dp,
+            SEED_KEY: self.seed,
         }
 
     @override(AlgorithmConfig)
     def validate(self) -> None:
-        """RLlib's checks plus Diffusion Policy's; every violation is a ``ValueError``."""
+        """RLlib's checks plus what ``algorithm.dp``'s schema cannot see; every violation is a
+        ``ValueError``."""
         super().validate()
-        self.horizons  # noqa: B018 -- Horizons checks the three horizons
-        downsampling = 2 ** (len(self.down_dims) - 1)
-        if self.prediction_horizon % downsampling:
-            raise ValueError(
-                f"prediction_horizon ({self.prediction_horizon}) must be divisible by "
-                f"2 ** (len(down_dims) - 1) = {downsampling} (the UNet halves it per level)"
-            )
-        if not 1 <= self.num_inference_steps <= self.num_diffusion_steps:
-            raise ValueError(
-                f"num_inference_steps must lie in [1, num_diffusion_steps = "
-                f"{self.num_diffusion_steps}], got {self.num_inference_steps}"
-            )
+        self.dp  # noqa: B018 -- refuses a config without algorithm.dp
         if self.demos is None:
             raise ValueError("Diffusion Policy trains on demos: set its demo dataset (DemoSpec)")
-        if self.gradient_steps_per_iteration < 1:
-            raise ValueError(
-                f"gradient_steps_per_iteration must be >= 1, got "
-                f"{self.gradient_steps_per_iteration}"
-            )
         if self.action_space is not None and not isinstance(self.action_space, gym.spaces.Box):
             raise ValueError(
                 "Diffusion Policy needs a continuous (Box) action space, got "
@@ -386,7 +312,7 @@ class DiffusionPolicy(Algorithm):
             FinishedEpisode.of(e)
             for e in demo_episodes_for(
                 load_demos(spec.path, env_id=spec.env_id),
-                self.config.num_demos,
+                self.config.dp.num_demos,
                 self.penalty,
                 obs_space,
                 action_space,
@@ -452,7 +378,7 @@ class DiffusionPolicy(Algorithm):
             )
             self._rollout_count += len(self.rollout_windows[-1][OBS])
             added += 1
-        while self._rollout_count > self.config.rollout_capacity and self.rollout_windows:
+        while self._rollout_count > self.config.dp.rollout_capacity and self.rollout_windows:
             self._rollout_count -= len(self.rollout_windows.popleft()[OBS])
         if added:
             self._dataset = None
@@ -488,8 +414,8 @@ class DiffusionPolicy(Algorithm):
     def training_step(self) -> None:
         if not self.config.enable_env_runner_and_connector_v2:
             raise ValueError("Diffusion Policy runs on RLlib's new API stack only")
-        if self.config.self_imitation:
-            episodes = sample_env_steps(self, self.config.rollout_steps_per_iteration)
+        if self.config.dp.self_imitation:
+            episodes = sample_env_steps(self, self.config.dp.rollout_steps_per_iteration)
             added = self.add_rollouts(episodes)
             self.metrics.log_value((LEARNER_RESULTS, SUCCESSFUL_ROLLOUTS), added, reduce="sum")
         # Under the learners' results (what the project's reports and MLflow keep).
@@ -507,7 +433,7 @@ class DiffusionPolicy(Algorithm):
             learner_results = self.learner_group.update(
                 data_iterators=iterators,
                 timesteps=timesteps,
-                num_iters=self.config.gradient_steps_per_iteration,
+                num_iters=self.config.dp.gradient_steps_per_iteration,
                 minibatch_size=self.config.train_batch_size_per_learner,
                 drop_last=True,
                 # The whole training set (windows are small), unseeded: with a seed Ray Data

@@ -7,7 +7,7 @@ schedule of Nichol & Dhariwal (2021): ``ᾱ(s) = f(s) / f(0)``,
 ``β_t = min(1 − ᾱ(t + 1) / ᾱ(t), 0.999)`` and ``ᾱ_t = Π_{i ≤ t} (1 − β_i)`` (so ᾱ_t is the
 closed form exactly wherever the 0.999 cap does not bind: only the last step).
 The network predicts the noise ε; the denoised chunk is
-``x̂_0 = (x_t − √(1 − ᾱ_t) ε̂) / √ᾱ_t`` (DESIGN.md "Diffusion Policy": the auxiliary term is
+``x̂_0 = (x_t − √(1 − ᾱ_t) ε̂) / √ᾱ_t`` (docs/method.md, "Diffusion Policy": the auxiliary term is
 computed on it). Inference runs DDIM (Song et al. 2021, η = 0) on ``num_inference_steps`` evenly
 spaced steps of the training schedule, clipping x̂_0 to the normalised action box [−1, 1] at
 every step (``clip_sample`` in Chi et al.'s configs).

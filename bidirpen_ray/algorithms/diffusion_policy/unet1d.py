@@ -110,10 +110,10 @@ class ConditionalUnet1D(nn.Module):
         action_dim: int,
         cond_dim: int,
         *,
-        down_dims: Sequence[int] = (64, 128, 256),
-        step_embed_dim: int = 64,
-        kernel_size: int = 5,
-        groups: int = 8,
+        down_dims: Sequence[int],
+        step_embed_dim: int,
+        kernel_size: int,
+        groups: int,
     ) -> None:
         super().__init__()
         if not down_dims:

@@ -9,7 +9,7 @@ for delta controllers (``*delta*`` control modes) with zero motion and the last 
 otherwise with the last action. An episode shorter than the prediction horizon still gives its
 windows (start 0 at least), padded the same way.
 
-Each window carries the episode's self-imitation weight (DESIGN.md "Diffusion Policy":
+Each window carries the episode's self-imitation weight (docs/method.md, "Diffusion Policy":
 ``exp(−ρ · P_total / T)``, 1 with the penalty off) and, where the env reported them, the
 reference actions a* of the chunk's steps for the auxiliary term (padded like the actions).
 """
@@ -18,9 +18,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+
+if TYPE_CHECKING:
+    from bidirpen_ray.config.schema import DiffusionPolicySettings
 
 #: The window columns (also the Ray Data dataset's columns, under the module id).
 OBS = "obs"
@@ -34,21 +38,20 @@ WINDOW_COLUMNS = (OBS, ACTIONS, REFERENCE_ACTIONS, HAS_REFERENCE, WEIGHTS, IS_DE
 
 @dataclass(frozen=True)
 class Horizons:
-    """Chi et al.'s three horizons: observations seen, actions executed, actions predicted."""
+    """Chi et al.'s three horizons: observations seen, actions executed, actions predicted.
 
-    obs: int = 2
-    action: int = 8
-    prediction: int = 16
+    Built from ``algorithm.dp`` (:meth:`of`), whose schema checks them (each >= 1, and
+    ``obs − 1 + action <= prediction``: the executed actions are
+    ``chunk[obs − 1 : obs − 1 + action]``)."""
 
-    def __post_init__(self) -> None:
-        if min(self.obs, self.action, self.prediction) < 1:
-            raise ValueError(f"every horizon must be >= 1, got {self}")
-        if self.obs - 1 + self.action > self.prediction:
-            raise ValueError(
-                f"obs_horizon - 1 + action_horizon ({self.obs - 1 + self.action}) must not exceed "
-                f"prediction_horizon ({self.prediction}): the executed actions are "
-                "chunk[obs_horizon - 1 : obs_horizon - 1 + action_horizon]"
-            )
+    obs: int
+    action: int
+    prediction: int
+
+    @classmethod
+    def of(cls, settings: DiffusionPolicySettings) -> Horizons:
+        """T_o, T_a, T_p of ``algorithm.dp``."""
+        return cls(settings.obs_horizon, settings.action_horizon, settings.prediction_horizon)
 
 
 def episode_weight(step_penalties: NDArray[np.floating], rho: float) -> float:

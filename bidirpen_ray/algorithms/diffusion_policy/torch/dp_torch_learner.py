@@ -1,26 +1,20 @@
-"""Learner of Diffusion Policy (Chi et al. 2023; §VI.C; DESIGN.md "Diffusion Policy and TD-MPC2").
+"""Learner of Diffusion Policy (Chi et al. 2023; §VI.C; docs/method.md, "Diffusion Policy").
 
-Per gradient step on a batch of windows (:mod:`~bidirpen_ray.algorithms.diffusion_policy.windows`;
-demos and, with self-imitation, successful rollouts):
+A thin adapter: per gradient step the RLlib batch of windows and the module's noise prediction
+become :class:`~bidirpen_ray.algorithms.diffusion_policy.losses.Windows` and
+:class:`~bidirpen_ray.algorithms.diffusion_policy.losses.NoisePrediction`, and
+:func:`~bidirpen_ray.algorithms.diffusion_policy.losses.diffusion_policy_loss` computes the
+weighted denoising loss and, with the penalty on, the auxiliary off-reference term
+(``penalty.action_tolerance`` tol, ``algorithm.dp.aux_temperature`` κ); the parts go to RLlib's
+metrics.
 
-* **Denoising loss** (DDPM, ε-prediction): ``L_ε = Σ_i w_i · mean_{k,d}(ε̂_i − ε_i)² / Σ_i w_i``,
-  w_i the window's episode weight ``exp(−ρ · P_total / T)`` (1 with the penalty off: then it is
-  the plain mean of Chi et al.).
-* **Auxiliary off-reference term** (penalty on): on the denoised chunk
-  ``x̂_0 = (x_t − √(1 − ᾱ_t) ε̂) / √ᾱ_t`` in action units, per chunk step k the smooth surrogate
-  ``C_unused · σ((‖x̂_0,k − a*_k‖_∞ − tol) / κ)`` of §VI.D's off-reference term
-  (:func:`~bidirpen_ray.penalties.smooth_unused_action_off_reference_continuous`;
-  ``penalty.action_tolerance`` tol, ``algorithm.dp.aux_temperature`` κ), averaged over the chunk,
-  times ᾱ_t (x̂_0 is a division by √ᾱ_t: at the noisiest steps its gradient would be ~1/√ᾱ_t, up
-  to 2000 for T = 100; ᾱ_t bounds it), weighted by w_i over the windows that have a*, and scaled
-  by ``ρ · ω_unused`` (the unused term's own scale in p_t). Off: no term.
 * EMA: after every optimizer step the module's ``ema_net`` moves towards ``noise_net`` with Chi et
   al.'s warm-up decay (:func:`~bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_rl_module.
-  ema_decay`).
+  ema_decay`, ``algorithm.dp.ema_power``).
 
 The optimiser is AdamW (β = (0.95, 0.999), weight decay ``algorithm.dp.weight_decay``) as in Chi
-et al.; the learning rate is ``algorithm.lr`` held constant (RLlib's schedules count sampled env
-steps, which plain DP never samples).
+et al.; the learning rate is ``algorithm.dp.lr`` (RLlib's ``lr``) held constant (RLlib's schedules
+count sampled env steps, which plain DP never samples).
 """
 
 from __future__ import annotations
@@ -34,7 +28,11 @@ from ray.rllib.core.learner.torch.torch_learner import TorchLearner
 from ray.rllib.utils.annotations import override
 from ray.rllib.utils.typing import ModuleID, ParamDict, TensorType
 
-from bidirpen_ray import penalties
+from bidirpen_ray.algorithms.diffusion_policy.losses import (
+    NoisePrediction,
+    Windows,
+    diffusion_policy_loss,
+)
 from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_rl_module import (
     DIFFUSION_T,
     NOISE,
@@ -45,13 +43,14 @@ from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_rl_module import (
     update_ema,
 )
 from bidirpen_ray.algorithms.diffusion_policy.windows import (
+    ACTIONS,
     HAS_REFERENCE,
     IS_DEMO,
+    OBS,
     REFERENCE_ACTIONS,
     WEIGHTS,
 )
 from bidirpen_ray.config.learner import learner_spec
-from bidirpen_ray.specs import PenaltySpec
 
 logger = logging.getLogger(__name__)
 
@@ -65,42 +64,26 @@ EMA_DECAY_KEY = "ema_decay"
 DATASET_VERSION_KWARG = "dp_dataset_version"
 
 
-def weighted_mean(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """``Σ w_i v_i / Σ w_i`` (0 when every weight is 0)."""
-    total = weights.sum()
-    return torch.where(total > 0, (weights * values).sum() / total.clamp_min(1e-12), 0.0 * total)
+def windows_of(batch: dict[str, Any]) -> Windows:
+    """The RLlib batch of windows as the losses' typed batch (the same tensors)."""
+    return Windows(
+        obs=batch[OBS],
+        actions=batch[ACTIONS],
+        reference_actions=batch[REFERENCE_ACTIONS],
+        has_reference=batch[HAS_REFERENCE],
+        weights=batch[WEIGHTS],
+        is_demo=batch[IS_DEMO],
+    )
 
 
-def denoising_loss(
-    noise_pred: torch.Tensor, noise: torch.Tensor, weights: torch.Tensor
-) -> torch.Tensor:
-    """``L_ε``: the weighted mean over windows of the per-window mean squared noise error."""
-    per_window = ((noise_pred - noise) ** 2).flatten(1).mean(dim=1)
-    return weighted_mean(per_window, weights)
-
-
-def auxiliary_loss(
-    module: DiffusionPolicyTorchRLModule,
-    fwd_out: dict[str, Any],
-    batch: dict[str, Any],
-    penalty: PenaltySpec,
-    temperature: float,
-) -> torch.Tensor:
-    """The off-reference term on x̂_0, before its scale ``ρ · ω_unused``: the penalty core's
-    smooth unused-action term (C_unused included) averaged over the chunk, times ᾱ_t."""
-    t = fwd_out[DIFFUSION_T]
-    x0_hat = module.schedule.predict_x0(fwd_out[NOISY_ACTIONS], fwd_out[NOISE_PRED], t)
-    chunk = module.denormalized_actions(x0_hat)
-    per_window = penalties.smooth_unused_action_off_reference_continuous(
-        chunk,
-        batch[REFERENCE_ACTIONS],
-        c_unused=penalty.c_unused,
-        tol=penalty.action_tolerance,
-        temperature=temperature,
-    ).mean(dim=-1)
-    abar = module.schedule.alphas_cumprod.to(chunk.dtype)[t]
-    weights = batch[WEIGHTS] * batch[HAS_REFERENCE]
-    return weighted_mean(abar * per_window, weights)
+def noise_prediction_of(fwd_out: dict[str, Any]) -> NoisePrediction:
+    """The module's ``forward_train`` output as the losses' typed prediction."""
+    return NoisePrediction(
+        noise=fwd_out[NOISE],
+        noise_pred=fwd_out[NOISE_PRED],
+        noisy_actions=fwd_out[NOISY_ACTIONS],
+        diffusion_t=fwd_out[DIFFUSION_T],
+    )
 
 
 class DiffusionPolicyTorchLearner(TorchLearner):
@@ -117,7 +100,7 @@ class DiffusionPolicyTorchLearner(TorchLearner):
         module = self._module[module_id]
         params = list(module.noise_net.parameters())
         optimizer = torch.optim.AdamW(
-            params, lr=config.lr, betas=(0.95, 0.999), weight_decay=config.weight_decay
+            params, lr=config.lr, betas=(0.95, 0.999), weight_decay=config.dp.weight_decay
         )
         self.register_optimizer(
             module_id=module_id, optimizer=optimizer, params=params, lr_or_lr_schedule=config.lr
@@ -153,28 +136,34 @@ class DiffusionPolicyTorchLearner(TorchLearner):
         fwd_out: dict[str, TensorType],
     ) -> TensorType:
         module = self.module[module_id].unwrapped()
-        weights = batch[WEIGHTS]
-        loss = denoising_loss(fwd_out[NOISE_PRED], fwd_out[NOISE], weights)
-        self.metrics.log_value((module_id, DENOISE_LOSS_KEY), loss.detach(), window=1)
-        if self.penalty is not None and self.penalty.rho > 0:
-            aux = auxiliary_loss(module, fwd_out, batch, self.penalty, config.aux_temperature)
-            loss = loss + self.penalty.rho * self.penalty.omega_unused * aux
-            self.metrics.log_value((module_id, AUX_LOSS_KEY), aux.detach(), window=1)
-        self.metrics.log_value((module_id, WEIGHT_MEAN_KEY), weights.mean().detach(), window=1)
-        self.metrics.log_value(
-            (module_id, DEMO_SHARE_KEY), batch[IS_DEMO].mean().detach(), window=1
+        windows = windows_of(batch)
+        loss = diffusion_policy_loss(
+            module,
+            noise_prediction_of(fwd_out),
+            windows,
+            self.penalty,
+            temperature=config.dp.aux_temperature,
         )
-        return loss
+        self.metrics.log_value((module_id, DENOISE_LOSS_KEY), loss.denoising.detach(), window=1)
+        if loss.off_reference is not None:
+            self.metrics.log_value((module_id, AUX_LOSS_KEY), loss.off_reference.detach(), window=1)
+        self.metrics.log_value(
+            (module_id, WEIGHT_MEAN_KEY), windows.weights.mean().detach(), window=1
+        )
+        self.metrics.log_value(
+            (module_id, DEMO_SHARE_KEY), windows.is_demo.mean().detach(), window=1
+        )
+        return loss.total
 
     @override(TorchLearner)
     def apply_gradients(self, gradients_dict: ParamDict) -> None:
         """The optimizer step, then the EMA step of every module."""
         super().apply_gradients(gradients_dict)
-        for module_id, module in self.module._rl_modules.items():
+        for module_id, module in self.module.items():
             dp = module.unwrapped()
             if not isinstance(dp, DiffusionPolicyTorchRLModule):
                 continue
             dp.ema_updates += 1
-            decay = ema_decay(int(dp.ema_updates), power=self.config.ema_power)
+            decay = ema_decay(int(dp.ema_updates), power=self.config.dp.ema_power)
             update_ema(dp.ema_net, dp.noise_net, decay)
             self.metrics.log_value((module_id, EMA_DECAY_KEY), decay, window=1)

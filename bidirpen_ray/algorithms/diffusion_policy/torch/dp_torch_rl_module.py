@@ -20,6 +20,7 @@
 from __future__ import annotations
 
 import copy
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -32,18 +33,15 @@ from torch import nn
 from bidirpen_ray.algorithms.diffusion_policy.noise_schedule import NoiseSchedule
 from bidirpen_ray.algorithms.diffusion_policy.unet1d import ConditionalUnet1D
 from bidirpen_ray.algorithms.diffusion_policy.windows import Horizons
+from bidirpen_ray.config.schema import DiffusionPolicySettings
 
-#: ``model_config`` keys (from :class:`~bidirpen_ray.algorithms.diffusion_policy.
-#: diffusion_policy.DiffusionPolicyConfig`).
-OBS_HORIZON_KEY = "obs_horizon"
-ACTION_HORIZON_KEY = "action_horizon"
-PREDICTION_HORIZON_KEY = "prediction_horizon"
-DIFFUSION_STEPS_KEY = "num_diffusion_steps"
-INFERENCE_STEPS_KEY = "num_inference_steps"
-DOWN_DIMS_KEY = "down_dims"
-STEP_EMBED_KEY = "step_embed_dim"
-KERNEL_SIZE_KEY = "kernel_size"
-GROUPS_KEY = "n_groups"
+#: ``model_config`` key of ``algorithm.dp`` (a :class:`~bidirpen_ray.config.schema.
+#: DiffusionPolicySettings`, whole; put there by :class:`~bidirpen_ray.algorithms.
+#: diffusion_policy.diffusion_policy.DiffusionPolicyConfig`).
+DP_SETTINGS_KEY = "dp_settings"
+#: ``model_config`` key of the experiment's seed (RLlib's ``seed``; ``None``: 0), which seeds the
+#: module's own DDIM sampler.
+SEED_KEY = "seed"
 
 #: The module's state (chunked execution).
 OBS_HISTORY = "obs_history"
@@ -72,28 +70,40 @@ def from_unit_box(x: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> tor
     return low + (x + 1) / 2 * (high - low)
 
 
+def dp_settings_in(model_config: Mapping[str, Any]) -> DiffusionPolicySettings:
+    """``algorithm.dp`` from a module's ``model_config``; a clear error where it is missing."""
+    if DP_SETTINGS_KEY not in model_config:
+        raise ValueError(
+            f"the Diffusion Policy module needs algorithm.dp in model_config[{DP_SETTINGS_KEY!r}] "
+            "(DiffusionPolicyConfig puts it there; build the config with diffusion_policy_config)"
+        )
+    settings = model_config[DP_SETTINGS_KEY]
+    if not isinstance(settings, DiffusionPolicySettings):
+        raise TypeError(
+            f"model_config[{DP_SETTINGS_KEY!r}] must be a DiffusionPolicySettings, got "
+            f"{type(settings).__name__}"
+        )
+    return settings
+
+
 class DiffusionPolicyTorchRLModule(TorchRLModule):
     """Chi et al.'s Diffusion Policy as a stateful RLlib module (see the module docstring)."""
 
     @override(TorchRLModule)
     def setup(self) -> None:
-        cfg = self.model_config
-        self.horizons = Horizons(
-            obs=int(cfg[OBS_HORIZON_KEY]),
-            action=int(cfg[ACTION_HORIZON_KEY]),
-            prediction=int(cfg[PREDICTION_HORIZON_KEY]),
-        )
-        self.num_inference_steps = int(cfg[INFERENCE_STEPS_KEY])
+        settings = dp_settings_in(self.model_config)
+        self.horizons = Horizons.of(settings)
+        self.num_inference_steps = settings.num_inference_steps
         self.obs_dim = int(np.prod(self.observation_space.shape))
         self.action_dim = int(np.prod(self.action_space.shape))
-        self.schedule = NoiseSchedule(int(cfg[DIFFUSION_STEPS_KEY]))
+        self.schedule = NoiseSchedule(settings.num_diffusion_steps)
         self.noise_net = ConditionalUnet1D(
             self.action_dim,
             self.horizons.obs * self.obs_dim,
-            down_dims=tuple(cfg[DOWN_DIMS_KEY]),
-            step_embed_dim=int(cfg[STEP_EMBED_KEY]),
-            kernel_size=int(cfg[KERNEL_SIZE_KEY]),
-            groups=int(cfg[GROUPS_KEY]),
+            down_dims=tuple(settings.down_dims),
+            step_embed_dim=settings.step_embed_dim,
+            kernel_size=settings.kernel_size,
+            groups=settings.n_groups,
         )
         self.ema_net = copy.deepcopy(self.noise_net)
         self.ema_net.requires_grad_(False)
@@ -105,7 +115,7 @@ class DiffusionPolicyTorchRLModule(TorchRLModule):
         self.register_buffer("obs_low", -torch.ones(self.obs_dim))
         self.register_buffer("obs_high", torch.ones(self.obs_dim))
         self.register_buffer("ema_updates", torch.zeros((), dtype=torch.long))
-        self._sampler = torch.Generator().manual_seed(int(cfg.get("seed") or 0))
+        self._sampler = torch.Generator().manual_seed(int(self.model_config[SEED_KEY] or 0))
 
     def set_normalizer(
         self,
@@ -231,8 +241,9 @@ class DiffusionPolicyTorchRLModule(TorchRLModule):
         return self._act_on_batch(batch)
 
 
-def ema_decay(step: int, power: float = 0.75, max_decay: float = 0.9999) -> float:
-    """Chi et al.'s EMA warm-up: ``min(1 − (1 + step) ** −power, max_decay)``, 0 at step 0."""
+def ema_decay(step: int, power: float, max_decay: float = 0.9999) -> float:
+    """Chi et al.'s EMA warm-up: ``min(1 − (1 + step) ** −power, max_decay)``, 0 at step 0
+    (``power``: ``algorithm.dp.ema_power``)."""
     if step <= 0:
         return 0.0
     return float(min(1.0 - (1.0 + step) ** -power, max_decay))
