@@ -204,21 +204,6 @@ class KLTargetSpec:
 
 
 @dataclass(frozen=True)
-class LagrangianSpec:
-    """PPO-Lagrangian's multiplier λ_L (§VI.A baseline): max J_r subject to J_c ≤ d.
-
-    Attributes:
-        cost_limit: d, the allowed mean episode penalty cost.
-        multiplier_lr: η of λ_L ← clip(λ_L + η (Ĵ_c − d), 0, λ_max).
-        multiplier_max: λ_max.
-    """
-
-    cost_limit: float
-    multiplier_lr: float
-    multiplier_max: float
-
-
-@dataclass(frozen=True)
 class LearnerSpec:
     """Everything our learners read of the experiment (``learner_config_dict``; §III.B–C, §VI).
 
@@ -231,11 +216,9 @@ class LearnerSpec:
         beta: β of β·KL(π_θ ‖ π_target) (§III.B), resolved (``ppo_kl``'s default applied);
             0 disables the term.
         kl_target: π_target's behaviour-cloning settings, ``None`` without the KL term.
-        lagrangian: PPO-Lagrangian's multiplier settings (read by that learner only).
     """
 
     penalty: PenaltySpec | None
     bidirectional: bool
     beta: float
     kl_target: KLTargetSpec | None
-    lagrangian: LagrangianSpec

@@ -11,14 +11,20 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from bidirpen_ray.config.catalogue import DemoUse
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.demos.cache import default_demo_path, ensure_demos
 from bidirpen_ray.demos.maniskill_format import DemoFileError, load_demos
 from bidirpen_ray.envs.registry import get_entry, is_known_env
 from bidirpen_ray.specs import DemoSpec, KLTargetSpec
 
-#: Algorithms whose learner fits π_target to the demos when β > 0 (§III.B, §VI.A).
-KL_TARGET_ALGORITHMS: frozenset[str] = frozenset({"ppo", "ppo_kl", "ppo_lagrangian"})
+#: The setting that says how many demos each demo use takes from the file.
+DEMO_COUNT_FIELD: dict[DemoUse, str] = {
+    "kl_target": "kl_target.num_demos",
+    "offline_batches": "rlpd.num_demos",
+    "imitation": "dp.num_demos",
+    "replay_seed": "tdmpc2.seed_demos",
+}
 
 
 def env_family(exp: ExperimentConfig) -> str:
@@ -72,8 +78,9 @@ def demo_spec_for(exp: ExperimentConfig) -> DemoSpec:
 
 
 def uses_kl_target(exp: ExperimentConfig) -> bool:
-    """Whether the learner fits π_target for β·KL: β > 0 on the PPO family."""
-    return exp.algorithm.name in KL_TARGET_ALGORITHMS and exp.beta > 0
+    """Whether the learner fits π_target for β·KL: β > 0 on the PPO family (the catalogue's
+    ``kl_target`` demo use)."""
+    return exp.entry.demo_use == "kl_target" and exp.reads_own_demos
 
 
 def kl_target_spec(exp: ExperimentConfig) -> KLTargetSpec | None:
@@ -92,23 +99,18 @@ def kl_target_spec(exp: ExperimentConfig) -> KLTargetSpec | None:
 
 def rlpd_demo_spec(exp: ExperimentConfig) -> DemoSpec | None:
     """RLPD's offline dataset (``BidirRLPDConfig.demos``), None without an offline half."""
-    if exp.algorithm.name != "rlpd" or exp.algorithm.rlpd.demo_fraction == 0:
+    if exp.entry.demo_use != "offline_batches" or not exp.reads_own_demos:
         return None
     return demo_spec_for(exp)
 
 
 def _consumer_counts(exp: ExperimentConfig) -> dict[str, int]:
     """Demos each consumer takes from the file, by the config field that sets it."""
-    counts = {}
-    if uses_kl_target(exp):
-        counts["algorithm.kl_target.num_demos"] = exp.algorithm.kl_target.num_demos
-    if rlpd_demo_spec(exp) is not None:
-        counts["algorithm.rlpd.num_demos"] = exp.algorithm.rlpd.num_demos
-    if exp.algorithm.name == "dp":
-        counts["algorithm.dp.num_demos"] = exp.algorithm.dp.num_demos
-    if exp.algorithm.name == "tdmpc2" and exp.algorithm.tdmpc2.seed_demos > 0:
-        counts["algorithm.tdmpc2.seed_demos"] = exp.algorithm.tdmpc2.seed_demos
-    return counts
+    if not exp.reads_own_demos:
+        return {}
+    field = DEMO_COUNT_FIELD[exp.entry.demo_use]
+    section, _, name = field.partition(".")
+    return {f"algorithm.{field}": int(getattr(getattr(exp.algorithm, section), name))}
 
 
 def needs_demos(exp: ExperimentConfig) -> bool:

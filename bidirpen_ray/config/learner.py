@@ -21,13 +21,14 @@ LEARNER_SPEC_KEY = "bidirpen_learner_spec"
 
 
 def learner_spec_for(exp: ExperimentConfig) -> LearnerSpec:
-    """What the learners of ``exp`` read: penalty (β apart), the switches, β, π_target, λ_L."""
+    """What the learners of ``exp`` read: penalty (β apart), the switches, β, π_target (the
+    algorithms' own sections, e.g. PPO-Lagrangian's ``algorithm.lagrangian``, travel whole in
+    their RLlib configs)."""
     return LearnerSpec(
         penalty=exp.penalty_spec(),
         bidirectional=exp.curriculum.bidirectional,
         beta=exp.beta,
         kl_target=kl_target_spec(exp),
-        lagrangian=exp.algorithm.lagrangian.spec(),
     )
 
 

@@ -28,15 +28,15 @@ from bidirpen_ray import metrics
 from bidirpen_ray.config.catalogue import (
     ALGORITHM_NAMES,
     CATALOGUE,
-    AlgorithmEntry,
     DEMO_USE_SWITCH,
     MANISKILL,
+    AlgorithmEntry,
     algorithm_entry,
     stateful_names,
 )
 from bidirpen_ray.envs.batched import check_batched_layout
 from bidirpen_ray.envs.registry import get_entry, is_known_env, unknown_env_message
-from bidirpen_ray.specs import CurriculumSettings, LagrangianSpec, PenaltySpec
+from bidirpen_ray.specs import CurriculumSettings, PenaltySpec
 
 NonNegative = Annotated[float, Field(ge=0.0)]
 UnitInterval = Annotated[float, Field(ge=0.0, le=1.0)]
@@ -387,15 +387,6 @@ class LagrangianConfig(_Section):
     multiplier_lr: Annotated[float, Field(gt=0.0)] = 0.05
     initial_multiplier: NonNegative = 0.0
     multiplier_max: Annotated[float, Field(gt=0.0)] = 100.0
-
-    def spec(self) -> LagrangianSpec:
-        """The learner's :class:`~bidirpen_ray.specs.LagrangianSpec` (``initial_multiplier``
-        goes to the RL module instead)."""
-        return LagrangianSpec(
-            cost_limit=self.cost_limit,
-            multiplier_lr=self.multiplier_lr,
-            multiplier_max=self.multiplier_max,
-        )
 
 
 class KLTargetConfig(_Section):

@@ -8,7 +8,6 @@ name what is missing, and the specs carry exactly the schema's fields.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any
 
 import numpy as np
@@ -18,11 +17,11 @@ from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 from bidirpen_ray import info_keys, penalty_inputs
 from bidirpen_ray.config import load_config
 from bidirpen_ray.config.learner import learner_config_dict, learner_spec, learner_spec_for
-from bidirpen_ray.config.schema import LagrangianConfig, PenaltyConfig
+from bidirpen_ray.config.schema import PenaltyConfig
 from bidirpen_ray.connectors import episode_penalties
 from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
 from bidirpen_ray.envs.registry import make_env
-from bidirpen_ray.specs import LagrangianSpec, PenaltySpec
+from bidirpen_ray.specs import PenaltySpec
 
 # Built by the schema, which holds every default and range check.
 SPEC = PenaltyConfig(
@@ -245,8 +244,6 @@ def test_penalty_spec_carries_every_schema_field() -> None:
     assert type(spec) is PenaltySpec
     assert spec.model_dump() == exp.penalty.model_dump(exclude={"enabled", "beta"})
     assert load_config(None, []).penalty_spec() is None
-    lagrangian_fields = {f.name for f in dataclasses.fields(LagrangianSpec)}
-    assert lagrangian_fields == set(LagrangianConfig.model_fields) - {"initial_multiplier"}
 
 
 def test_learner_spec_is_built_once_and_read_back() -> None:
@@ -256,6 +253,5 @@ def test_learner_spec_is_built_once_and_read_back() -> None:
     assert spec.penalty == exp.penalty_spec()
     assert spec.beta == 0.1  # ppo_kl's default β, resolved by the schema
     assert spec.kl_target is not None
-    assert spec.lagrangian == exp.algorithm.lagrangian.spec()
     with pytest.raises(ValueError, match="must be a LearnerSpec, got dict"):
         learner_spec({"bidirpen_learner_spec": {"beta": 0.1}})
