@@ -113,14 +113,16 @@ class ConditionalUnet1D(nn.Module):
         down_dims: Sequence[int],
         step_embed_dim: int,
         kernel_size: int,
-        groups: int,
+        n_groups: int,
     ) -> None:
         super().__init__()
         if not down_dims:
             raise ValueError("down_dims needs at least one width")
         for width in down_dims:
-            if width % groups:
-                raise ValueError(f"every down_dims width must be divisible by {groups} (n_groups)")
+            if width % n_groups:
+                raise ValueError(
+                    f"every down_dims width must be divisible by n_groups ({n_groups})"
+                )
         self.step_embedding = nn.Sequential(
             SinusoidalStepEmbedding(step_embed_dim),
             nn.Linear(step_embed_dim, 4 * step_embed_dim),
@@ -136,7 +138,7 @@ class ConditionalUnet1D(nn.Module):
                 w_out,
                 film,
                 kernel_size,
-                groups,
+                n_groups,
                 nn.Conv1d(w_out, w_out, 3, stride=2, padding=1)
                 if i < len(pairs) - 1
                 else nn.Identity(),
@@ -144,7 +146,7 @@ class ConditionalUnet1D(nn.Module):
             for i, (w_in, w_out) in enumerate(pairs)
         )
         bottom = down_dims[-1]
-        self.middle = UnetLevel(bottom, bottom, film, kernel_size, groups, nn.Identity())
+        self.middle = UnetLevel(bottom, bottom, film, kernel_size, n_groups, nn.Identity())
         # Every up level upsamples: the finest level's skip is not used (as in Chi et al.).
         self.up = nn.ModuleList(
             UnetLevel(
@@ -152,13 +154,13 @@ class ConditionalUnet1D(nn.Module):
                 w_in,
                 film,
                 kernel_size,
-                groups,
+                n_groups,
                 nn.ConvTranspose1d(w_in, w_in, 4, stride=2, padding=1),
             )
             for w_in, w_out in reversed(pairs[1:])
         )
         self.final = nn.Sequential(
-            ConvBlock(down_dims[0], down_dims[0], kernel_size, groups),
+            ConvBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
             nn.Conv1d(down_dims[0], action_dim, 1),
         )
         self.downsampling = 2 ** (len(down_dims) - 1)

@@ -103,7 +103,7 @@ class DiffusionPolicyTorchRLModule(TorchRLModule):
             down_dims=tuple(settings.down_dims),
             step_embed_dim=settings.step_embed_dim,
             kernel_size=settings.kernel_size,
-            groups=settings.n_groups,
+            n_groups=settings.n_groups,
         )
         self.ema_net = copy.deepcopy(self.noise_net)
         self.ema_net.requires_grad_(False)
