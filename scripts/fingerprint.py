@@ -61,10 +61,12 @@ class Case:
     config: str
     overrides: tuple[str, ...]
     episodes: int
-    #: False for a run that does not repeat even on one machine (RLlib's stock SAC: its
-    #: iterations end on wall-clock time, and with that bound removed two seeded runs still
-    #: differed here, 1628 and 1619 env steps); such a case is run and printed, but its
-    #: comparison cannot prove anything.
+    #: False for a run that does not repeat even on one machine; such a case is run and printed,
+    #: but its comparison cannot prove anything. RLlib's stock SAC: its iterations end on
+    #: wall-clock time, and with that bound removed two seeded runs still differed here (1628
+    #: and 1619 env steps). Diffusion Policy: Ray Data's local shuffle of its training windows
+    #: draws an unseeded generator (two runs of one commit: 880048f68d3cf58f, 633c4805990b9291;
+    #: with that shuffle seeded for a check, old and new code gave the same weights).
     repeats: bool = True
 
 
@@ -162,10 +164,12 @@ CASES: dict[str, Case] = {
             "stop.iterations=2",
             "algorithm.dp.gradient_steps_per_iteration=20",
             "algorithm.dp.rollout_steps_per_iteration=100",
+            "algorithm.dp.num_demos=5",
             *PUSHCUBE_DEMOS,
             *_variant(True, True),
         ),
         3,
+        repeats=False,
     ),
     "tdmpc2-pushcube": Case(
         "tune_configs/pushcube_tdmpc2.yaml",
