@@ -14,7 +14,7 @@ POSITION: Final = "position"
 #: not an array, so vector envs of references of different lengths pass it through).
 REFERENCE: Final = "reference"
 #: Steps taken so far in the episode; s*_k = REFERENCE[min(k, T*)] is aligned to the state after
-#: step k (README "Method": time-aligned reference).
+#: step k (time-aligned reference: docs/method.md "Reference trajectories").
 ELAPSED_STEPS: Final = "elapsed_steps"
 #: A*_t: bool mask of the optimal actions at the current state (discrete action sets).
 OPTIMAL_ACTIONS: Final = "optimal_actions"

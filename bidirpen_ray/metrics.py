@@ -47,7 +47,7 @@ RLPD_CRITIC_UPDATES = "rlpd/critic_updates"
 RLPD_DISTILL_LOSS = "rlpd/distill_loss"
 RLPD_ACTOR_UPDATES = "rlpd/actor_updates"
 
-#: Evaluation protocol results (§V; README "Method").
+#: Evaluation protocol results (§V; docs/method.md "Evaluation protocol").
 EVAL_SUCCESS_RATE = "evaluation/success_rate"
 EVAL_RETURN_MEAN = "evaluation/return_mean"
 EVAL_EPISODE_LENGTH_MEAN = "evaluation/episode_length_mean"

@@ -1,6 +1,6 @@
 """Reference trajectories τ*: forward per seed, reverse as demo suffixes, and their look-ups.
 
-The references of the penalty (§III.B–C; README "Method"):
+The references of the penalty (§III.B–C; docs/method.md "Reference trajectories"):
 
 * a **forward** episode's reference τ*_F is the demo recorded from the same reset seed, else the
   demo whose initial state is nearest (by the deviation features φ(s_0));
@@ -102,7 +102,8 @@ class ReferenceTrajectory:
 
 
 def time_aligned(reference: ArrayLike, t: ArrayLike) -> FloatArray:
-    """``reference[min(t, T*)]`` for every index in ``t`` (README "Method": time-aligned s*_t).
+    """``reference[min(t, T*)]`` for every index in ``t`` (time-aligned s*_t; docs/method.md
+    "Reference trajectories").
 
     >>> time_aligned([[0.0], [1.0], [2.0]], [0, 1, 5]).ravel().tolist()
     [0.0, 1.0, 2.0]

@@ -159,7 +159,8 @@ def curriculum_spec(settings: CurriculumSettings, *, demos: str, seed: int) -> C
 
 @dataclass(frozen=True)
 class DemoSpec:
-    """The experiment's one demonstration dataset (README "Method", §III.C, §VI.A–B).
+    """The experiment's one demonstration dataset (§III.C, §VI.A–B; docs/method.md
+    "Reference trajectories").
 
     One ``.h5`` + ``.json`` pair in ManiSkill's trajectory format serves every consumer: the
     reverse curriculum's start states, the penalty's reference trajectories τ*, ``ppo_kl``'s

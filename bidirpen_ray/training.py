@@ -1,4 +1,5 @@
-"""The one run loop: prepare demos → build → train until stop → evaluate (§V; README "Method").
+"""The one run loop: prepare demos → build → train until stop → evaluate (§V; docs/method.md
+"Evaluation protocol").
 
 :class:`TrainingRun` is the loop ``bidirpen train`` runs (:meth:`TrainingRun.train`, or
 :func:`train`) and every Tune trial runs (``tune/trainable.py``, which adds its per-iteration

@@ -1,4 +1,4 @@
-"""Env steps per second of the batched ManiSkill env, layer by layer, as ratios in one run (#17).
+"""Env steps per second of the batched ManiSkill env, layer by layer, as ratios in one run.
 
 PickCube-v1, state observations, ``pd_joint_delta_pos``, sparse reward, N sub-envs in one
 ManiSkill simulator (``--sim-backend gpu`` for N > 1; the CPU simulator allows N = 1). Rows, in

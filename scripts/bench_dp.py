@@ -1,8 +1,8 @@
 """Diffusion Policy on CPU: training steps per second and inference latency per action chunk.
 
-Issue 15 asks for Diffusion Policy's training iterations/s and inference latency per chunk in
-docs/benchmarks.md. Measured here on the sizes of a PickCube-v1 state run (``--obs-dim`` 42,
-``--act-dim`` 4: ``pd_ee_delta_pos``), the project's defaults otherwise
+The figures of docs/benchmarks.md "Diffusion Policy": Diffusion Policy's training iterations/s and
+inference latency per chunk. Measured here on the sizes of a PickCube-v1 state run
+(``--obs-dim`` 42, ``--act-dim`` 4: ``pd_ee_delta_pos``), the project's defaults otherwise
 (``bidirpen_ray/config/schema.py``, ``algorithm.dp``):
 
 * ``train``: gradient steps per second, three ways, alternating within each of ``--rounds``

@@ -1,4 +1,4 @@
-"""ManiSkill3 env throughput through each layer of this project, as ratios in one run (#4).
+"""ManiSkill3 env throughput through each layer of this project, as ratios in one run.
 
 PickCube-v1 on the CPU simulator, state observations, ``pd_joint_delta_pos``, sparse reward,
 random actions unless noted. Measured, in alternating rounds so load changes on a shared machine
@@ -15,7 +15,8 @@ hit every layer alike:
   forward pass and connectors included; each runner is one process, so per core = total / R).
 
 Plus demo generation by motion planning (demos per minute, planning + recording).
-Targets: curriculum wrapper + RLlib sampling ≥ 85 % of the raw rate per core (issues #4, #17).
+Targets: curriculum wrapper + RLlib sampling ≥ 85 % of the raw rate per core (the runs toward it:
+docs/experiments/2026-12-12-maniskill-sampling-throughput.md).
 
 A second measure, for the rows that sample in this process: the **simulator share**, the part of
 each measurement's time spent inside ManiSkill's own CPU stack (``CPUGymWrapper.step`` /

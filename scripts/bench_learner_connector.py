@@ -1,9 +1,9 @@
 """Time BidirPPO's learner connector on local (writable) and remote (read-only) episodes.
 
-Episodes that reach a learner through Ray's object store (remote EnvRunners, a remote learner)
-hold read-only numpy arrays; the penalty connector writes shaped rewards into them (README
-"Method": the penalty reaches GAE through the episodes). This script samples real episodes once,
-then times, alternating in one run:
+Episodes that reach a learner through Ray's object store (remote EnvRunners, a remote learner) hold
+read-only numpy arrays; the penalty connector writes shaped rewards into them (docs/method.md,
+"Where the penalty is computed": the penalty reaches GAE through the episodes). This script samples
+real episodes once, then times, alternating in one run:
 
 * ``local``: the learner connector on writable copies of the episodes (what the driver-side
   EnvRunner hands a local learner);

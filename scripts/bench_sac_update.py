@@ -1,7 +1,7 @@
 """Gradient updates per second of the plain-PyTorch SAC/RLPD update on CPU, and cheap speedups.
 
 The plain update (:func:`sac_bench.plain.sac_update`, CleanRL style, RFCL's recipe: a LayerNorm
-critic ensemble with the random-subset min target, README "Method") is the yardstick of our
+critic ensemble with the random-subset min target, docs/method.md "RLPD") is the yardstick of our
 learner (``scripts/bench_sac_learner.py``). This script times it alone, on one torch thread,
 by process CPU time (``--clock cpu``, default; ``--clock wall``), the median over ``--rounds``
 rounds in which the cases alternate (order rotated each round); every ratio is the median of

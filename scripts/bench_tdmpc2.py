@@ -1,7 +1,7 @@
 """TD-MPC2 on CPU: MPPI planning latency per env step and world-model update rate.
 
-Issue 16 asks for TD-MPC2's planning latency per env step (the goal: <= 20 ms at the default
-size) and its training rate in docs/benchmarks.md. Measured here on the sizes of a PushCube-v1
+The figures of docs/benchmarks.md "TD-MPC2": TD-MPC2's planning latency per env step (the goal:
+<= 20 ms at the default size) and its training rate. Measured here on the sizes of a PushCube-v1
 state run (``--obs-dim`` 35, ``--act-dim`` 8: ``pd_joint_delta_pos``) with the Ray-free parts
 of ``bidirpen_ray/algorithms/tdmpc2`` (world model, losses, :class:`MPPIPlanner`):
 

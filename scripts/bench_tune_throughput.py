@@ -1,5 +1,6 @@
 """Tune throughput on this machine: trials/hour with 1 vs 2 concurrent trials, and the Tune +
-MLflow overhead per trial against a bare ``algo.train()`` loop (issue #5).
+MLflow overhead per trial against a bare ``algo.train()`` loop (docs/benchmarks.md,
+"Tune throughput").
 
 Every trial is the same small PPO run (GridMaze-5x5-v0, ``--steps`` env steps, protocol
 evaluation at the end). Measured in one run, in this order:

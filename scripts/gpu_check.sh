@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The GPU check of issue #17, for a machine with an NVIDIA GPU and CUDA (one short script):
+# The GPU check of the batched env (its output belongs in docs/benchmarks.md,
+# "Batched ManiSkill env"), for a machine with an NVIDIA GPU and CUDA (one short script):
 #   1. installs what it needs (scripts/setup.sh --maniskill --dev: the pinned stack, ManiSkill3;
 #      a machine with a GPU driver has its own Vulkan device);
 #   2. measures RLlib env steps/s on PickCube-v1 with 256, 1024 and 4096 GPU sub-envs in one

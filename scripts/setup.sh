@@ -6,7 +6,7 @@
 #   --maniskill  + the [maniskill] extra (ManiSkill3, SAPIEN) and software Vulkan via apt
 #                (ManiSkill/SAPIEN need a Vulkan device even for state observations; lavapipe
 #                from Mesa >= 23, Debian 12's own 22.3 is too old);
-#   --slurm      + Debian's slurm-wlm and munge via apt (tests/cluster, cluster/README.md);
+#   --slurm      + Debian's slurm-wlm and munge via apt (tests/cluster, docs/usage/cluster.md);
 #   --dev        + the [dev] extra (pytest, ruff, mypy);
 #   --all        all of them: the test command (scripts/test.sh, what CI runs as root).
 set -euo pipefail

@@ -2,7 +2,7 @@
 
 Used where a test's training budget is too small to fix the success rate itself: instead of the
 always-true ``0 <= success_rate <= 1``, the evaluation's numbers must agree with each other and
-with the env (README "Method", evaluation protocol):
+with the env (docs/method.md "Evaluation protocol"):
 
 * the evaluation env is unshaped and pays 1.0 exactly on reaching the goal, so the mean return
   *equals* the success rate;

@@ -14,15 +14,19 @@ env:
   num_demos: 100
   # The motion-planning demos first succeed at step 73 (median of 100; 3 of 100 within 50), and
   # DP imitates their pace: PickCube's own 50-step limit leaves it no time. 100, as ManiSkill's
-  # DP baseline evaluates it (README "Method": both limits are reported).
+  # DP baseline evaluates it (docs/method.md "Diffusion Policy", paragraph "Time limit": both
+  # limits are reported).
   max_episode_steps: 100
 algorithm:
   name: dp
   dp:
     num_demos: 100
-    # lr 1e-3 and batch 64 instead of Chi et al.'s 1e-4 and ManiSkill's 1024: on 2 cores plain
-    # DP learnt PickCube to 85/100 in 10k steps at these (40/100 at 7k with lr 1e-4, batch 128)
-    # and PushCube to 0.75 (3 seeds) in 800 steps (docs/benchmarks.md, issue 15).
+    # lr 1e-3 and batch 64 instead of Chi et al.'s 1e-4 and ManiSkill's 1024: on 2 cores plain DP
+    # learnt PickCube to 85/100 in 10k steps at these (40/100 at 7k with lr 1e-4, batch 128) and
+    # PushCube to 0.75 (3 seeds) in 800 steps
+    # (docs/experiments/2026-12-17-pickcube-diffusion-policy.md, "lr 1e-3, batch 64";
+    # docs/experiments/2026-12-16-learning-test-thresholds.md,
+    # "Diffusion Policy PushCube learning test").
     lr: 0.001
     batch_size: 64
     gradient_steps_per_iteration: 100

@@ -4,7 +4,7 @@
 # rollouts of 50 steps, 32 minibatches, 8 epochs, γ 0.8, dense reward). Needs CUDA: on a machine
 # without it validation refuses it (and says what would work). scripts/gpu_check.sh runs it.
 #   bidirpen train --config tune_configs/pickcube_ppo_gpu.yaml
-# Not run yet on a GPU (no GPU machine was at hand; docs/benchmarks.md, issue 17).
+# Not run yet on a GPU (no GPU machine was at hand; docs/benchmarks.md, "Batched ManiSkill env").
 base: base.yaml
 name: pickcube-ppo-gpu
 env:

@@ -3,17 +3,19 @@
 # reverse/forward curriculum resets from 5 motion-planning demos (generated on first use).
 # Sizes from RFCL's ManiSkill configs (batch 256, lr 3e-4, tau 0.005, no entropy backup, 2 critics
 # as its wall-time setting), except the controller, the network and UTD: those of
-# pushcube_rlpd.yaml, measured on both tasks (below; docs/benchmarks.md).
+# pushcube_rlpd.yaml, measured on both tasks (below; docs/experiments/2026-12-22-pushcube-rlpd.md
+# and docs/experiments/2026-12-22-pickcube-rlpd.md, "Summary").
 #   bidirpen train --config tune_configs/pickcube_rlpd.yaml
 #   bidirpen ablate --config tune_configs/pickcube_rlpd.yaml   # the ablation section below
 base: base.yaml
 name: pickcube-rlpd
 env:
   name: PickCube-v1
-  # The end-effector controller, not the issue's pd_joint_delta_pos (as pushcube_rlpd.yaml).
+  # The end-effector controller, not pd_joint_delta_pos (as pushcube_rlpd.yaml).
   # penalty_bidirectional, seeds 0 and 1, uninterrupted: reverse stage over at 82-83k env steps,
   # first 20-episode evaluation >= 90 % at 190k (~150 min of training on one core each), final
-  # 96 / 100 and 97 / 100 at 200k (docs/benchmarks.md, "PickCube-v1, second run"). Until
+  # 96 / 100 and 97 / 100 at 200k (docs/experiments/2026-12-22-pickcube-rlpd.md,
+  # "Second run: seeds 0 and 1 to 200k, uninterrupted (2026-12-23)"). Until
   # 2026-12-23 this file kept the joint controller, [256]x3 and UTD 0.5 (RFCL's wall-time
   # setting), with no PickCube result on record.
   control_mode: pd_ee_delta_pos
@@ -23,7 +25,8 @@ env:
 algorithm:
   name: rlpd
   gamma: 0.9
-  hidden_sizes: [256, 256]   # with UTD 1: pushcube_rlpd.yaml's measured trade (README "Method")
+  # With UTD 1: pushcube_rlpd.yaml's measured trade (docs/method.md "RLPD", "Network and UTD").
+  hidden_sizes: [256, 256]
   sac:
     actor_lr: 3.0e-4
     critic_lr: 3.0e-4
@@ -31,7 +34,8 @@ algorithm:
     # RFCL starts α at 1.0; at UTD 0.5 Adam needs ~10k updates to bring it down, and until then
     # σ ≈ 1 (pre-tanh) makes every action nearly random. PushCube seed 0, reverse frontier
     # (mean t_i/T_i): 0.588 at 10k steps from α = 0.02, 0.70 at 7k from 0.1, 0.725 at 4.8k from
-    # 1.0 -- where a never-updated policy gets it (0.713-0.725 at 8k; docs/benchmarks.md).
+    # 1.0 -- where a never-updated policy gets it (0.713-0.725 at 8k;
+    # docs/experiments/2026-12-16-pushcube-rlpd-joint-controller.md, "Runs A-G").
     initial_alpha: 0.02
     target_entropy: auto      # -|A|/2 on continuous actions
     tau: 0.005
@@ -48,7 +52,8 @@ algorithm:
     backup_entropy: false
     # §VI.B's distillation term (β · demo-row NLL, location only). 0 is RFCL's actor loss: on
     # PushCube it left the actor at its initial mean (|tanh μ| ≈ 0 on demo states after 12k
-    # steps) and the reverse frontier where a never-updated policy gets it (docs/benchmarks.md).
+    # steps) and the reverse frontier where a never-updated policy gets it
+    # (docs/experiments/2026-12-16-pushcube-rlpd-joint-controller.md, "What the runs say").
     distill_weight: 1.0
 penalty:
   enabled: true

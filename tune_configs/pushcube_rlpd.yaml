@@ -9,11 +9,12 @@ base: base.yaml
 name: pushcube-rlpd
 env:
   name: PushCube-v1
-  # The end-effector controller, not the issue's pd_joint_delta_pos: an action is a hand
-  # displacement (4-D) instead of eight joint deltas. penalty_bidirectional, seeds 0-2, 50k env
-  # steps: first 20-episode evaluation >= 90 % at 35k steps on every seed, final 89 / 96 / 94 of
-  # 100; with the joint controller 21 / 25 / 8 of 100 at 24k-30k steps (docs/benchmarks.md,
-  # "Issue 13: the end-effector controller").
+  # The end-effector controller, not pd_joint_delta_pos (the RLPD study's first controller): an
+  # action is a hand displacement (4-D) instead of eight joint deltas. penalty_bidirectional, seeds
+  # 0-2, 50k env steps: first 20-episode evaluation >= 90 % at 35k steps on every seed, final 89 /
+  # 96 / 94 of 100 (docs/experiments/2026-12-22-pushcube-rlpd.md, "Penalty + bidirectional"); with
+  # the joint controller 21 / 25 / 8 of 100 at 24k-30k steps
+  # (docs/experiments/2026-12-17-pushcube-rlpd-utd-network.md).
   control_mode: pd_ee_delta_pos
   reward_mode: sparse
   num_envs_per_env_runner: 4
@@ -22,10 +23,11 @@ algorithm:
   name: rlpd
   gamma: 0.9
   # [256]x2 and UTD 1 instead of RFCL's [256]x3 and UTD 0.5, measured with the joint controller:
-  # over seeds 0-2 the reverse frontier at ~20k env steps was 0.448 / 0.320 / 0.541, against
-  # 0.541 / 0.599 (seeds 0-1) for the latter; final success 21 / 25 / 8 % at 24k / 30k / 30k
-  # steps. And an update costs 26.6 ms instead of 64.8 (obs 35, batch 256, E = 2), so an env
-  # step's updates cost 27 ms instead of 32 (docs/benchmarks.md, "UTD and network").
+  # over seeds 0-2 the reverse frontier at ~20k env steps was 0.448 / 0.320 / 0.541, against 0.541 /
+  # 0.599 (seeds 0-1) for the latter; final success 21 / 25 / 8 % at 24k / 30k / 30k steps. And an
+  # update costs 26.6 ms instead of 64.8 (obs 35, batch 256, E = 2), so an env step's updates cost
+  # 27 ms instead of 32 (docs/experiments/2026-12-17-pushcube-rlpd-utd-network.md,
+  # "Against [256]×3 at UTD 0.5").
   hidden_sizes: [256, 256]
   sac:
     actor_lr: 3.0e-4
@@ -34,7 +36,8 @@ algorithm:
     # RFCL starts α at 1.0; at UTD 0.5 Adam needs ~10k updates to bring it down, and until then
     # σ ≈ 1 (pre-tanh) makes every action nearly random. PushCube seed 0, reverse frontier
     # (mean t_i/T_i): 0.588 at 10k steps from α = 0.02, 0.70 at 7k from 0.1, 0.725 at 4.8k from
-    # 1.0 -- where a never-updated policy gets it (0.713-0.725 at 8k; docs/benchmarks.md).
+    # 1.0 -- where a never-updated policy gets it (0.713-0.725 at 8k;
+    # docs/experiments/2026-12-16-pushcube-rlpd-joint-controller.md, "Runs A-G").
     initial_alpha: 0.02
     target_entropy: auto      # -|A|/2 on continuous actions
     tau: 0.005
@@ -51,7 +54,8 @@ algorithm:
     backup_entropy: false
     # §VI.B's distillation term (β · demo-row NLL, location only). 0 is RFCL's actor loss: on
     # PushCube it left the actor at its initial mean (|tanh μ| ≈ 0 on demo states after 12k
-    # steps) and the reverse frontier where a never-updated policy gets it (docs/benchmarks.md).
+    # steps) and the reverse frontier where a never-updated policy gets it
+    # (docs/experiments/2026-12-16-pushcube-rlpd-joint-controller.md, "What the runs say").
     distill_weight: 1.0
 penalty:
   enabled: true
@@ -60,7 +64,8 @@ curriculum:
   bidirectional: true
   # RFCL's two stages: reverse starts until 90 % of the demos are solved from their first
   # state, then forward (PLR) starts with the stage-1 replay as offline data. Mixed λ = 0.5
-  # with δ = 1 reached 0 % in 28.6k steps (docs/benchmarks.md).
+  # with δ = 1 reached 0 % in 28.6k steps
+  # (docs/experiments/2026-12-16-pushcube-rlpd-joint-controller.md, "Runs A-G", run A).
   schedule: staged
   reverse:
     step_size: 4          # RFCL's reverse_step_size (its ManiSkill3 configs)

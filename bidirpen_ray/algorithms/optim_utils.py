@@ -2,7 +2,7 @@
 
 SAC, RLPD (docs/method.md §VI.B, §VI.E) and any learner with target networks (TD-MPC2's EMA Q
 heads, §VI.D) share two steps of every update that RLlib 2.60 makes expensive on small networks
-(measured with ``scripts/bench_sac_learner.py``, docs/benchmarks.md):
+(measured with ``scripts/bench_sac_learner.py``, docs/benchmarks.md "SAC/RLPD update rate"):
 
 * **Finiteness.** RLlib's ``TorchLearner.apply_gradients`` checks every gradient tensor with its
   own ``isfinite().all()`` -- one synchronising reduction per parameter, twice per optimizer.

@@ -95,7 +95,8 @@ def check_tracking(uri: str, *, create: bool) -> None:
 
 def require_installed(exp: ExperimentConfig) -> None:
     """A ManiSkill task without the ``[maniskill]`` extra is a user error before anything runs
-    (the default set-up installs only what the grid maze needs; README "ManiSkill3 tasks")."""
+    (the default set-up installs only what the grid maze needs; docs/usage/maniskill-demos.md,
+    "Installing ManiSkill3")."""
     from bidirpen_ray.envs.maniskill_extra import ManiSkillNotInstalledError
     from bidirpen_ray.envs.registry import require_installed as require_env_installed
 

@@ -89,7 +89,7 @@ def cluster_sbatch(
     command: tuple[str, ...],
 ) -> None:
     """Render the Slurm batch script running COMMAND (`bidirpen tune|ablate ...`) on a Ray
-    cluster across the allocation; submit it with `sbatch`. See cluster/README.md."""
+    cluster across the allocation; submit it with `sbatch`. See docs/usage/cluster.md."""
     from bidirpen_ray.cluster.sbatch import SbatchError, SbatchSpec, render
 
     spec = SbatchSpec(

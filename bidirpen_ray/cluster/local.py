@@ -180,7 +180,8 @@ def auth_env() -> dict[str, str]:
         **os.environ,
         "RAY_AUTH_MODE": "token",
         # No Prometheus endpoint: Ray's metrics exporter listens on every interface and answers
-        # without the token (cluster/README.md, "Ports"); nothing here reads it.
+        # without the token; nothing here reads it (docs/usage/cluster.md,
+        # "Ports: every listener, its bind address and who may connect").
         "RAY_enable_metrics_collection": "0",
         "PATH": bin_dir + os.pathsep + os.environ.get("PATH", ""),
     }
@@ -278,7 +279,7 @@ def _no_metric_servers(gcs_port: int) -> dict[str, str]:
     """The head's autoscaler and dashboard start Prometheus servers on fixed ports (44217,
     44227) on all interfaces, answering without the token, with no switch to turn them off;
     each is skipped when its port cannot be bound, so both are pointed at the GCS's own port
-    (cluster/README.md, "Ports")."""
+    (docs/usage/cluster.md, "Ports: every listener, its bind address and who may connect")."""
     return {"AUTOSCALER_METRIC_PORT": str(gcs_port), "DASHBOARD_METRIC_PORT": str(gcs_port)}
 
 

@@ -1,4 +1,5 @@
-"""The experiment's one demonstration dataset: which file, who needs it (README "Method").
+"""The experiment's one demonstration dataset: which file, who needs it (docs/method.md
+"Reference trajectories", paragraph "One demo dataset per experiment").
 
 :func:`demo_spec_for` turns the validated schema into the :class:`~bidirpen_ray.specs.DemoSpec`
 that the curriculum wrapper (reverse starts, references τ*), ``ppo_kl``'s learner (π_target by

@@ -48,7 +48,8 @@ _DEFAULT_BETAS = ", ".join(
 )
 
 #: PPO's initial log σ on continuous-action (ManiSkill) tasks under ``initial_log_std: auto``:
-#: σ ≈ 0.2 on the [-1, 1] action box (README "Method").
+#: σ ≈ 0.2 on the [-1, 1] action box (docs/method.md "PPO: dual value heads", paragraph
+#: "Initial σ on ManiSkill").
 CONTINUOUS_INITIAL_LOG_STD = -1.6
 
 #: The four configurations of the paper's Table I: name -> (penalty on, bidirectional on).
@@ -222,7 +223,8 @@ class DiffusionPolicySettings(_Section):
     """Diffusion Policy (Chi et al. 2023; §VI.C): DDPM over action chunks from the demos.
 
     Defaults: Chi et al.'s horizons (2 / 8 / 16) and schedule (100 squared-cosine steps), a UNet
-    sized for 2 CPU cores (README "Method": [32, 64, 128] instead of ManiSkill's [64, 128, 256]).
+    sized for 2 CPU cores ([32, 64, 128] instead of ManiSkill's [64, 128, 256]; docs/method.md
+    "Diffusion Policy", paragraph "CPU-sized defaults").
     """
 
     obs_horizon: PositiveInt = Field(
@@ -299,9 +301,10 @@ class TDMPC2Settings(_Section):
     """TD-MPC2 (Hansen et al. 2024; §VI.D): a latent world model, MPPI planning.
 
     Defaults: Hansen et al.'s losses, horizon and optimiser with a small model, a quarter of
-    their MPPI samples and 4 of their 6 MPPI iterations for 2 CPU cores (README "Method"); their
-    5M model is ``latent_dim: 512, enc_dim: 256, mlp_dim: 512, activation: mish`` with
-    ``iterations: 6, num_samples: 512, num_elites: 64, num_pi_trajs: 24``.
+    their MPPI samples and 4 of their 6 MPPI iterations for 2 CPU cores (docs/method.md
+    "TD-MPC2", paragraph "Sizes for CPU"); their 5M model is ``latent_dim: 512, enc_dim: 256,
+    mlp_dim: 512, activation: mish`` with ``iterations: 6, num_samples: 512, num_elites: 64,
+    num_pi_trajs: 24``.
     """
 
     latent_dim: PositiveInt = Field(64, description="Latent size (a multiple of simnorm_dim).")
@@ -633,7 +636,8 @@ class StopConfig(_Section):
 
 
 class EvaluationConfig(_Section):
-    """The experiment protocol's evaluation (§V: 100 episodes; README "Method")."""
+    """The experiment protocol's evaluation (§V: 100 episodes; docs/method.md
+    "Evaluation protocol")."""
 
     episodes: PositiveInt = 100
     deterministic: bool = True

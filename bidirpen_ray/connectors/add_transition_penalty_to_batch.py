@@ -1,6 +1,6 @@
 """Learner connector: the stored penalty data of replayed transitions as batch columns (§VI.E).
 
-Off-policy placement (README "Method", where the penalty is computed): the env wrapper
+Off-policy placement (docs/method.md "Where the penalty is computed"): the env wrapper
 (:class:`~bidirpen_ray.envs.penalty_wrapper.PenaltyRewardWrapper`) shapes every reward on the
 EnvRunner side and writes the step's penalty into its info. The replay buffer hands the learner
 one-transition n-step episodes ``(o_t, a_t, Σ r', o_{t+n})`` whose two infos are those of o_t and
@@ -54,12 +54,14 @@ class AddTransitionPenaltyToBatch(ConnectorV2):
     infos in one pass and writes each column as one array, instead of one
     ``add_n_batch_items`` per episode and column that ``BatchIndividualItems`` then stitches
     together -- for SAC's 256 one-transition episodes per update that per-episode path cost
-    about a quarter of the learner update (docs/benchmarks.md, "Penalty + bidirectional vs.
-    stock RLlib"). RLlib's own learner connector is per-episode Python too; this piece only
-    keeps ours off that path. Rows are in ``BatchIndividualItems``' order: episodes grouped by
-    id in order of first appearance (RLlib concatenates the rows of one id; in SAC's learner
-    pipeline ``AddObservationsFromEpisodesToBatch`` has made every id unique by then, so that
-    is the order of the episode list), checked against the batched rewards column.
+    about a quarter of the learner update (docs/experiments/2026-12-12-penalty-overhead.md,
+    "BidirSAC's learner connector, and what the benchmark timed (2026-12-24)"; current ratios:
+    docs/benchmarks.md, "Penalty overhead against stock RLlib"). RLlib's own learner connector is
+    per-episode Python too; this piece only keeps ours off that path. Rows are in
+    ``BatchIndividualItems``' order: episodes grouped by id in order of first appearance (RLlib
+    concatenates the rows of one id; in SAC's learner pipeline
+    ``AddObservationsFromEpisodesToBatch`` has made every id unique by then, so that is the order of
+    the episode list), checked against the batched rewards column.
 
     Args:
         input_observation_space: Passed to ``ConnectorV2``.

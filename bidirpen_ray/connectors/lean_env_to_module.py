@@ -1,4 +1,4 @@
-"""The env-to-module half of the lean sampling path (issue #17, item 3; §V sampling).
+"""The env-to-module half of the lean sampling path (§V sampling).
 
 RLlib's default env-to-module pipeline runs five pieces per step (observations from episodes,
 time rank, states, batching, numpy-to-tensor), each timed into the EnvRunner's metrics and each

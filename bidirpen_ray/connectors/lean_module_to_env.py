@@ -1,4 +1,4 @@
-"""The module-to-env half of the lean sampling path (issue #17, item 3; §V sampling).
+"""The module-to-env half of the lean sampling path (§V sampling).
 
 RLlib's default single-agent module-to-env pipeline runs six pieces per step: sample actions
 from the distribution inputs, tensors to numpy, unbatch into per-episode items (through the map

@@ -1,8 +1,8 @@
 """Learner connector: compute the bidirectional penalty of whole episodes, shape their rewards.
 
-On-policy placement (README "Method"): the algorithm's Learner prepends this piece to its learner
-pipeline in ``build()``, so it runs on the sampled episodes *before* PPO's
-``AddOneTsToEpisodesAndTruncate`` pads each episode with a bootstrap step and before
+On-policy placement (docs/method.md "Where the penalty is computed"): the algorithm's Learner
+prepends this piece to its learner pipeline in ``build()``, so it runs on the sampled episodes
+*before* PPO's ``AddOneTsToEpisodesAndTruncate`` pads each episode with a bootstrap step and before
 ``GeneralAdvantageEstimation`` reads the rewards: GAE therefore sees ``r'_t = r_t − ρ · p_t``.
 The rewards are written back into the episodes (``set_rewards``) because the batch's reward
 column is built from the episodes later in the pipeline; the raw rewards are kept in

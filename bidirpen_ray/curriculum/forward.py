@@ -7,7 +7,7 @@ into a replay distribution:
 * **Score** S_i = p_i (1 − p_i), with p_i the success rate over the seed's last
   ``score_window`` episodes. This is the Bernoulli variance of the seed's outcome: it is highest
   (1/4) for seeds solved about half of the time, and 0 for seeds that are always solved or never
-  solved — the "partial success highest" rule of the design (and the spirit of RFCL's forward
+  solved — the "partial success highest" rule of docs/method.md (and the spirit of RFCL's forward
   curriculum, which replays the initial states the policy solves only sometimes). Successes are
   used rather than raw returns because returns are task-scaled and a high-but-constant return
   says nothing about whether the seed is still being learned; returns are kept for
@@ -20,8 +20,8 @@ into a replay distribution:
 * **Mixture** P = (1 − staleness_coef) P_S + staleness_coef · P_C.
 
 Jiang et al. write the temperature β and the staleness coefficient ρ; here those two letters are
-kept for the paper's KL weight β and penalty weight ρ (README "Method"), so this module names the
-PLR coefficients by their words.
+kept for the paper's KL weight β and penalty weight ρ, so this module names the PLR coefficients
+by their words (docs/method.md "Forward curriculum (PLR)").
 
 Seeds with no recorded episode yet ("unseen") come first: while any exist, P is uniform over
 them, so in a sample → play → record loop every seed is visited once before any is replayed.

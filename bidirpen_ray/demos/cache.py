@@ -1,4 +1,5 @@
-"""Which demo file an experiment uses, and making it on first use, on the driver (README "Method").
+"""Which demo file an experiment uses, and making it on first use, on the driver (docs/method.md
+"Reference trajectories").
 
 With ``env.demos`` set, that file is used as is (validated when loaded). Otherwise the demos live
 in ``env.demo_dir`` under ManiSkill's dataset layout, one folder per task and source:

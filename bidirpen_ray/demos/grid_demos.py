@@ -3,12 +3,12 @@
 The grid's "motion planner" is breadth-first search: for reset seed i the demo is the env's own
 reference actions (``reference_actions()``, the BFS path τ*_F from the seed's start cell to the
 goal) executed step by step in a plain :class:`~bidirpen_ray.envs.grid_maze.GridMazeEnv`, so a
-demo's observations and rewards are exactly what an agent following τ* sees. The pair written
-here is the layout :func:`~bidirpen_ray.demos.maniskill_format.load_demos` reads (README
-"Method"): one ``traj_<i>`` group per demo with ``actions [T, 1]`` (move indices), ``env_states``
-(``agent_cell [T + 1, 2]``), ``obs [T + 1, D]``, ``rewards``, ``success``, ``terminated``,
-``truncated``, ``fail`` (``[T]``) and ``optimal_actions [T + 1, 8]`` (A* of each state); the JSON
-holds ``env_info`` (task id, the env kwargs, horizon) and each episode's seed and
+demo's observations and rewards are exactly what an agent following τ* sees. The pair written here
+is the layout :func:`~bidirpen_ray.demos.maniskill_format.load_demos` reads (docs/method.md
+"Reference trajectories"): one ``traj_<i>`` group per demo with ``actions [T, 1]`` (move indices),
+``env_states`` (``agent_cell [T + 1, 2]``), ``obs [T + 1, D]``, ``rewards``, ``success``,
+``terminated``, ``truncated``, ``fail`` (``[T]``) and ``optimal_actions [T + 1, 8]`` (A* of each
+state); the JSON holds ``env_info`` (task id, the env kwargs, horizon) and each episode's seed and
 ``control_mode``. The same file then feeds the reverse curriculum, RLPD's offline buffer and
 ``ppo_kl``'s π_target, like ManiSkill's motion-planning demos.
 """

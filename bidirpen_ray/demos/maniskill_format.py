@@ -9,9 +9,9 @@ file holds a group ``traj_<episode_id>`` per episode with ``actions [T, A]``, ``
 (a nested group whose leaves are ``[T + 1, ...]``), optionally ``obs [T + 1, D]``,
 ``rewards [T]``, ``success [T]``, ``fail [T]``, ``terminated [T]``, ``truncated [T]``.
 
-This is the project's one demonstration type (README "Method"): the reverse curriculum's start
-states, the penalty's references τ*, ``ppo_kl``'s behaviour-cloned π_target and RLPD's offline
-buffer all read a :class:`DemoDataset`. ManiSkill demos we generate
+This is the project's one demonstration type (docs/method.md "Reference trajectories"): the
+reverse curriculum's start states, the penalty's references τ*, ``ppo_kl``'s behaviour-cloned
+π_target and RLPD's offline buffer all read a :class:`DemoDataset`. ManiSkill demos we generate
 (:mod:`bidirpen_ray.demos.motion_planning`) are written by ManiSkill's own ``RecordEpisode``, so
 downloaded ManiSkill datasets load here and ours replay with ManiSkill's tool. The grid maze's BFS
 demos (:mod:`bidirpen_ray.demos.grid_demos`) are written in the same layout (``env_states`` holds

@@ -9,10 +9,11 @@ actions".
 * **forward** episode: start at the task's ordinary initial state (the layout's ``S`` cell, or a
   seeded random free cell), target = goal ``G``; action ``a`` moves the agent by ``δ(a)``.
 * **reverse starts in training** come from the curriculum wrapper, as on ManiSkill tasks
-  (README "Method"): :meth:`GridMazeEnv.reset_to_state` starts an ordinary forward episode at a
-  BFS demo's cell k near the goal, chosen by the RFCL reverse curriculum; the reference is the
-  demo's suffix from k. The env implements :class:`~bidirpen_ray.envs.demo_state_env.DemoStateEnv`
-  for that (a demo state is ``{"agent_cell": (row, col)}``, φ is the cell).
+  (docs/method.md "Reverse episodes on the grid maze"): :meth:`GridMazeEnv.reset_to_state`
+  starts an ordinary forward episode at a BFS demo's cell k near the goal, chosen by the RFCL
+  reverse curriculum; the reference is the demo's suffix from k. The env implements
+  :class:`~bidirpen_ray.envs.demo_state_env.DemoStateEnv` for that (a demo state is
+  ``{"agent_cell": (row, col)}``, φ is the cell).
 * **reverse_step** episode (the paper's §III.E pass, kept as an explicit env option,
   ``reverse_probability`` or ``options["direction"] = "reverse"``; training never sets it):
   start at the goal, target = that reset's forward start cell; action ``a`` moves the agent by

@@ -70,9 +70,10 @@ class EntityPosition:
     on the CPU simulator (one sub-env): ManiSkill's ``Actor.pose`` / ``Link.pose`` build a
     batched ``Pose`` of torch tensors from exactly that entity pose, which made φ(s) cost
     ~0.13 ms of a ~2.7 ms PickCube step; the direct read takes ~0.006 ms (docs/benchmarks.md,
-    issue 17 item 3). ``tests/integration/test_maniskill_env.py`` checks the two agree on every
-    such feature of every task. ``_objs`` is ManiSkill's list of the struct's SAPIEN objects
-    (one per sub-env): an internal of the pinned ManiSkill version.
+    "ManiSkill3 env throughput", paragraph "φ(s) reads").
+    ``tests/integration/test_maniskill_env.py`` checks the two agree on every such feature of
+    every task. ``_objs`` is ManiSkill's list of the struct's SAPIEN objects (one per sub-env):
+    an internal of the pinned ManiSkill version.
 
     Args:
         struct: Reads the ManiSkill ``Actor`` or ``Link`` from the unwrapped env.
@@ -301,7 +302,7 @@ def make_task(
         # there is none; lavapipe (software Vulkan) is what renders here anyway.
         make_kwargs["render_backend"] = "cpu"
     # Built from ManiSkill's own task table, not through gymnasium's registry: once this
-    # project registers the same ids for this adapter (issue #4), gym.make would recurse.
+    # project registers the same ids for this adapter, gym.make would recurse.
     with explain_vulkan_errors():
         base = registered[task_id].make(**make_kwargs)
     return base, limit

@@ -3,7 +3,8 @@
 The paper's benchmark tasks (§V) run on ManiSkill3, which pulls in SAPIEN, a motion planner,
 OpenCV and ffmpeg (41 packages, about 0.8 GiB). The grid maze (§III.A, README command 1) needs
 none of it, so the default set-up leaves it out: ``bash scripts/setup.sh --maniskill`` installs
-the ``[maniskill]`` extra together with software Vulkan (README "ManiSkill3 tasks").
+the ``[maniskill]`` extra together with software Vulkan (docs/usage/maniskill-demos.md,
+"Installing ManiSkill3").
 
 Every place that imports ``mani_skill`` first calls :func:`require_maniskill`, so a missing extra
 is one :class:`ManiSkillNotInstalledError` naming that command, never a bare

@@ -1,10 +1,10 @@
 """Per-step penalty shaping inside the env: r'_t = r_t − ρ · p_t (§III.B objective, §IV).
 
 Computing the penalty where the step happens means every sampled transition already carries it:
-on-policy batches and replayed n-step samples alike (README "Method": where it is computed).
-Each step is the T = 1 case of :mod:`bidirpen_ray.penalty_inputs`, the code the on-policy
-learner connector runs on whole episodes: the same inputs from the same infos, the same checks,
-the equations of :mod:`bidirpen_ray.penalties`.
+on-policy batches and replayed n-step samples alike (docs/method.md
+"Where the penalty is computed"). Each step is the T = 1 case of :mod:`bidirpen_ray.penalty_inputs`,
+the code the on-policy learner connector runs on whole episodes: the same inputs from the same
+infos, the same checks, the equations of :mod:`bidirpen_ray.penalties`.
 
 Contract with the wrapped env (the grid maze implements it; ManiSkill tasks get it from the
 curriculum's reset wrapper and ``reference.py``): ``reset``/``step`` infos carry the keys of
@@ -92,7 +92,8 @@ class EpisodePenalty:
 class PenaltyRewardWrapper(gym.Wrapper[Any, Any, Any, Any]):
     """Subtract ρ · p_t from every reward and report the components in ``info``.
 
-    p_t is the step's share of P_total (§III.B–C; README "Method", penalty per step):
+    p_t is the step's share of P_total (§III.B–C; docs/method.md
+    "Per-step shares and the adjusted reward"):
     ``p_t = ω_D · (ω_dev · d_t + ω_unused · u_t)`` with D the episode's direction,
     ``d_t = ||φ(s_{t+1}) − φ(s*_{t+1})||²`` (or L2, thresholded) against the time-aligned reference
     ``s*_k = τ*[min(k, T*)]``, and ``u_t`` the unused-action term:

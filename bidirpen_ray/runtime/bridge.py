@@ -38,7 +38,8 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
     Args:
         exp: The experiment.
         evaluation: Build the protocol's evaluation env instead: forward starts only, from the
-            task's ordinary initial distribution, no penalty shaping (§V; README "Method").
+            task's ordinary initial distribution, no penalty shaping (§V; docs/method.md
+            "Evaluation protocol").
     """
     bidirectional = exp.curriculum.bidirectional and not evaluation
     in_env = exp.entry.takes_penalty_in_env and not evaluation

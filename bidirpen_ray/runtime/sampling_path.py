@@ -1,4 +1,4 @@
-"""Which connector pipelines an EnvRunner samples through (issue #17, item 3; README "Method").
+"""Which connector pipelines an EnvRunner samples through (docs/method.md "Sampling connectors").
 
 ``algorithm.sampling_connectors`` picks them: ``lean`` replaces RLlib's default env-to-module
 (5 pieces) and module-to-env (7 pieces) pipelines with one piece each

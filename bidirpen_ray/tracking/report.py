@@ -1,5 +1,6 @@
 """Reports from MLflow alone: the paper's Table I, per-algorithm heatmaps (Fig. 8–12), learning
-curves with interval bands, and a markdown summary (§V; README "Method").
+curves with interval bands, and a markdown summary (§V; docs/method.md "Evaluation protocol",
+paragraph "Seeds and intervals").
 
 The data is an ablation's parent run and its child runs (one per algorithm × variant × seed), as
 :mod:`bidirpen_ray.tracking.tune_runs` recorded them; nothing is read from Ray's result folders,

@@ -1,4 +1,5 @@
-"""Is the MLflow tracking store there, before anything starts? (README "Tracking")
+"""Is the MLflow tracking store there, before anything starts? (docs/usage/tune-ablate-report.md,
+"Tracking (MLflow)")
 
 MLflow's own client retries an unreachable server for minutes (urllib3 backoff, 7 tries) and a
 ``sqlite:///`` URI silently creates an empty store where it points. The CLI checks first, so an
@@ -14,7 +15,7 @@ from __future__ import annotations
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
-#: Seconds one health probe may take (connect + read); the issue's bound is 10 s.
+#: Seconds one health probe may take (connect + read); the bound set for the check is 10 s.
 HEALTH_TIMEOUT_S = 5.0
 
 

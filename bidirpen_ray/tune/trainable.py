@@ -1,11 +1,12 @@
 """The Tune trial: the run loop of :class:`~bidirpen_ray.training.TrainingRun`, reported to Tune.
 
 A function trainable (not RLlib's ``Algorithm`` as a Trainable) because a trial must end with the
-protocol's evaluation (§V; README "Method") and report a ``score`` ASHA can compare mid-way: the
-training success rate while training, the evaluation success rate at the end. The loop itself
-(build → train until stop → evaluate) is the one ``bidirpen train`` runs; this module adds what
-only a trial does, per iteration: the Tune report (score, penalty cost, placement), periodic and
-requested checkpoints (``tune/preemption.py``) and, at the end, the final result kept on disk.
+protocol's evaluation (§V; docs/method.md "Evaluation protocol") and report a ``score`` ASHA can
+compare mid-way: the training success rate while training, the evaluation success rate at the
+end. The loop itself (build → train until stop → evaluate) is the one ``bidirpen train`` runs;
+this module adds what only a trial does, per iteration: the Tune report (score, penalty cost,
+placement), periodic and requested checkpoints (``tune/preemption.py``) and, at the end, the
+final result kept on disk.
 
 Checkpoints (every ``tune.checkpoint_every`` iterations and at the end) hold the RLlib algorithm
 and the trial's progress (:meth:`TrainingRun.save`), so ``Tuner.restore`` and ``FailureConfig``

@@ -442,10 +442,11 @@ OWN_ADDRESS_ONLY = {"runtime-env-agent-port"}
 def test_every_listening_port_is_loopback_or_refuses_callers_without_the_token(
     cluster: tuple[str, Path],
 ) -> None:
-    """cluster/README.md "Ports": each listener of the cluster's processes is bound to loopback,
-    or refuses a caller without the token. Probes go to 127.0.0.1 only: a wildcard listener
-    answers there, and a listener on the host's own address is probed through its twin on
-    127.0.0.1 (Ray's agents bind both); :data:`OWN_ADDRESS_ONLY` lists the roles with no twin."""
+    """docs/usage/cluster.md, "Ports: every listener, its bind address and who may connect":
+    each listener of the cluster's processes is bound to loopback, or refuses a caller without the
+    token. Probes go to 127.0.0.1 only: a wildcard listener answers there, and a listener on the
+    host's own address is probed through its twin on 127.0.0.1 (Ray's agents bind both);
+    :data:`OWN_ADDRESS_ONLY` lists the roles with no twin."""
     _, root = cluster
     state = json.loads((root / "state" / "cluster.json").read_text())
     role: dict[int, str] = {}

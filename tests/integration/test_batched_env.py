@@ -1,4 +1,4 @@
-"""The batched ManiSkill env through RLlib, on real CPU simulators (#17, items 1-2).
+"""The batched ManiSkill env through RLlib, on real CPU simulators.
 
 RLlib's EnvRunner samples the same seeds and random actions from (a) its own vector of single
 envs (``env.vectorize: per_env``: gymnasium's NEXT_STEP ``SyncVectorEnv``) and (b) the batched

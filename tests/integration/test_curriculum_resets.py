@@ -1,4 +1,4 @@
-"""Curriculum resets on the real ManiSkill CPU simulator, and the RLlib callback (§III.C, #4)."""
+"""Curriculum resets on the real ManiSkill CPU simulator, and the RLlib callback (§III.C)."""
 
 from __future__ import annotations
 

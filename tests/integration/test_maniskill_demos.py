@@ -1,4 +1,4 @@
-"""Demos by motion planning in ManiSkill's trajectory format, on the real CPU simulator (#4)."""
+"""Demos by motion planning in ManiSkill's trajectory format, on the real CPU simulator."""
 
 from __future__ import annotations
 

@@ -8,7 +8,7 @@ episodes' infos alone and without any of the package's penalty code:
 
 * the raw reward of every step (the grid pays 1 on reaching its target, else 0),
 * p_t = ω_D · (ω_dev · ||φ(s_{t+1}) − s*_{k}||₂ + ω_unused · C_unused · 1(a_t ∉ A*_t)),
-  s*_k = τ*[min(k, T*)] with k the elapsed steps after step t (README "Method"),
+  s*_k = τ*[min(k, T*)] with k the elapsed steps after step t (docs/method.md "Deviation"),
 
 and asserts the learner's reward column equals r − ρ·p_t (PPO, PPO + KL, SAC, RLPD; r alone for
 PPO-Lagrangian and with the penalty off), its value targets equal GAE over those rewards (RLlib's

@@ -1,5 +1,5 @@
 """BidirRLPD's bad input from the CLI: each a clear error naming what is wrong, exit 2, no
-traceback, before Ray starts or anything is trained (README "Errors")."""
+traceback, before Ray starts or anything is trained (docs/usage/configs.md, "Config errors")."""
 
 from __future__ import annotations
 

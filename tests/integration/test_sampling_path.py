@@ -1,4 +1,4 @@
-"""The lean sampling path records the same episodes as RLlib's default pipelines (#17, item 3).
+"""The lean sampling path records the same episodes as RLlib's default pipelines.
 
 For each case two algorithms are built from one experiment that differs only in
 ``algorithm.sampling_connectors`` (``rllib`` / ``lean``), each seeded the same way, and their

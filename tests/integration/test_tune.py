@@ -1,4 +1,4 @@
-"""`bidirpen tune` / `ablate` / `report` against a real MLflow server on 127.0.0.1 (#5).
+"""`bidirpen tune` / `ablate` / `report` against a real MLflow server on 127.0.0.1.
 
 Every job runs as its own `bidirpen` process (as a user runs it), with its own local Ray.
 """

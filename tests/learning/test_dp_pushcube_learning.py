@@ -1,16 +1,16 @@
-"""Plain Diffusion Policy learns PushCube-v1 from 20 motion-planning demos (issue #15's CI test).
+"""Plain Diffusion Policy learns PushCube-v1 from 20 motion-planning demos (the DP CI test).
 
 The §VI.C reference row, trained on the demos alone (``algorithm.dp.self_imitation: false``):
 three seeds of ``tune_configs/pushcube_dp.yaml`` at the CI sizes of :data:`CI_SETTINGS` (800
 gradient steps at lr 1e-3, batch 64, 20 demos), each ending with the protocol's evaluation from
 the task's ordinary initial states (:data:`EPISODES` episodes, the config's 100-step limit).
 
-Threshold from measured runs (docs/benchmarks.md, "Issue 15: the DP learning test"), AMD EPYC
-2-core, beside the full test suite: success 0.70 / 0.80 / 0.75 over 20 episodes for seeds 0-2
-(mean 0.75); the same config with lr 1e-12 (a policy that never learns) scored 0.00. A seed
-does not reproduce a run exactly (the window shuffle is Ray Data's unseeded local shuffle: a
-seeded one repeats one order every epoch) nor across processor kinds, hence a mean threshold
-with margin (0.40) and a lower floor per seed (0.15).
+Threshold from measured runs (docs/experiments/2026-12-16-learning-test-thresholds.md,
+"Diffusion Policy PushCube learning test"), AMD EPYC 2-core, beside the full test suite: success
+0.70 / 0.80 / 0.75 over 20 episodes for seeds 0-2 (mean 0.75); the same config with lr 1e-12 (a
+policy that never learns) scored 0.00. A seed does not reproduce a run exactly (the window shuffle
+is Ray Data's unseeded local shuffle: a seeded one repeats one order every epoch) nor across
+processor kinds, hence a mean threshold with margin (0.40) and a lower floor per seed (0.15).
 """
 
 from __future__ import annotations

@@ -5,13 +5,13 @@ Success = the protocol's 100 deterministic evaluation episodes after 60k env ste
 on seeds 0-2 (two trials at a time); the thresholds apply to each variant's mean over the seeds.
 
 Measured (`bidirpen ablate`, 60k steps, Intel Xeon 2-core VM, 2026-12-16; config and runs
-recorded in MLflow, see the issue 11 closing note):
+recorded in MLflow):
 
 * baseline: 1.00 on each of seeds 0-4;
-* penalty + bidirectional, reverse starts from the curriculum wrapper (RFCL over the BFS demos,
-  issue 12; `bidirpen train --variant penalty_bidirectional --seed s`, 2-core dev VM): seeds 0-2
+* penalty + bidirectional, reverse starts from the curriculum wrapper (RFCL over the BFS demos;
+  `bidirpen train --variant penalty_bidirectional --seed s`, 2-core dev VM): seeds 0-2
   gave 1.00, 1.00, 1.00. With the earlier ``reverse_step`` episodes (start at the goal, inverted
-  moves), issue 11: seeds 0-9 gave 0.41, 0.90, 0.90, 0.96, 0.52, 0.25, 0.85, 0.88, 0.72,
+  moves): seeds 0-9 gave 0.41, 0.90, 0.90, 0.96, 0.52, 0.25, 0.85, 0.88, 0.72,
   0.43 (mean 0.68, sample sd 0.26); seeds 0-2 here: mean 0.74. On an AMD EPYC VM seed 0 gave 0.99.
   The stochastic training policy's forward success at the end was 1.0 in 7 of those 10 runs
   (0.97, 0.75, 0.45 in the others); the deterministic (argmax) evaluation policy runs into the

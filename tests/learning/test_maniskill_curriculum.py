@@ -1,7 +1,7 @@
 """`bidirpen train` on PickCube-v1 with the reverse curriculum: demos made on first use, t_i moves.
 
-The issue #4 acceptance run, shortened: the CLI generates the demos into its cache, trains PPO
-(penalty + bidirectional) for a few thousand steps and records the curriculum in MLflow.
+The ManiSkill3 curriculum acceptance run, shortened: the CLI generates the demos into its cache,
+trains PPO (penalty + bidirectional) for a few thousand steps and records the curriculum in MLflow.
 """
 
 from __future__ import annotations

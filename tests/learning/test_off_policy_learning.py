@@ -12,7 +12,7 @@ Measured (`bidirpen ablate`, Intel Xeon 2-core VM, 2026-12-16, runs recorded in 
 steps seeds 0-4 each gave 1.00; about 200 s per trial at 4,000 steps, two trials at a time.
 Earlier, on an AMD EPYC VM: 1.00, 0.95, 1.00, 1.00, 1.00 (seeds 0-4) at 4,000 steps, and a
 fresh-clone CI run got 0.84 for seed 0 at 4,000 steps (seed 0 did not repeat run to run there).
-With reverse starts from the curriculum wrapper (RFCL over the BFS demos, issue 12; `bidirpen
+With reverse starts from the curriculum wrapper (RFCL over the BFS demos; `bidirpen
 train --algo sac --variant penalty_bidirectional --seed s`, 2-core dev VM): seeds 0-2 gave 1.00
 each at 4,000 steps. Since a seeded run repeats on one machine (seeded replay, 100-step
 iterations; commit 274ba3f): seeds 0-2 gave 1.00, 1.00, 1.00 in each of two runs of this test's

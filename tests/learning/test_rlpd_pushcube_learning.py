@@ -1,4 +1,4 @@
-"""BidirRLPD learns on PushCube-v1 from 5 motion-planning demos (issue #13's CI learning test).
+"""BidirRLPD learns on PushCube-v1 from 5 motion-planning demos (the RLPD study's CI learning test).
 
 What is learned in a CI budget is the reverse curriculum (§III.C, RFCL): a start pointer t_i moves
 back only after ``success_streak`` successes in a row from it, so how far the frontier gets is how
@@ -9,11 +9,12 @@ was measured with, :data:`MEASURED_WITH`) side by side with a control run of
 the same config that never updates (``learning_starts`` beyond the budget), and asserts that the
 seeds' mean frontier ends ``MARGIN`` behind the control's and that every seed ends behind it.
 
-Threshold and budget from measured runs (docs/benchmarks.md, "Issue 13: PushCube"), 6k steps,
-Intel Xeon 2-core: the shipped config gave 0.610 / 0.655 / 0.668 (mean 0.644), the same without
-distillation 0.655 / 0.655 / 0.691 (mean 0.667), the control 0.725 in both runs (0.713-0.725
-over seeds 0-2 at 8k). Seeds reproduce exactly on one machine but not across processor kinds,
-hence the margin on the mean (0.081 and 0.058 measured against 0.04 required).
+Threshold and budget from measured runs (docs/experiments/2026-12-16-learning-test-thresholds.md,
+"RLPD PushCube learning test"), 6k steps, Intel Xeon 2-core: the shipped config gave 0.610 / 0.655 /
+0.668 (mean 0.644), the same without distillation 0.655 / 0.655 / 0.691 (mean 0.667), the control
+0.725 in both runs (0.713-0.725 over seeds 0-2 at 8k). Seeds reproduce exactly on one machine but
+not across processor kinds, hence the margin on the mean (0.081 and 0.058 measured against 0.04
+required).
 """
 
 from __future__ import annotations

@@ -1,21 +1,21 @@
-"""TD-MPC2 learns to push the cube on PushCube-v1 within 3000 env steps (issue #16's CI test).
+"""TD-MPC2 learns to push the cube on PushCube-v1 within 3000 env steps (the TD-MPC2 CI test).
 
 The ``baseline`` configuration of ``tune_configs/pushcube_tdmpc2.yaml`` (dense reward,
-``pd_ee_delta_pos``, the small CPU model and MPPI of README "Method") at the CI sizes of
+``pd_ee_delta_pos``, the small CPU model and MPPI of docs/method.md "TD-MPC2") at the CI sizes of
 :data:`CI_SETTINGS`: 500 uniform seed steps, 250 pre-training updates, then planning with 0.5
 updates per env step, to 3000 env steps; each of three seeds ends with the protocol's
 evaluation (:data:`EPISODES` planned episodes from the task's ordinary initial states, 50 steps).
 
-Thresholds from six measured runs (docs/benchmarks.md, "Issue 16: the TD-MPC2 learning test"),
-Intel Xeon 2.60GHz 2-core, beside other CPU-bound runs (no other processor kind measured yet).
-Success over 20 episodes: 0.35 / 0.20 / 0.15 (probe, seeds 0-2) and 0.00 / 0.15 / 0.30
-(this test); mean return 22.2 / 17.7 / 21.5 and 29.3 / 25.3 / 21.6. Uniform random actions:
-0 of 60 episodes solved, return 13.2 (20-episode means 13.0-13.4). One seed in six solved
-nothing, and training on CPU does not repeat across processor kinds, so the test asserts on
-all seeds together with margin: at least :data:`MIN_SOLVED` of the 60 episodes solved
-(measured 14 and 9), a mean return of at least :data:`MEAN_RETURN` (measured 20.5 and 25.4),
-and :data:`SEEDS_ABOVE_RANDOM` seeds above :data:`SEED_RETURN` (measured: all six), so that no
-single lucky seed carries it.
+Thresholds from six measured runs (docs/experiments/2026-12-16-learning-test-thresholds.md,
+"TD-MPC2 PushCube learning test"), Intel Xeon 2.60GHz 2-core, beside other CPU-bound runs (no other
+processor kind measured yet). Success over 20 episodes: 0.35 / 0.20 / 0.15 (probe, seeds 0-2) and
+0.00 / 0.15 / 0.30 (this test); mean return 22.2 / 17.7 / 21.5 and 29.3 / 25.3 / 21.6. Uniform
+random actions: 0 of 60 episodes solved, return 13.2 (20-episode means 13.0-13.4). One seed in six
+solved nothing, and training on CPU does not repeat across processor kinds, so the test asserts on
+all seeds together with margin: at least :data:`MIN_SOLVED` of the 60 episodes solved (measured 14
+and 9), a mean return of at least :data:`MEAN_RETURN` (measured 20.5 and 25.4), and
+:data:`SEEDS_ABOVE_RANDOM` seeds above :data:`SEED_RETURN` (measured: all six), so that no single
+lucky seed carries it.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """``env.vectorize: batched`` at config validation: what each simulator allows, refused before
-anything is built (#17, item 5)."""
+anything is built."""
 
 from __future__ import annotations
 

@@ -1,4 +1,5 @@
-"""Grid BFS demos in ManiSkill's trajectory format, the one demo type (README "Method", §III.C)."""
+"""Grid BFS demos in ManiSkill's trajectory format, the one demo type (§III.C; docs/method.md
+"Reference trajectories")."""
 
 from __future__ import annotations
 

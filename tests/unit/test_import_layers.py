@@ -1,4 +1,5 @@
-"""The package layers of README "Architecture", checked on the source: no import goes upward.
+"""The package layers of docs/architecture.md "Layers", checked on the source: no import goes
+upward.
 
 Every ``import`` / ``from ... import`` of every module under ``bidirpen_ray/`` is read with
 :mod:`ast`, wherever it stands: module top, inside a function (lazy imports), or under
@@ -84,7 +85,7 @@ def _sources() -> list[Path]:
 
 def test_every_unit_has_a_layer() -> None:
     units = {_unit(_module_name(path)) for path in _sources()}
-    assert units - set(LAYER_OF) == set(), "add new modules to LAYERS (and README Architecture)"
+    assert units - set(LAYER_OF) == set(), "add new modules to LAYERS (and docs/architecture.md)"
 
 
 def test_no_import_goes_to_a_higher_layer() -> None:

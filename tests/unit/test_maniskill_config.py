@@ -1,4 +1,4 @@
-"""ManiSkill experiments through the config bridge: env kwargs, demo cache path, curriculum (#4)."""
+"""ManiSkill experiments through the config bridge: env kwargs, demo cache path, curriculum."""
 
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ def test_pickcube_config_routes_maniskill_settings() -> None:
         "reward_mode": "sparse",
         "sim_backend": "cpu",
         "deviation_features": None,
-        # Training episodes end on success unless the config says otherwise (#16).
+        # Training episodes end on success unless the config says otherwise.
         "terminate_on_success": True,
     }
     curriculum = cfg["curriculum"]

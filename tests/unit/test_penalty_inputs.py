@@ -1,4 +1,5 @@
-"""One penalty path (:mod:`bidirpen_ray.penalty_inputs`, README "Method").
+"""One penalty path (:mod:`bidirpen_ray.penalty_inputs`, docs/method.md
+"Where the penalty is computed").
 
 The env wrapper's per-step p_t is the learner connector's p_t of the same episode, step for
 step, in every unused-action mode (``reduce: sum``); with ``reduce: mean`` both give the same

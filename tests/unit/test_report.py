@@ -1,4 +1,4 @@
-"""Table I from trial records: means, bootstrap intervals, markdown (#5)."""
+"""Table I from trial records: means, bootstrap intervals, markdown."""
 
 from __future__ import annotations
 

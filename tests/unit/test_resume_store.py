@@ -1,4 +1,5 @@
-"""A resumed job records to the MLflow store it started with, or is refused (README "Tracking").
+"""A resumed job records to the MLflow store it started with, or is refused
+(docs/usage/tune-ablate-report.md, "Tracking (MLflow)" and "Resuming and continuing").
 
 A restored Tuner records through the recorder pickled with the job's first run; a relative
 ``sqlite:///mlflow.db`` then named the *resuming* folder's file, and a job resumed from another

@@ -1,4 +1,4 @@
-"""Search spaces: validation before Ray starts, Tune domains, sampled points -> experiments (#5)."""
+"""Search spaces: validation before Ray starts, Tune domains, sampled points -> experiments."""
 
 from __future__ import annotations
 

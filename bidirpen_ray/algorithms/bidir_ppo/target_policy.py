@@ -2,10 +2,10 @@
 
 Behaviour cloning by maximum likelihood on the (observation, action) pairs of the experiment's
 demo dataset (:class:`~bidirpen_ray.demos.maniskill_format.DemoDataset`, the file every demo
-consumer reads; README "Method"): categorical logits for discrete actions (the grid's BFS demos),
-a diagonal Gaussian (state-dependent mean, learned log-std) for boxes (ManiSkill demos in the
-training controller). The fit is seeded, so a restored learner refits the same π_target from the
-same file; nothing here builds or steps an env.
+consumer reads; docs/method.md "KL and Lagrangian baselines for PPO"): categorical logits for
+discrete actions (the grid's BFS demos), a diagonal Gaussian (state-dependent mean, learned log-std)
+for boxes (ManiSkill demos in the training controller). The fit is seeded, so a restored learner
+refits the same π_target from the same file; nothing here builds or steps an env.
 """
 
 from __future__ import annotations

@@ -18,11 +18,11 @@ One training step, top to bottom (:meth:`BidirRLPD.training_step`):
 
 The demonstrations are the experiment's demo dataset (``demos``, a
 :class:`~bidirpen_ray.specs.DemoSpec`: the grid maze's BFS paths or ManiSkill's motion-planning
-demos in the training controller, prepared on the driver before the algorithm is built; README
-"Method"), rewards relabelled with the task's sparse reward and shaped by the same penalty path as
-the online episodes, in a second table. Both tables are numpy columns
-(:mod:`~bidirpen_ray.algorithms.bidir_rlpd.transition_table`): a batch goes to the learner without
-RLlib's per-transition episode objects and connector pipeline.
+demos in the training controller, prepared on the driver before the algorithm is built;
+docs/method.md "RLPD", paragraph "Demos"), rewards relabelled with the task's sparse reward and
+shaped by the same penalty path as the online episodes, in a second table. Both tables are numpy
+columns (:mod:`~bidirpen_ray.algorithms.bidir_rlpd.transition_table`): a batch goes to the learner
+without RLlib's per-transition episode objects and connector pipeline.
 """
 
 from __future__ import annotations

@@ -1,9 +1,9 @@
 """Demonstrations as RLlib episodes, the offline half of RLPD's batches (Ball et al. 2023, §VI.B).
 
 RLPD reads the experiment's one demo dataset (:class:`~bidirpen_ray.demos.maniskill_format.
-DemoDataset`, prepared on the driver before the algorithm is built; README "Method"): the grid
-maze's BFS demos, whose observations, move indices and rewards were recorded from the env. Each
-demo becomes one finished episode whose infos follow the env's info contract
+DemoDataset`, prepared on the driver before the algorithm is built; docs/method.md "RLPD", paragraph
+"Demos"): the grid maze's BFS demos, whose observations, move indices and rewards were recorded from
+the env. Each demo becomes one finished episode whose infos follow the env's info contract
 (:mod:`bidirpen_ray.info_keys`: φ(s) = the recorded cell, τ* = the demo itself, elapsed
 steps, A* masks, actions taken, forward direction), so the one penalty path
 (:func:`~bidirpen_ray.connectors.penalty_reward_shaping.episode_penalties`) shapes its rewards

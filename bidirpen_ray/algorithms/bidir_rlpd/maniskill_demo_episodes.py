@@ -1,6 +1,6 @@
 """ManiSkill demonstrations as offline episodes: continuous actions, the env's reward (§VI.B).
 
-RLPD's offline half (Ball et al. 2023; the RFCL recipe, README "Method") on a ManiSkill task
+RLPD's offline half (Ball et al. 2023; the RFCL recipe, docs/method.md "RLPD") on a ManiSkill task
 (PickCube-v1, PushCube-v1, StackCube-v1, PegInsertionSide-v1, ... ; state observations). Each
 demo of the experiment's dataset (:class:`~bidirpen_ray.demos.maniskill_format.DemoDataset`, e.g.
 from ``bidirpen demos generate --control-mode pd_joint_delta_pos``) becomes one finished

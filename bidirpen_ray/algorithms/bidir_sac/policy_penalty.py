@@ -1,7 +1,8 @@
 """The P_total term of SAC's policy objective (§VI.E), discrete and continuous actions. Ray-free.
 
 §VI.E minimises ``J_π(φ) = E_{s∼D} E_{a∼π_φ}[α log π_φ(a|s) − Q_θ(s, a) + P_total]``. Of the
-per-step penalty ``p = ω_D · (ω_dev · d + ω_unused · u)`` (README "Method", penalty per step):
+per-step penalty ``p = ω_D · (ω_dev · d + ω_unused · u)`` (docs/method.md,
+"Per-step shares and the adjusted reward"):
 
 * the deviation ``d = ||φ(s_{t+1}) − φ(s*_{t+1})||`` depends on the *next* state, which π(·|s_t)
   does not choose -- under the expectation over a it is a constant of the policy (its expectation
@@ -18,8 +19,8 @@ and Q are in the same units. The same cost also reaches π through Q (the reward
 the reward term.
 
 Continuous actions (tanh-squashed Gaussian π, ManiSkill): "a ∉ A*_s" is ``‖a − a*‖_∞ > tol``
-(README "Method"), and the term uses its exact probability under π rather than a Monte-Carlo
-surrogate: tanh is monotone per dimension, so the tol-box around a* maps to a box
+(docs/method.md "SAC"), and the term uses its exact probability under π rather than a
+Monte-Carlo surrogate: tanh is monotone per dimension, so the tol-box around a* maps to a box
 ``[u_lo, u_hi]`` before squashing, and for the diagonal Gaussian ``N(μ, σ²)``
 ``P_π(‖a − a*‖_∞ ≤ tol) = Π_d [Φ((u_hi,d − μ_d)/σ_d) − Φ((u_lo,d − μ_d)/σ_d)]``, smooth in μ and σ
 (:func:`squashed_gaussian_off_box_probability`). The term per state is then

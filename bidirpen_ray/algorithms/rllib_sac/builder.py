@@ -1,6 +1,6 @@
 """``ExperimentConfig`` → RLlib's stock ``SACConfig`` (``algorithm.name: rllib_sac``).
 
-The reference row the issue-13 benchmarks compare against: RLlib's SAC exactly as RLlib ships it
+The reference row the RLPD study's benchmarks compare against: RLlib's SAC exactly as RLlib ships it
 (twin Q, Huber critic loss, its prioritized episode replay, its ``target_entropy: auto`` = −|A|,
 entropy in the target), trained on the task's ordinary starts with the env's own reward -- no
 penalty, no curriculum, no demonstrations (the schema refuses those switches for it). Only the

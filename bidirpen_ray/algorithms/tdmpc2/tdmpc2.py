@@ -19,7 +19,8 @@ ensemble, policy prior) and acts by MPPI planning in its latent space. One train
 
 Demos may seed the replay (``seed_demos`` > 0): the first demos of the experiment's one demo
 dataset, converted for the training env and shaped by the same penalty (RLPD's conversion),
-join the buffer as forward episodes before the first sample. Off by default (README "Method").
+join the buffer as forward episodes before the first sample. Off by default (docs/method.md
+"TD-MPC2", paragraph "Demo seeding").
 """
 
 from __future__ import annotations

@@ -109,7 +109,8 @@ ACTIVATIONS = ("mish", "silu")
 
 def make_activation(name: str) -> nn.Module:
     """``mish`` (Hansen et al.) or ``silu`` (x·σ(x), its close relative: about 11× faster on
-    CPU, where PyTorch has no vectorised Mish kernel; README "Method")."""
+    CPU, where PyTorch has no vectorised Mish kernel; docs/method.md "TD-MPC2",
+    "Sizes for CPU")."""
     if name == "mish":
         return nn.Mish()
     if name == "silu":

@@ -1,6 +1,6 @@
 #!/bin/bash
 # bidirpen_ray: a Ray cluster on this Slurm allocation running one tune / ablation job.
-# Rendered by `bidirpen cluster sbatch` ({{rendered_at}}); see cluster/README.md.
+# Rendered by `bidirpen cluster sbatch` ({{rendered_at}}); see docs/usage/cluster.md.
 #SBATCH --job-name={{job_name}}
 #SBATCH --nodes={{nodes}}
 #SBATCH --ntasks-per-node=1
@@ -41,7 +41,8 @@ head_node=${nodes[0]}
 # --- token authentication: a token of this job, readable by the user only ---
 export RAY_AUTH_MODE=token RAY_AUTH_TOKEN_PATH="$job_dir/ray_token"
 # No Prometheus endpoint: Ray's metrics exporter listens on every interface and answers without
-# the token (cluster/README.md, "Ports").
+# the token (docs/usage/cluster.md,
+# "Ports: every listener, its bind address and who may connect").
 export RAY_enable_metrics_collection=0
 python -c 'import secrets; print(secrets.token_hex(32))' >"$RAY_AUTH_TOKEN_PATH"
 chmod 600 "$RAY_AUTH_TOKEN_PATH"
@@ -72,7 +73,7 @@ if [[ $role == head ]]; then
     echo "$ip" >"$BP_JOB_DIR/head_ip"
     # The autoscaler's and the dashboard's Prometheus servers take fixed ports (44217, 44227)
     # on all interfaces and answer without the token; Ray has no switch for them, and skips
-    # each one whose port cannot be bound: point both at the GCS port (cluster/README.md).
+    # each one whose port cannot be bound: point both at the GCS port (docs/usage/cluster.md).
     export AUTOSCALER_METRIC_PORT=$BP_GCS_PORT DASHBOARD_METRIC_PORT=$BP_GCS_PORT
     exec ray start --head --port="$BP_GCS_PORT" --ray-client-server-port="$BP_CLIENT_PORT" \
         --dashboard-host="$dash" --dashboard-port="$BP_DASHBOARD_PORT" "${args[@]}"

@@ -25,11 +25,13 @@ one ``update()`` call takes ``n`` steps. Per step:
 3. Polyak update of every target member after the step's optimizer steps (τ), so ``n`` steps in
    one call also make ``n`` target updates.
 
-Kept off the per-step path, measured with ``scripts/bench_sac_learner.py`` (docs/benchmarks.md):
-one finiteness check covers all gradients and Polyak is one ``torch._foreach_lerp_``
-(:mod:`~bidirpen_ray.algorithms.optim_utils`); and the diagnostics (losses, Q statistics, batch
-shares -- all ``window=1`` values, of which only the last survives the reduce) are logged on the
-last gradient step of each ``update()`` call only, with the step counters summed over the call.
+Kept off the per-step path, measured with ``scripts/bench_sac_learner.py`` (docs/benchmarks.md,
+"SAC/RLPD update rate"; docs/experiments/2026-12-16-rlpd-learner-update-rate.md,
+"The learner, step by step"): one finiteness check covers all gradients and Polyak is one
+``torch._foreach_lerp_`` (:mod:`~bidirpen_ray.algorithms.optim_utils`); and the diagnostics (losses,
+Q statistics, batch shares -- all ``window=1`` values, of which only the last survives the reduce)
+are logged on the last gradient step of each ``update()`` call only, with the step counters summed
+over the call.
 
 The paper's distillation objective ``KL(π_teacher ‖ π_θ) − λ P_total`` (§VI.B) is read as RLPD's
 RL objective on demonstration + online data: the demos play the teacher, entering through the
