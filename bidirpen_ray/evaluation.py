@@ -43,7 +43,6 @@ class EvaluationResult:
         }
 
 
-
 def evaluate_module(
     module: RLModule, exp: ExperimentConfig, episodes: int | None = None
 ) -> EvaluationResult:

@@ -141,9 +141,7 @@ def build_learner(name: str, sizes: Sizes, args: argparse.Namespace, ensemble: i
     if name == "bidir_rlpd":
         from bidirpen_ray.algorithms.bidir_rlpd.bidir_rlpd import policy_term_columns
 
-        columns_kwargs = policy_term_columns(
-            act_space, learner.penalty, config.sac.policy_penalty
-        )
+        columns_kwargs = policy_term_columns(act_space, learner.penalty, config.sac.policy_penalty)
     return RLlibLearner(name, group, learner, plain, columns_kwargs)
 
 
