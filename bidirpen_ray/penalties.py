@@ -1,35 +1,42 @@
-"""The paper's penalty equations as pure, batched functions (§III.B–D, §VI.D).
+"""The paper's penalty equations as pure functions (§III.B–D, §VI.D, §VI.E; docs/method.md,
+"Penalties").
 
-Every function works on numpy arrays *and* torch tensors: the type of the first array
-argument decides the backend, the result has that type, and torch results keep autograd and
-the input's device. Other array arguments (masks, references) may come in the other backend;
-they are converted to the first argument's backend (and device) before use.
+Each function computes in one array backend, the one its callers hold:
+
+* **numpy: what is computed from sampled data.** The learner connector shapes whole sampled
+  episodes with the batched functions, and the env wrapper shapes one step at a time with their
+  one-step forms (both through :mod:`bidirpen_ray.penalty_inputs`; docs/method.md, "Where the
+  penalty is computed"). Their inputs are env infos, numpy already.
+* **torch: the learner's differentiable terms.** SAC's §VI.E policy term (the expected unused
+  term under π, weighted per direction) and Diffusion Policy's smooth off-reference term on the
+  denoised chunk (§VI.C) need autograd. A numpy argument is taken with ``torch.as_tensor`` (onto
+  the first argument's device); the results are tensors.
 
 Shapes follow one convention: ``B`` episodes (batch), ``T`` time steps, trailing feature dims
 ``...``. Per-step terms are ``[B, T]``, per-episode terms ``[B]``. A boolean ``mask`` of shape
 ``[B, T]`` marks the valid steps of padded batches (``True`` = valid); invalid steps contribute
 nothing.
 
-How the pieces fit (§III.B–D, §VI.D; README "Method")::
+How the pieces fit (docs/method.md, "Penalties")::
 
     d_t   = deviation_per_step(s, s*)                       # ||φ(s_t) − φ(s*_t)||²    §III.B
     u_t   = unused_action_off_reference_*(a, A* | a*)       # C_unused · 1(a_t ∉ A*_t)  §VI.D
     C     = unused_action_coverage(a, |A|)                  # C_unused · #unused        §III.D
+    p_t   = per_step_shares(d, u, C, is_reverse, mask)      # Σ_t p_t = P per episode   §III.C
+    r'_t  = adjusted_rewards(r, p, rho=ρ)                   # r_t − ρ·p_t               §III.B
+
     E_π u = expected_unused_action_off_reference(π, A*)     # Σ_a π(a|s) u(a), SAC's J_π §VI.E
     P_D   = direction_penalty(P_dev, P_unused)              # ω_dev·P_dev + ω_unused·P_unused
     P     = bidirectional_total(P_D, is_reverse)            # ω_F·P_F or ω_R·P_R        §III.C
-    p_t   = per_step_shares(d, u, C, is_reverse, mask)      # Σ_t p_t = P per episode
-    r'_t  = adjusted_rewards(r, p, rho=ρ)                   # r_t − ρ·p_t               §III.B
 
-The β·KL(π_θ ‖ π_target) term of the §III.B objective uses :func:`kl_categorical` or
-:func:`kl_diag_gaussian`.
+The β·KL(π_θ ‖ π_target) term of the §III.B objective is the PPO family's, from the action
+distributions' own KL (docs/method.md, "KL and Lagrangian baselines for PPO").
 """
 
 from __future__ import annotations
 
-import logging
 import math
-from typing import Literal, Protocol, TypeVar, get_args
+from typing import Literal, Protocol, get_args
 
 import numpy as np
 import torch
@@ -37,49 +44,40 @@ import torch
 __all__ = [
     "Norm",
     "Reduce",
-    "StepPenaltyWeights",
     "StepWeights",
+    "TensorLike",
     "adjusted_rewards",
     "bidirectional_total",
     "deviation_per_step",
     "direction_penalty",
     "episode_deviation",
     "expected_unused_action_off_reference",
-    "kl_categorical",
-    "kl_diag_gaussian",
     "per_step_shares",
+    "smooth_unused_action_off_reference_continuous",
     "step_adjusted_reward",
     "step_deviation",
     "step_penalty",
     "step_unused_off_reference",
     "step_unused_off_reference_continuous",
-    "total_penalty",
     "unused_action_coverage",
     "unused_action_off_reference_continuous",
     "unused_action_off_reference_discrete",
 ]
-
-logger = logging.getLogger(__name__)
-
-#: The backend type of a call: a function taking an ``ArrayT`` returns the same type.
-ArrayT = TypeVar("ArrayT", np.ndarray, torch.Tensor)
-#: Any array argument; converted to the backend of the call's first array argument.
-AnyArray = np.ndarray | torch.Tensor
 
 #: Deviation norm: ``squared`` = ||·||² (§III.B), ``l2`` = ||·||₂ (§VI.D).
 Norm = Literal["squared", "l2"]
 #: Episode reduction of per-step deviations: ``sum`` (§III.B) or ``mean`` (§VI.C).
 Reduce = Literal["sum", "mean"]
 
+#: An array argument of the learner's terms: a tensor, or a numpy array taken as one.
+TensorLike = torch.Tensor | np.ndarray
+#: Any array argument (only ``.shape`` is read by the shared checks).
+_Shaped = np.ndarray | torch.Tensor
+
 
 # --------------------------------------------------------------------------------------------
-# Private helpers: validation and the few backend-dependent operations.
+# Argument checks, shared by both backends (they read only shapes and Python numbers).
 # --------------------------------------------------------------------------------------------
-
-
-def _check_array(name: str, x: object) -> None:
-    if not isinstance(x, np.ndarray | torch.Tensor):
-        raise ValueError(f"{name} must be a numpy array or a torch tensor, got {type(x).__name__}")
 
 
 def _nonneg(name: str, value: object) -> float:
@@ -97,11 +95,11 @@ def _check_literal(name: str, value: object, allowed: tuple[str, ...]) -> None:
         raise ValueError(f"unknown {name} {value!r}; valid: {', '.join(map(repr, allowed))}")
 
 
-def _shape(x: AnyArray) -> tuple[int, ...]:
+def _shape(x: _Shaped) -> tuple[int, ...]:
     return tuple(int(n) for n in x.shape)
 
 
-def _check_same_shape(name_a: str, a: AnyArray, name_b: str, b: AnyArray) -> None:
+def _check_same_shape(name_a: str, a: _Shaped, name_b: str, b: _Shaped) -> None:
     if _shape(a) != _shape(b):
         raise ValueError(
             f"{name_a} and {name_b} must have the same shape, "
@@ -109,179 +107,81 @@ def _check_same_shape(name_a: str, a: AnyArray, name_b: str, b: AnyArray) -> Non
         )
 
 
-def _check_ndim(name: str, x: AnyArray, expected: str, ok: bool) -> None:
+def _check_ndim(name: str, x: _Shaped, expected: str, ok: bool) -> None:
     if not ok:
         raise ValueError(f"{name} must have shape {expected}, got {_shape(x)}")
 
 
-def _like(x: AnyArray, like: ArrayT) -> ArrayT:
-    """``x`` in the backend (and, for torch, on the device) of ``like``; dtype unchanged."""
-    if isinstance(like, torch.Tensor):
-        if isinstance(x, torch.Tensor):
-            return x if x.device == like.device else x.to(like.device)
-        return torch.as_tensor(x, device=like.device)
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().numpy()
-    return x
+# --------------------------------------------------------------------------------------------
+# numpy helpers
+# --------------------------------------------------------------------------------------------
 
 
-def _is_float(x: AnyArray) -> bool:
-    if isinstance(x, torch.Tensor):
-        return x.is_floating_point()
-    return bool(np.issubdtype(x.dtype, np.floating))
+def _check_array(name: str, x: object) -> None:
+    if not isinstance(x, np.ndarray):
+        raise ValueError(
+            f"{name} must be a numpy array, got {type(x).__name__} (the sampled-data functions "
+            "are numpy; convert a tensor with .detach().cpu().numpy())"
+        )
 
 
-def _is_bool(x: AnyArray) -> bool:
-    if isinstance(x, torch.Tensor):
-        return x.dtype == torch.bool
-    return x.dtype == np.bool_
-
-
-def _is_int(x: AnyArray) -> bool:
-    if isinstance(x, torch.Tensor):
-        return not (x.is_floating_point() or x.is_complex() or x.dtype == torch.bool)
-    return bool(np.issubdtype(x.dtype, np.integer))
-
-
-def _float(x: ArrayT) -> ArrayT:
-    """``x`` if floating point, else cast to float64 (numpy) / the default dtype (torch)."""
-    if _is_float(x):
+def _float(x: np.ndarray) -> np.ndarray:
+    """``x`` if floating point, else cast to float64."""
+    if np.issubdtype(x.dtype, np.floating):
         return x
-    if isinstance(x, torch.Tensor):
-        return x.to(torch.get_default_dtype())
     return x.astype(np.float64)
 
 
-def _float_like(x: AnyArray, like: ArrayT) -> ArrayT:
-    """``x`` in the backend, device and (floating) dtype of ``like``."""
-    y = _like(x, like)
-    if isinstance(like, torch.Tensor):
-        return y.to(like.dtype)
-    return y.astype(like.dtype, copy=False)
-
-
-def _where(cond: ArrayT, x: ArrayT, y: ArrayT | float) -> ArrayT:
-    if isinstance(x, torch.Tensor):
-        return torch.where(cond, x, y)
-    return np.where(cond, x, y)
-
-
-def _sqrt(x: ArrayT) -> ArrayT:
-    if isinstance(x, torch.Tensor):
-        return torch.sqrt(x)
-    return np.sqrt(x)
-
-
-def _safe_sqrt(sq: ArrayT) -> ArrayT:
-    """sqrt with gradient 0 (not NaN) at 0: the double-``where`` trick."""
-    pos = sq > 0
-    return _where(pos, _sqrt(_where(pos, sq, 1.0)), 0.0)
-
-
-def _arange(n: int, like: ArrayT) -> ArrayT:
-    if isinstance(like, torch.Tensor):
-        return torch.arange(n, device=like.device)
-    return np.arange(n)
-
-
-def _zeros(shape: tuple[int, ...], like: ArrayT, kind: Literal["like", "bool"] = "like") -> ArrayT:
-    """Zeros in ``like``'s backend/device, with ``like``'s dtype or boolean."""
-    if isinstance(like, torch.Tensor):
-        dtype = torch.bool if kind == "bool" else like.dtype
-        return torch.zeros(shape, dtype=dtype, device=like.device)
-    return np.zeros(shape, dtype=np.bool_ if kind == "bool" else like.dtype)
-
-
-def _argwhere(x: ArrayT) -> list[list[int]]:
-    """Indices of the True entries, one list per entry (both backends)."""
-    if isinstance(x, torch.Tensor):
-        return [[int(i) for i in row] for row in torch.nonzero(x).tolist()]
-    return [[int(i) for i in row] for row in np.argwhere(x).tolist()]
-
-
-def _batch_rows(B: int, T: int, like: ArrayT) -> ArrayT:
-    """``[B, T]`` index array whose row b is all b."""
-    if isinstance(like, torch.Tensor):
-        return torch.arange(B, device=like.device)[:, None].expand(B, T)
-    return np.broadcast_to(np.arange(B)[:, None], (B, T))
-
-
-def _index(actions: ArrayT) -> ArrayT:
-    """Action ids as an index array (int64 for torch, intp for numpy)."""
-    if isinstance(actions, torch.Tensor):
-        return actions.long()
-    return actions.astype(np.intp, copy=False)
-
-
-def _amax_last(x: ArrayT) -> ArrayT:
-    if isinstance(x, torch.Tensor):
-        return torch.amax(x, dim=-1)
-    return np.amax(x, axis=-1)
-
-
-def _sigmoid(x: ArrayT) -> ArrayT:
-    if isinstance(x, torch.Tensor):
-        return torch.sigmoid(x)
-    return 1.0 / (1.0 + np.exp(-x))
-
-
-def _take_last(x: ArrayT, idx: ArrayT) -> ArrayT:
-    """``x[b, t, idx[b, t]]`` for ``x`` ``[B, T, A]`` and ``idx`` ``[B, T]``."""
-    if isinstance(x, torch.Tensor):
-        return torch.gather(x, -1, idx[..., None])[..., 0]
-    return np.take_along_axis(x, idx[..., None], axis=-1)[..., 0]
-
-
-def _mask(mask: AnyArray | None, like: ArrayT, bt: tuple[int, int]) -> ArrayT | None:
-    """The validated ``[B, T]`` boolean mask in ``like``'s backend, or ``None``."""
+def _mask(mask: np.ndarray | None, bt: tuple[int, int]) -> np.ndarray | None:
+    """The validated ``[B, T]`` boolean mask, or ``None``."""
     if mask is None:
         return None
     _check_array("mask", mask)
     if _shape(mask) != bt:
         raise ValueError(f"mask must have shape [B, T] = {bt}, got {_shape(mask)}")
-    if not _is_bool(mask):
+    if mask.dtype != np.bool_:
         raise ValueError(f"mask must be boolean (True = valid step), got dtype {mask.dtype}")
-    return _like(mask, like)
+    return mask
 
 
-def _check_action_range(actions: ArrayT, num_actions: int, valid: ArrayT | None) -> None:
+def _check_action_range(actions: np.ndarray, num_actions: int, valid: np.ndarray | None) -> None:
     """``ValueError`` naming the first valid step whose action id is outside [0, num_actions)."""
     bad = (actions < 0) | (actions >= num_actions)
     if valid is not None:
         bad = bad & valid
     if bool(bad.any()):
-        b, t = _argwhere(bad)[0]
+        b, t = (int(i) for i in np.argwhere(bad)[0])
         raise ValueError(
             f"action ids must lie in [0, {num_actions - 1}] (num_actions={num_actions}), "
             f"got {int(actions[b, t])} at episode {b}, step {t}"
         )
 
 
-def _check_discrete_actions(actions: AnyArray) -> None:
+def _check_discrete_actions(actions: np.ndarray) -> None:
     _check_ndim("actions", actions, "[B, T] (integer action ids)", actions.ndim == 2)
-    if _is_float(actions):
+    if np.issubdtype(actions.dtype, np.floating):
         raise ValueError(
             "actions are floating point; unused-action coverage is only defined for discrete "
             "action sets (integer action ids). For continuous actions use "
             "unused_action_off_reference_continuous (unused-action mode 'off_reference')."
         )
-    if not _is_int(actions):
+    if not np.issubdtype(actions.dtype, np.integer):
         raise ValueError(f"actions must be integer action ids, got dtype {actions.dtype}")
 
 
 # --------------------------------------------------------------------------------------------
-# Deviation penalty (§III.B, §III.C, §VI.D)
+# Deviation penalty (§III.B, §III.C, §VI.D) -- numpy
 # --------------------------------------------------------------------------------------------
 
 
 def deviation_per_step(
-    states: ArrayT,
-    reference: AnyArray,
+    states: np.ndarray,
+    reference: np.ndarray,
     *,
     norm: Norm = "squared",
     threshold: float | None = None,
-    mask: AnyArray | None = None,
-) -> ArrayT:
+    mask: np.ndarray | None = None,
+) -> np.ndarray:
     r"""Per-step deviation d_t of the actual from the reference trajectory (§III.B, §VI.D).
 
     ``norm="squared"`` gives the paper's deviation penalty P_deviation = ||τ_optimal − τ_actual||²
@@ -301,9 +201,7 @@ def deviation_per_step(
         mask: ``[B, T]`` bool, True on valid steps; invalid steps give 0.
 
     Returns:
-        d, ``[B, T]``, floating point: the dtype of ``states`` if floating, else float64 (numpy)
-        or torch's default dtype. Differentiable w.r.t. ``states`` (the L2 norm has gradient 0,
-        not NaN, where s_t = s*_t).
+        d, ``[B, T]``, in the dtype of ``states`` if floating, else float64.
 
     Raises:
         ValueError: shapes differ, fewer than 3 dims, unknown ``norm``, negative threshold,
@@ -327,25 +225,25 @@ def deviation_per_step(
     _check_literal("norm", norm, get_args(Norm))
     h = None if threshold is None else _nonneg("threshold", threshold)
     B, T = _shape(states)[:2]
-    valid = _mask(mask, states, (B, T))
+    valid = _mask(mask, (B, T))
 
     s = _float(states)
-    s_ref = _float_like(reference, s)
+    s_ref = reference.astype(s.dtype, copy=False)
     n_features = math.prod(_shape(states)[2:])
     diff = (s - s_ref).reshape(B, T, n_features)
     sq = (diff * diff).sum(-1)
-    l2 = _safe_sqrt(sq)
+    l2 = np.sqrt(sq)
     d = sq if norm == "squared" else l2
     if h is not None:
-        d = _where(l2 > h, d, 0.0)
+        d = np.where(l2 > h, d, 0.0)
     if valid is not None:
-        d = _where(valid, d, 0.0)
+        d = np.where(valid, d, 0.0)
     return d
 
 
 def episode_deviation(
-    per_step: ArrayT, *, reduce: Reduce = "sum", mask: AnyArray | None = None
-) -> ArrayT:
+    per_step: np.ndarray, *, reduce: Reduce = "sum", mask: np.ndarray | None = None
+) -> np.ndarray:
     r"""Episode deviation penalty P_dev = Σ_t d_t (§III.B) or its mean over valid steps (§VI.C).
 
     Args:
@@ -373,31 +271,31 @@ def episode_deviation(
     _check_ndim("per_step", per_step, "[B, T]", per_step.ndim == 2)
     _check_literal("reduce", reduce, get_args(Reduce))
     B, T = _shape(per_step)
-    valid = _mask(mask, per_step, (B, T))
+    valid = _mask(mask, (B, T))
     x = _float(per_step)
     if valid is not None:
-        x = _where(valid, x, 0.0)
+        x = np.where(valid, x, 0.0)
     total = x.sum(-1)
     if reduce == "sum":
         return total
     if valid is None:
         return total / max(T, 1)
-    count = _float_like(valid.sum(-1), total)
-    return total / _where(count > 0, count, 1.0)
+    count = valid.sum(-1).astype(total.dtype, copy=False)
+    return total / np.where(count > 0, count, 1.0)
 
 
 # --------------------------------------------------------------------------------------------
-# Unused-action penalty (§III.B, §III.D, §VI.D)
+# Unused-action penalty (§III.B, §III.D, §VI.D) -- numpy
 # --------------------------------------------------------------------------------------------
 
 
 def unused_action_coverage(
-    actions: ArrayT,
+    actions: np.ndarray,
     num_actions: int,
     *,
     c_unused: float,
-    mask: AnyArray | None = None,
-) -> ArrayT:
+    mask: np.ndarray | None = None,
+) -> np.ndarray:
     r"""Coverage form of the unused-action penalty: C_unused × #actions never taken (§III.D).
 
     This is the reading of P_unused(τ_c) = Unused(τ_c) × C_unused (§III.B) that the numerical
@@ -414,8 +312,8 @@ def unused_action_coverage(
             action ids of invalid (padding) steps are not checked.
 
     Returns:
-        P_unused, ``[B]``: float64 (numpy) or torch's default dtype on ``actions``' device.
-        An episode with no valid step has all ``num_actions`` actions unused.
+        P_unused, ``[B]``, float64. An episode with no valid step has all ``num_actions``
+        actions unused.
 
     Raises:
         ValueError: floating-point actions (coverage is undefined for continuous action
@@ -437,12 +335,12 @@ def unused_action_coverage(
         raise ValueError(f"num_actions must be an integer >= 1, got {num_actions!r}")
     c = _nonneg("c_unused", c_unused)
     B, T = _shape(actions)
-    valid = _mask(mask, actions, (B, T))
+    valid = _mask(mask, (B, T))
     _check_action_range(actions, int(num_actions), valid)
 
-    rows = _batch_rows(B, T, actions)
-    a = _index(actions)
-    used = _zeros((B, int(num_actions)), actions, "bool")
+    rows = np.broadcast_to(np.arange(B)[:, None], (B, T))
+    a = actions.astype(np.intp, copy=False)
+    used = np.zeros((B, int(num_actions)), dtype=np.bool_)
     # Scatter "taken" flags; only valid steps, so padding ids never count as taken.
     if valid is None:
         used[rows, a] = True
@@ -453,12 +351,12 @@ def unused_action_coverage(
 
 
 def unused_action_off_reference_discrete(
-    actions: ArrayT,
-    optimal_mask: AnyArray,
+    actions: np.ndarray,
+    optimal_mask: np.ndarray,
     *,
     c_unused: float,
-    mask: AnyArray | None = None,
-) -> ArrayT:
+    mask: np.ndarray | None = None,
+) -> np.ndarray:
     r"""Per-step unused-action penalty C_unused · 1(a_t ∉ A*_t), discrete actions (§VI.D).
 
     A*_t is the set of optimal actions at s_t (on the grid maze: the moves that keep a shortest
@@ -473,7 +371,7 @@ def unused_action_off_reference_discrete(
             are not checked.
 
     Returns:
-        u, ``[B, T]``: float64 (numpy) or torch's default dtype on ``actions``' device.
+        u, ``[B, T]``, float64.
 
     Raises:
         ValueError: shapes disagree, floating-point or non-integer actions, a non-boolean
@@ -488,55 +386,54 @@ def unused_action_off_reference_discrete(
     _check_array("actions", actions)
     _check_array("optimal_mask", optimal_mask)
     _check_discrete_actions(actions)
-    opt = _like(optimal_mask, actions)
+    opt = optimal_mask
     _check_ndim("optimal_mask", opt, "[B, T, A]", opt.ndim == 3)
     if _shape(opt)[:2] != _shape(actions):
         raise ValueError(
             "optimal_mask must have shape [B, T, A] with [B, T] = actions.shape, "
             f"got optimal_mask {_shape(opt)} and actions {_shape(actions)}"
         )
-    if not _is_bool(opt):
+    if opt.dtype != np.bool_:
         raise ValueError(f"optimal_mask must be boolean, got dtype {opt.dtype}")
     c = _nonneg("c_unused", c_unused)
     B, T = _shape(actions)
     n_act = _shape(opt)[2]
-    valid = _mask(mask, actions, (B, T))
+    valid = _mask(mask, (B, T))
     _check_action_range(actions, n_act, valid)
     if n_act == 0:  # then no step is valid (else the range check above would have failed)
-        return _float(_zeros((B, T), actions, "bool"))
+        return np.zeros((B, T))
 
-    a = _index(actions)
+    a = actions.astype(np.intp, copy=False)
     if valid is not None:
-        a = _where(valid, a, 0)  # padding may hold any id; it is masked out below
-    off = ~_take_last(opt, a)
+        a = np.where(valid, a, 0)  # padding may hold any id; it is masked out below
+    off = ~np.take_along_axis(opt, a[..., None], axis=-1)[..., 0]
     if valid is not None:
         off = off & valid
-    return _float(off) * c
+    return off.astype(np.float64) * c
 
 
 def _check_off_reference_continuous(
-    actions: AnyArray, reference_actions: AnyArray, c_unused: float, tol: float
+    actions: _Shaped, reference_actions: _Shaped, c_unused: float, tol: float
 ) -> tuple[float, float]:
-    """The shared argument checks of the continuous off-reference terms; returns (C, tol)."""
-    _check_array("actions", actions)
-    _check_array("reference_actions", reference_actions)
+    """The shared shape and scalar checks of the continuous off-reference terms (C, tol)."""
     _check_same_shape("actions", actions, "reference_actions", reference_actions)
     _check_ndim("actions", actions, "[B, T, D...] (at least 3 dims)", actions.ndim >= 3)
     return _nonneg("c_unused", c_unused), _nonneg("tol", tol)
 
 
 def unused_action_off_reference_continuous(
-    actions: ArrayT,
-    reference_actions: AnyArray,
+    actions: np.ndarray,
+    reference_actions: np.ndarray,
     *,
     c_unused: float,
     tol: float,
-    mask: AnyArray | None = None,
-) -> ArrayT:
+    mask: np.ndarray | None = None,
+) -> np.ndarray:
     r"""Per-step unused-action penalty for continuous actions: C_unused · 1(||a_t − a*_t||_∞ > tol).
 
     The continuous reading of "a_t ∉ A*" (§VI.D): A*_t is the tol-box around the reference
-    action a*_t.
+    action a*_t. :func:`smooth_unused_action_off_reference_continuous` is its differentiable
+    surrogate.
 
     Args:
         actions: a_t, ``[B, T, D...]`` (trailing dims flattened).
@@ -546,8 +443,7 @@ def unused_action_off_reference_continuous(
         mask: ``[B, T]`` bool, True on valid steps; invalid steps give 0.
 
     Returns:
-        u, ``[B, T]``, in the floating dtype of ``actions`` (float64 / torch default if integer).
-        Not differentiable (an indicator).
+        u, ``[B, T]``, in the floating dtype of ``actions`` (float64 if integer).
 
     Raises:
         ValueError: shapes differ, fewer than 3 dims, negative ``c_unused`` or ``tol``, or a
@@ -560,249 +456,39 @@ def unused_action_off_reference_continuous(
         >>> unused_action_off_reference_continuous(a, a_ref, c_unused=1.0, tol=0.1).tolist()
         [[1.0, 0.0]]
     """
+    _check_array("actions", actions)
+    _check_array("reference_actions", reference_actions)
     c, eps = _check_off_reference_continuous(actions, reference_actions, c_unused, tol)
     B, T = _shape(actions)[:2]
-    valid = _mask(mask, actions, (B, T))
+    valid = _mask(mask, (B, T))
 
     a = _float(actions)
-    a_ref = _float_like(reference_actions, a)
+    a_ref = reference_actions.astype(a.dtype, copy=False)
     n_dims = math.prod(_shape(actions)[2:])
     if n_dims == 0:
-        return _zeros((B, T), a)
-    dist = _amax_last(abs(a - a_ref).reshape(B, T, n_dims))
+        return np.zeros((B, T), dtype=a.dtype)
+    dist = np.amax(abs(a - a_ref).reshape(B, T, n_dims), axis=-1)
     off = dist > eps
     if valid is not None:
         off = off & valid
-    return _float_like(off, a) * c
-
-
-def smooth_unused_action_off_reference_continuous(
-    actions: ArrayT,
-    reference_actions: AnyArray,
-    *,
-    c_unused: float,
-    tol: float,
-    temperature: float,
-) -> ArrayT:
-    r"""A differentiable surrogate of :func:`unused_action_off_reference_continuous`:
-    ``C_unused · σ((||a_t − a*_t||_∞ − tol) / κ)`` per step, κ = ``temperature`` > 0.
-
-    It tends to the indicator as κ → 0 (0.5 · C_unused exactly on the box's edge). Its gradient
-    moves a_t's farthest coordinate towards a*_t; far outside the box it flattens, as the
-    indicator does. Diffusion Policy's auxiliary term on the denoised chunk (§VI.C, DESIGN.md).
-
-    Args:
-        actions: a_t, ``[B, T, D...]`` (trailing dims flattened); gradients flow through it.
-        reference_actions: a*_t, same shape.
-        c_unused: C_unused >= 0.
-        tol: the box half-width, >= 0.
-        temperature: κ > 0, in action units.
-
-    Returns:
-        ``[B, T]`` in the floating dtype of ``actions``.
-
-    Example:
-        >>> import numpy as np
-        >>> a = np.array([[[0.0, 0.1]]])
-        >>> smooth_unused_action_off_reference_continuous(
-        ...     a, np.zeros((1, 1, 2)), c_unused=2.0, tol=0.1, temperature=0.05).tolist()
-        [[1.0]]
-    """
-    c, eps = _check_off_reference_continuous(actions, reference_actions, c_unused, tol)
-    if not temperature > 0:
-        raise ValueError(f"temperature must be > 0, got {temperature}")
-    B, T = _shape(actions)[:2]
-    a = _float(actions)
-    a_ref = _float_like(reference_actions, a)
-    dist = _amax_last(abs(a - a_ref).reshape(B, T, -1))
-    return _sigmoid((dist - eps) / temperature) * c
-
-
-def expected_unused_action_off_reference(
-    action_probs: ArrayT, optimal_mask: AnyArray, *, c_unused: float
-) -> ArrayT:
-    r"""Expected off-reference unused-action penalty under π: E_{a∼π(·|s)}[C_unused · 1(a ∉ A*_s)].
-
-    The §VI.D per-step term averaged over the policy's own action distribution instead of the
-    action that was taken: ``C_unused · Σ_a π(a|s) · 1(a ∉ A*_s)``. It is the part of P_total
-    that a discrete policy can change at state s, so it is what the §VI.E policy objective
-    ``J_π = E[α log π − Q + P_total]`` adds for SAC (the deviation term depends on the next
-    state only and is constant with respect to π(·|s)). Differentiable w.r.t. ``action_probs``.
-
-    Args:
-        action_probs: π(a|s), ``[..., A]`` (rows sum to 1; not checked, so logits-free callers
-            may also pass unnormalised weights).
-        optimal_mask: A*_s, ``[..., A]`` bool, True for the optimal actions at s.
-        c_unused: C_unused >= 0.
-
-    Returns:
-        ``[...]``: the expected penalty per state, in the floating dtype of ``action_probs``.
-
-    Raises:
-        ValueError: shapes differ, 0-d inputs, a non-boolean ``optimal_mask``, or
-            ``c_unused`` < 0.
-
-    Example:
-        Three actions, A*_s = {0}; π puts 0.5 on the optimal action:
-
-        >>> import numpy as np
-        >>> probs = np.array([[0.5, 0.25, 0.25]])
-        >>> a_star = np.array([[True, False, False]])
-        >>> expected_unused_action_off_reference(probs, a_star, c_unused=2.0).tolist()
-        [1.0]
-    """
-    _check_array("action_probs", action_probs)
-    _check_array("optimal_mask", optimal_mask)
-    _check_same_shape("action_probs", action_probs, "optimal_mask", optimal_mask)
-    _check_ndim("action_probs", action_probs, "[..., A] (at least 1 dim)", action_probs.ndim >= 1)
-    opt = _like(optimal_mask, action_probs)
-    if not _is_bool(opt):
-        raise ValueError(f"optimal_mask must be boolean, got dtype {opt.dtype}")
-    c = _nonneg("c_unused", c_unused)
-    probs = _float(action_probs)
-    off = _float_like(~opt, probs)
-    return (probs * off).sum(-1) * c
+    return off.astype(a.dtype) * c
 
 
 # --------------------------------------------------------------------------------------------
-# Combination (§III.B, §III.C) and reward shaping (§III.B objective)
+# Per-step shares (§III.B–C) and reward shaping (§III.B objective) -- numpy
 # --------------------------------------------------------------------------------------------
 
 
-def direction_penalty(
-    p_dev: ArrayT, p_unused: AnyArray, *, omega_dev: float, omega_unused: float
-) -> ArrayT:
-    r"""Combined penalty of one direction: P_D = ω_dev · P_D^dev + ω_unused · P_D^unused (§III.B).
-
-    Args:
-        p_dev: P_D^dev, any shape (``[B]`` per episode or ``[B, T]`` per step).
-        p_unused: P_D^unused, same shape.
-        omega_dev: ω_dev >= 0 (paper default 0.7, §V).
-        omega_unused: ω_unused >= 0 (paper default 0.3, §V).
-
-    Returns:
-        P_D, the shape of ``p_dev``, in its floating dtype.
-
-    Raises:
-        ValueError: shapes differ or a weight is negative.
-
-    Example:
-        The paper's combined penalty (§III.D):
-
-        >>> import numpy as np
-        >>> direction_penalty(np.array([3.0]), np.array([10.0]), omega_dev=0.7, omega_unused=0.3)
-        array([5.1])
-    """
-    _check_array("p_dev", p_dev)
-    _check_array("p_unused", p_unused)
-    _check_same_shape("p_dev", p_dev, "p_unused", p_unused)
-    w_dev = _nonneg("omega_dev", omega_dev)
-    w_unused = _nonneg("omega_unused", omega_unused)
-    dev = _float(p_dev)
-    return w_dev * dev + w_unused * _float_like(p_unused, dev)
-
-
-def _direction_weights(
-    p: ArrayT, is_reverse: AnyArray, omega_f: float, omega_r: float, name: str
-) -> ArrayT:
-    """ω_F · p on forward episodes, ω_R · p on reverse ones (``is_reverse`` broadcast over T)."""
-    _check_array("is_reverse", is_reverse)
-    _check_ndim(name, p, "[B] or [B, T]", p.ndim in (1, 2))
-    B = _shape(p)[0]
-    if _shape(is_reverse) != (B,):
-        raise ValueError(
-            f"is_reverse must have shape [B] = ({B},) to match {name} {_shape(p)}, "
-            f"got {_shape(is_reverse)}"
-        )
-    if not _is_bool(is_reverse):
-        raise ValueError(f"is_reverse must be boolean, got dtype {is_reverse.dtype}")
-    w_f = _nonneg("omega_f", omega_f)
-    w_r = _nonneg("omega_r", omega_r)
-    rev = _like(is_reverse, p)
-    if p.ndim == 2:
-        rev = rev[:, None]
-    return _where(rev, w_r * p, w_f * p)
-
-
-def bidirectional_total(
-    p_direction: ArrayT, is_reverse: AnyArray, *, omega_f: float, omega_r: float
-) -> ArrayT:
-    r"""Bidirectional weighting, per episode: ω_F · P_F for forward, ω_R · P_R for reverse (§III.C).
-
-    P_total(τ) = ω_F · (P_F + P_unused,F) + ω_R · (P_R + P_unused,R) (§III.C) for a batch in
-    which each episode has one direction: an episode contributes only to the term of its own
-    direction, so its share of P_total is its own direction's penalty times that direction's
-    weight. Summing the result over the batch gives the batch's P_total.
-
-    Args:
-        p_direction: P_D of each episode (from :func:`direction_penalty`), ``[B]`` or
-            ``[B, T]``.
-        is_reverse: ``[B]`` bool, True for reverse-curriculum episodes; broadcast over T.
-        omega_f: ω_F >= 0.
-        omega_r: ω_R >= 0.
-
-    Returns:
-        The weighted penalty, the shape of ``p_direction``, in its floating dtype.
-
-    Raises:
-        ValueError: ``p_direction`` is not 1-D/2-D, ``is_reverse`` is not ``[B]`` bool,
-            or a weight is negative.
-
-    Example:
-        >>> import numpy as np
-        >>> p = np.array([5.1, 2.0])
-        >>> bidirectional_total(p, np.array([False, True]), omega_f=1.0, omega_r=0.5).tolist()
-        [5.1, 1.0]
-    """
-    _check_array("p_direction", p_direction)
-    return _direction_weights(_float(p_direction), is_reverse, omega_f, omega_r, "p_direction")
-
-
-def total_penalty(
-    p_forward: ArrayT, p_reverse: AnyArray, *, omega_f: float, omega_r: float
-) -> ArrayT:
-    r"""The paper's P_total = ω_F · P_F + ω_R · P_R, literally (§III.C, §VI.D).
-
-    Use this when both directions' penalties are known for the same item (e.g. summed over
-    the forward and over the reverse episodes of a batch); for a batch of single-direction
-    episodes use :func:`bidirectional_total`.
-
-    Args:
-        p_forward: P_F = ω_dev · P_F^dev + ω_unused · P_F^unused, any shape.
-        p_reverse: P_R, same shape.
-        omega_f: ω_F >= 0.
-        omega_r: ω_R >= 0.
-
-    Returns:
-        P_total, the shape of ``p_forward``, in its floating dtype.
-
-    Raises:
-        ValueError: shapes differ or a weight is negative.
-
-    Example:
-        >>> import numpy as np
-        >>> total_penalty(np.array(5.1), np.array(2.0), omega_f=0.5, omega_r=0.5).item()
-        3.55
-    """
-    _check_array("p_forward", p_forward)
-    _check_array("p_reverse", p_reverse)
-    _check_same_shape("p_forward", p_forward, "p_reverse", p_reverse)
-    w_f = _nonneg("omega_f", omega_f)
-    w_r = _nonneg("omega_r", omega_r)
-    fwd = _float(p_forward)
-    return w_f * fwd + w_r * _float_like(p_reverse, fwd)
-
-
-def _valid_steps(lengths_or_mask: AnyArray, like: ArrayT, bt: tuple[int, int]) -> ArrayT:
+def _valid_steps(lengths_or_mask: np.ndarray, bt: tuple[int, int]) -> np.ndarray:
     """``[B, T]`` bool valid-step mask from episode lengths ``[B]`` or a ``[B, T]`` mask."""
     _check_array("lengths_or_mask", lengths_or_mask)
-    x = _like(lengths_or_mask, like)
+    x = lengths_or_mask
     B, T = bt
-    if _is_bool(x):
+    if x.dtype == np.bool_:
         if _shape(x) != bt:
             raise ValueError(f"lengths_or_mask as a mask must have shape {bt}, got {_shape(x)}")
         return x
-    if not _is_int(x):
+    if not np.issubdtype(x.dtype, np.integer):
         raise ValueError(
             "lengths_or_mask must be integer episode lengths [B] or a boolean mask [B, T], "
             f"got dtype {x.dtype}"
@@ -811,23 +497,37 @@ def _valid_steps(lengths_or_mask: AnyArray, like: ArrayT, bt: tuple[int, int]) -
         raise ValueError(f"lengths_or_mask as lengths must have shape ({B},), got {_shape(x)}")
     if bool(((x < 0) | (x > T)).any()):
         raise ValueError(f"episode lengths must lie in [0, T={T}], got {x.tolist()}")
-    return _arange(T, x)[None, :] < x[:, None]
+    return np.arange(T)[None, :] < x[:, None]
+
+
+def _check_is_reverse(
+    is_reverse: _Shaped, is_bool: bool, B: int, name: str, of_shape: tuple[int, ...]
+) -> None:
+    """``is_reverse`` is ``[B]`` (B of the array ``name``) and boolean (``is_bool``)."""
+    if _shape(is_reverse) != (B,):
+        raise ValueError(
+            f"is_reverse must have shape [B] = ({B},) to match {name} {of_shape}, "
+            f"got {_shape(is_reverse)}"
+        )
+    if not is_bool:
+        raise ValueError(f"is_reverse must be boolean, got dtype {is_reverse.dtype}")
 
 
 def per_step_shares(
-    dev_per_step: ArrayT,
-    unused_per_step: AnyArray | None,
-    coverage_per_episode: AnyArray | None,
-    is_reverse: AnyArray,
-    lengths_or_mask: AnyArray,
+    dev_per_step: np.ndarray,
+    unused_per_step: np.ndarray | None,
+    coverage_per_episode: np.ndarray | None,
+    is_reverse: np.ndarray,
+    lengths_or_mask: np.ndarray,
     *,
     omega_dev: float,
     omega_unused: float,
     omega_f: float,
     omega_r: float,
     dev_reduce: Reduce = "sum",
-) -> ArrayT:
-    r"""Per-step penalty shares p_t with Σ_t p_t = the episode's P_total (§III.B–C; README Method).
+) -> np.ndarray:
+    r"""Per-step penalty shares p_t with Σ_t p_t = the episode's P_total (§III.B–C;
+    docs/method.md, "Per-step shares and the adjusted reward").
 
     The §III.B objective subtracts ρ · P(τ_c) inside Σ_t; to shape rewards step by step the
     episode penalty is split into per-step shares. For an episode of direction D ∈ {F, R}::
@@ -837,7 +537,8 @@ def per_step_shares(
     where d_t is the per-step deviation (divided by the number of valid steps n when
     ``dev_reduce="mean"``), u_t the per-step off-reference unused-action penalty, C the
     episode-level coverage penalty and t_last the episode's last valid step. Hence
-    Σ_t p_t = ω_D · (ω_dev · P_D^dev + ω_unused · P_D^unused). Invalid steps get 0.
+    Σ_t p_t = ω_D · (ω_dev · P_D^dev + ω_unused · P_D^unused), the episode's share of
+    P_total = ω_F · P_F + ω_R · P_R (§III.C; an episode has one direction). Invalid steps get 0.
 
     Args:
         dev_per_step: d_t, ``[B, T]`` (from :func:`deviation_per_step`).
@@ -880,17 +581,17 @@ def per_step_shares(
     w_unused = _nonneg("omega_unused", omega_unused)
     B, T = _shape(dev_per_step)
     dev = _float(dev_per_step)
-    valid = _valid_steps(lengths_or_mask, dev, (B, T))
+    valid = _valid_steps(lengths_or_mask, (B, T))
 
-    dev = _where(valid, dev, 0.0)
+    dev = np.where(valid, dev, 0.0)
     if dev_reduce == "mean":
-        count = _float_like(valid.sum(-1), dev)
-        dev = dev / _where(count > 0, count, 1.0)[:, None]
-    unused = _zeros((B, T), dev)
+        count = valid.sum(-1).astype(dev.dtype, copy=False)
+        dev = dev / np.where(count > 0, count, 1.0)[:, None]
+    unused = np.zeros((B, T), dtype=dev.dtype)
     if unused_per_step is not None:
         _check_array("unused_per_step", unused_per_step)
         _check_same_shape("unused_per_step", unused_per_step, "dev_per_step", dev_per_step)
-        unused = _where(valid, _float_like(unused_per_step, dev), 0.0)
+        unused = np.where(valid, unused_per_step.astype(dev.dtype, copy=False), 0.0)
     if coverage_per_episode is not None:
         _check_array("coverage_per_episode", coverage_per_episode)
         if _shape(coverage_per_episode) != (B,):
@@ -898,25 +599,31 @@ def per_step_shares(
                 f"coverage_per_episode must have shape [B] = ({B},), "
                 f"got {_shape(coverage_per_episode)}"
             )
-        cov = _float_like(coverage_per_episode, dev)
+        cov = coverage_per_episode.astype(dev.dtype, copy=False)
         has_valid = valid.any(-1)
         lost = (~has_valid) & (cov != 0)
         if bool(lost.any()):
             raise ValueError(
                 "coverage_per_episode is non-zero for episode(s) without valid steps "
-                f"{[i[0] for i in _argwhere(lost)]}: there is no last step to put it on"
+                f"{np.flatnonzero(lost).tolist()}: there is no last step to put it on"
             )
         if T > 0:
-            t_idx = _arange(T, dev)[None, :]
-            last = _amax_last(_where(valid, t_idx, -1))  # -1: no valid step
+            t_idx = np.arange(T)[None, :]
+            last = np.amax(np.where(valid, t_idx, -1), axis=-1)  # -1: no valid step
             on_last = (t_idx == last[:, None]) & valid
-            unused = unused + _where(on_last, cov[:, None], 0.0)
+            unused = unused + np.where(on_last, cov[:, None], 0.0)
 
     per_step = w_dev * dev + w_unused * unused
-    return _direction_weights(per_step, is_reverse, omega_f, omega_r, "dev_per_step")
+    _check_array("is_reverse", is_reverse)
+    _check_is_reverse(is_reverse, is_reverse.dtype == np.bool_, B, "dev_per_step", _shape(per_step))
+    w_f = _nonneg("omega_f", omega_f)
+    w_r = _nonneg("omega_r", omega_r)
+    return np.where(is_reverse[:, None], w_r * per_step, w_f * per_step)
 
 
-def adjusted_rewards(rewards: ArrayT, per_step_penalty: AnyArray, *, rho: float) -> ArrayT:
+def adjusted_rewards(
+    rewards: np.ndarray, per_step_penalty: np.ndarray, *, rho: float
+) -> np.ndarray:
     r"""Shaped rewards r'_t = r_t − ρ · p_t (§III.B objective, §IV "Adjusted Reward").
 
     Args:
@@ -940,22 +647,22 @@ def adjusted_rewards(rewards: ArrayT, per_step_penalty: AnyArray, *, rho: float)
     _check_same_shape("rewards", rewards, "per_step_penalty", per_step_penalty)
     r_rho = _nonneg("rho", rho)
     r = _float(rewards)
-    return r - r_rho * _float_like(per_step_penalty, r)
+    return r - r_rho * per_step_penalty.astype(r.dtype, copy=False)
 
 
 # --------------------------------------------------------------------------------------------
-# One step at a time: the same equations for code that sees a single transition (an env wrapper
-# or an EnvRunner piece). The batched functions validate shapes and dispatch backends on every
-# call, which costs ~0.4 ms per step on [1, 1] arrays -- more than a grid-maze step itself
+# One step at a time -- numpy and Python floats. The same equations for code that sees a single
+# transition (the env wrapper, through penalty_inputs.step_share). The batched functions validate
+# shapes on every call, which on [1, 1] arrays costs more than a grid-maze step itself
 # (scripts/bench_penalties.py). These take plain floats and 1-D vectors, and their weights come
-# from any `StepWeights` object, checked once: `StepPenaltyWeights` here, or the experiment's
-# `bidirpen_ray.specs.PenaltySpec` (checked by the schema). tests/unit/test_penalties.py holds
-# them equal to the batched functions.
+# from any `StepWeights` object, checked once: the experiment's `bidirpen_ray.specs.PenaltySpec`
+# (checked by the schema). tests/unit/test_penalties.py holds them equal to the batched ones.
 # --------------------------------------------------------------------------------------------
 
 
 class StepWeights(Protocol):
-    """The weights :func:`step_penalty` reads (ω_dev, ω_unused, ω_F, ω_R, C_unused), all >= 0."""
+    """The weights :func:`step_penalty` reads (ω_dev, ω_unused, ω_F, ω_R), all >= 0; the
+    experiment's :class:`~bidirpen_ray.specs.PenaltySpec` is one."""
 
     @property
     def omega_dev(self) -> float: ...
@@ -965,33 +672,6 @@ class StepWeights(Protocol):
     def omega_f(self) -> float: ...
     @property
     def omega_r(self) -> float: ...
-    @property
-    def c_unused(self) -> float: ...
-
-
-class StepPenaltyWeights:
-    """Validated weights for :func:`step_penalty` (ω_dev, ω_unused, ω_F, ω_R, C_unused).
-
-    Raises:
-        ValueError: any weight negative or not finite.
-    """
-
-    __slots__ = ("c_unused", "omega_dev", "omega_f", "omega_r", "omega_unused")
-
-    def __init__(
-        self,
-        *,
-        omega_dev: float,
-        omega_unused: float,
-        omega_f: float,
-        omega_r: float,
-        c_unused: float = 1.0,
-    ) -> None:
-        self.omega_dev = _nonneg("omega_dev", omega_dev)
-        self.omega_unused = _nonneg("omega_unused", omega_unused)
-        self.omega_f = _nonneg("omega_f", omega_f)
-        self.omega_r = _nonneg("omega_r", omega_r)
-        self.c_unused = _nonneg("c_unused", c_unused)
 
 
 def step_deviation(
@@ -1018,7 +698,13 @@ def step_deviation(
 
 
 def step_unused_off_reference(action: int, optimal_mask: np.ndarray, *, c_unused: float) -> float:
-    r"""u_t = C_unused · 1(a_t ∉ A*_t) of one step (§VI.D), discrete actions."""
+    r"""u_t = C_unused · 1(a_t ∉ A*_t) of one step (§VI.D), discrete actions.
+
+    Example:
+        >>> import numpy as np
+        >>> step_unused_off_reference(2, np.array([True, False, False]), c_unused=2.0)
+        2.0
+    """
     return 0.0 if bool(optimal_mask[int(action)]) else float(c_unused)
 
 
@@ -1057,8 +743,11 @@ def step_adjusted_reward(reward: float, step_penalty: float, *, rho: float) -> f
 def step_penalty(dev: float, unused: float, *, is_reverse: bool, weights: StepWeights) -> float:
     r"""p_t = ω_D · (ω_dev · d_t + ω_unused · u_t) of one step, D the episode's direction (§III.C).
 
+    :func:`per_step_shares` for ``B = T = 1``.
+
     Example:
-        >>> w = StepPenaltyWeights(omega_dev=0.7, omega_unused=0.3, omega_f=1.0, omega_r=0.5)
+        >>> from types import SimpleNamespace
+        >>> w = SimpleNamespace(omega_dev=0.7, omega_unused=0.3, omega_f=1.0, omega_r=0.5)
         >>> round(step_penalty(3.0, 10.0, is_reverse=False, weights=w), 12)
         5.1
     """
@@ -1067,103 +756,201 @@ def step_penalty(dev: float, unused: float, *, is_reverse: bool, weights: StepWe
 
 
 # --------------------------------------------------------------------------------------------
-# KL term β · KL(π_θ ‖ π_target) (§III.B objective, §VI.A "PPO + KL")
+# The learner's differentiable terms (§VI.E SAC policy term, §VI.C Diffusion Policy) -- torch
 # --------------------------------------------------------------------------------------------
 
 
-def _log_softmax(x: ArrayT) -> ArrayT:
+def _check_tensor(name: str, x: object) -> torch.Tensor:
+    """``x`` itself if a tensor; a numpy array as a tensor; else ``ValueError``."""
     if isinstance(x, torch.Tensor):
-        # As stable as torch.log_softmax, whose CPU kernel goes multi-threaded even for tiny
-        # inputs and was measured at ~6 ms per call on a 2-core machine (vs. 0.05 ms here).
-        return x - torch.logsumexp(x, dim=-1, keepdim=True)
-    m = np.max(x, axis=-1, keepdims=True)
-    m = np.where(np.isfinite(m), m, 0.0)
-    z = x - m
-    with np.errstate(divide="ignore"):
-        return z - np.log(np.sum(np.exp(z), axis=-1, keepdims=True))
+        return x
+    if isinstance(x, np.ndarray):
+        return torch.as_tensor(x)
+    raise ValueError(f"{name} must be a torch tensor or a numpy array, got {type(x).__name__}")
 
 
-def _exp(x: ArrayT) -> ArrayT:
-    if isinstance(x, torch.Tensor):
-        return torch.exp(x)
-    return np.exp(x)
+def _float_tensor(x: torch.Tensor) -> torch.Tensor:
+    """``x`` if floating point, else cast to torch's default dtype."""
+    return x if x.is_floating_point() else x.to(torch.get_default_dtype())
 
 
-def kl_categorical(logits_p: ArrayT, logits_q: AnyArray) -> ArrayT:
-    r"""KL(π ‖ π_target) = Σ_a π(a) (log π(a) − log π_target(a)) for categorical policies.
+def _on(x: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``x`` on ``like``'s device (the same tensor when it is there already)."""
+    return x if x.device == like.device else x.to(like.device)
 
-    The β · KL(π_θ(·|c_t) ‖ π_target(·|c_t)) term of the §III.B objective, computed from
-    logits with log_softmax (no overflow for large logits). Actions with π(a) = 0
-    (logit −inf, e.g. action masking) contribute 0; π(a) > 0 = π_target(a) gives +inf.
+
+def expected_unused_action_off_reference(
+    action_probs: TensorLike, optimal_mask: TensorLike, *, c_unused: float
+) -> torch.Tensor:
+    r"""Expected off-reference unused-action penalty under π: E_{a∼π(·|s)}[C_unused · 1(a ∉ A*_s)].
+
+    The §VI.D per-step term averaged over the policy's own action distribution instead of the
+    action that was taken: ``C_unused · Σ_a π(a|s) · 1(a ∉ A*_s)``. It is the part of P_total
+    that a discrete policy can change at state s, so it is what the §VI.E policy objective
+    ``J_π = E[α log π − Q + P_total]`` adds for SAC (the deviation term depends on the next
+    state only and is constant with respect to π(·|s); docs/method.md, "SAC").
 
     Args:
-        logits_p: logits of π_θ, ``[..., A]``.
-        logits_q: logits of π_target, same shape.
+        action_probs: π(a|s), ``[..., A]`` (rows sum to 1; not checked, so logits-free callers
+            may also pass unnormalised weights). Gradients flow through it.
+        optimal_mask: A*_s, ``[..., A]`` bool, True for the optimal actions at s.
+        c_unused: C_unused >= 0.
 
     Returns:
-        KL per row, ``[...]`` (the last dim summed), in the floating dtype of ``logits_p``;
-        differentiable w.r.t. both arguments for torch.
+        ``[...]``: the expected penalty per state, in the floating dtype of ``action_probs``
+        (torch's default dtype if it is not floating), on its device.
 
     Raises:
-        ValueError: shapes differ or the inputs are 0-d.
+        ValueError: shapes differ, 0-d inputs, a non-boolean ``optimal_mask``, or
+            ``c_unused`` < 0.
 
     Example:
-        >>> import numpy as np
-        >>> p, q = np.log(np.array([0.5, 0.5])), np.log(np.array([0.9, 0.1]))
-        >>> round(kl_categorical(p, q).item(), 6)  # 0.5·ln(0.5/0.9) + 0.5·ln(0.5/0.1)
-        0.510826
-    """
-    _check_array("logits_p", logits_p)
-    _check_array("logits_q", logits_q)
-    _check_same_shape("logits_p", logits_p, "logits_q", logits_q)
-    _check_ndim("logits_p", logits_p, "[..., A] (at least 1 dim)", logits_p.ndim >= 1)
-    lp = _float(logits_p)
-    log_p = _log_softmax(lp)
-    log_q = _log_softmax(_float_like(logits_q, lp))
-    p = _exp(log_p)
-    # Double where: 0 · (−inf) would be NaN in the value and in the gradient.
-    with np.errstate(invalid="ignore"):
-        diff = _where(p > 0, log_p - log_q, 0.0)
-    return (p * diff).sum(-1)
+        Three actions, A*_s = {0}; π puts 0.5 on the optimal action:
 
-
-def kl_diag_gaussian(
-    mean_p: ArrayT, log_std_p: AnyArray, mean_q: AnyArray, log_std_q: AnyArray
-) -> ArrayT:
-    r"""KL(N(μ_p, σ_p²) ‖ N(μ_q, σ_q²)) for diagonal Gaussians, summed over action dims.
-
-    The β · KL(π_θ ‖ π_target) term (§III.B) for continuous policies; per dimension
-    log σ_q − log σ_p + (σ_p² + (μ_p − μ_q)²) / (2 σ_q²) − 1/2, computed from log σ so the
-    variance ratio never over/underflows through σ itself.
-
-    Args:
-        mean_p: μ_p of π_θ, ``[..., D]``.
-        log_std_p: log σ_p, same shape.
-        mean_q: μ_q of π_target, same shape.
-        log_std_q: log σ_q, same shape.
-
-    Returns:
-        KL per row, ``[...]``, in the floating dtype of ``mean_p``.
-
-    Raises:
-        ValueError: shapes differ or the inputs are 0-d.
-
-    Example:
-        >>> import numpy as np
-        >>> z = np.zeros((1, 2))
-        >>> kl_diag_gaussian(z, z, np.ones((1, 2)), z).tolist()  # 2 dims × (1² / 2)
+        >>> import torch
+        >>> probs = torch.tensor([[0.5, 0.25, 0.25]])
+        >>> a_star = torch.tensor([[True, False, False]])
+        >>> expected_unused_action_off_reference(probs, a_star, c_unused=2.0).tolist()
         [1.0]
     """
-    names = ("mean_p", "log_std_p", "mean_q", "log_std_q")
-    args = (mean_p, log_std_p, mean_q, log_std_q)
-    for name, arg in zip(names, args, strict=True):
-        _check_array(name, arg)
-    for name, arg in zip(names[1:], args[1:], strict=True):
-        _check_same_shape("mean_p", mean_p, name, arg)
-    _check_ndim("mean_p", mean_p, "[..., D] (at least 1 dim)", mean_p.ndim >= 1)
-    mu_p = _float(mean_p)
-    ls_p, mu_q, ls_q = (_float_like(x, mu_p) for x in args[1:])
-    log_ratio = ls_p - ls_q
-    z = (mu_p - mu_q) * _exp(-ls_q)
-    per_dim = -log_ratio + 0.5 * (_exp(2.0 * log_ratio) + z * z) - 0.5
-    return per_dim.sum(-1)
+    action_probs = _check_tensor("action_probs", action_probs)
+    optimal_mask = _check_tensor("optimal_mask", optimal_mask)
+    _check_same_shape("action_probs", action_probs, "optimal_mask", optimal_mask)
+    _check_ndim("action_probs", action_probs, "[..., A] (at least 1 dim)", action_probs.ndim >= 1)
+    opt = _on(optimal_mask, action_probs)
+    if opt.dtype != torch.bool:
+        raise ValueError(f"optimal_mask must be boolean, got dtype {opt.dtype}")
+    c = _nonneg("c_unused", c_unused)
+    probs = _float_tensor(action_probs)
+    off = (~opt).to(probs.dtype)
+    return (probs * off).sum(-1) * c
+
+
+def direction_penalty(
+    p_dev: TensorLike, p_unused: TensorLike, *, omega_dev: float, omega_unused: float
+) -> torch.Tensor:
+    r"""Combined penalty of one direction: P_D = ω_dev · P_D^dev + ω_unused · P_D^unused (§III.B).
+
+    Args:
+        p_dev: P_D^dev, any shape (``[B]`` per episode or per state).
+        p_unused: P_D^unused, same shape.
+        omega_dev: ω_dev >= 0 (paper default 0.7, §V).
+        omega_unused: ω_unused >= 0 (paper default 0.3, §V).
+
+    Returns:
+        P_D, the shape of ``p_dev``, in its floating dtype, on its device.
+
+    Raises:
+        ValueError: shapes differ or a weight is negative.
+
+    Example:
+        The paper's combined penalty (§III.D):
+
+        >>> import torch
+        >>> p = direction_penalty(
+        ...     torch.tensor([3.0]), torch.tensor([10.0]), omega_dev=0.7, omega_unused=0.3)
+        >>> round(p.item(), 5)
+        5.1
+    """
+    p_dev = _check_tensor("p_dev", p_dev)
+    p_unused = _check_tensor("p_unused", p_unused)
+    _check_same_shape("p_dev", p_dev, "p_unused", p_unused)
+    w_dev = _nonneg("omega_dev", omega_dev)
+    w_unused = _nonneg("omega_unused", omega_unused)
+    dev = _float_tensor(p_dev)
+    return w_dev * dev + w_unused * _on(p_unused, dev).to(dev.dtype)
+
+
+def bidirectional_total(
+    p_direction: TensorLike, is_reverse: TensorLike, *, omega_f: float, omega_r: float
+) -> torch.Tensor:
+    r"""Bidirectional weighting, per episode: ω_F · P_F for forward, ω_R · P_R for reverse (§III.C).
+
+    P_total(τ) = ω_F · (P_F + P_unused,F) + ω_R · (P_R + P_unused,R) (§III.C) for a batch in
+    which each episode (or transition) has one direction: it contributes only to the term of its
+    own direction, so its share of P_total is its own direction's penalty times that direction's
+    weight. Summing the result over the batch gives the batch's P_total.
+    :func:`per_step_shares` applies the same weights to the sampled per-step shares.
+
+    Args:
+        p_direction: P_D of each episode (from :func:`direction_penalty`), ``[B]`` or
+            ``[B, T]``.
+        is_reverse: ``[B]`` bool, True for reverse-curriculum episodes; broadcast over T.
+        omega_f: ω_F >= 0.
+        omega_r: ω_R >= 0.
+
+    Returns:
+        The weighted penalty, the shape of ``p_direction``, in its floating dtype.
+
+    Raises:
+        ValueError: ``p_direction`` is not 1-D/2-D, ``is_reverse`` is not ``[B]`` bool,
+            or a weight is negative.
+
+    Example:
+        >>> import torch
+        >>> p = torch.tensor([5.0, 2.0])
+        >>> bidirectional_total(
+        ...     p, torch.tensor([False, True]), omega_f=1.0, omega_r=0.5).tolist()
+        [5.0, 1.0]
+    """
+    p = _float_tensor(_check_tensor("p_direction", p_direction))
+    is_reverse = _check_tensor("is_reverse", is_reverse)
+    _check_ndim("p_direction", p, "[B] or [B, T]", p.ndim in (1, 2))
+    _check_is_reverse(
+        is_reverse, is_reverse.dtype == torch.bool, _shape(p)[0], "p_direction", _shape(p)
+    )
+    w_f = _nonneg("omega_f", omega_f)
+    w_r = _nonneg("omega_r", omega_r)
+    rev = _on(is_reverse, p)
+    if p.ndim == 2:
+        rev = rev[:, None]
+    return torch.where(rev, w_r * p, w_f * p)
+
+
+def smooth_unused_action_off_reference_continuous(
+    actions: TensorLike,
+    reference_actions: TensorLike,
+    *,
+    c_unused: float,
+    tol: float,
+    temperature: float,
+) -> torch.Tensor:
+    r"""A differentiable surrogate of :func:`unused_action_off_reference_continuous`:
+    ``C_unused · σ((||a_t − a*_t||_∞ − tol) / κ)`` per step, κ = ``temperature`` > 0.
+
+    It tends to the indicator as κ → 0 (0.5 · C_unused exactly on the box's edge). Its gradient
+    moves a_t's farthest coordinate towards a*_t; far outside the box it flattens, as the
+    indicator does. Diffusion Policy's auxiliary term on the denoised chunk (§VI.C;
+    docs/method.md, "Diffusion Policy").
+
+    Args:
+        actions: a_t, ``[B, T, D...]`` (trailing dims flattened); gradients flow through it.
+        reference_actions: a*_t, same shape.
+        c_unused: C_unused >= 0.
+        tol: the box half-width, >= 0.
+        temperature: κ > 0, in action units.
+
+    Returns:
+        ``[B, T]`` in the floating dtype of ``actions``, on its device.
+
+    Raises:
+        ValueError: shapes differ, fewer than 3 dims, negative ``c_unused`` or ``tol``, or
+            ``temperature`` <= 0.
+
+    Example:
+        >>> import torch
+        >>> a = torch.tensor([[[0.0, 0.1]]])
+        >>> smooth_unused_action_off_reference_continuous(
+        ...     a, torch.zeros(1, 1, 2), c_unused=2.0, tol=0.1, temperature=0.05).tolist()
+        [[1.0]]
+    """
+    actions = _check_tensor("actions", actions)
+    reference_actions = _check_tensor("reference_actions", reference_actions)
+    c, eps = _check_off_reference_continuous(actions, reference_actions, c_unused, tol)
+    if not temperature > 0:
+        raise ValueError(f"temperature must be > 0, got {temperature}")
+    B, T = _shape(actions)[:2]
+    a = _float_tensor(actions)
+    a_ref = _on(reference_actions, a).to(a.dtype)
+    dist = torch.amax(abs(a - a_ref).reshape(B, T, -1), dim=-1)
+    return torch.sigmoid((dist - eps) / temperature) * c

@@ -1,6 +1,6 @@
 """The penalty's inputs, read from the env's infos, and p_t from them: one path (§III.B–D, §VI.D).
 
-The per-step penalty (README "Method")::
+The per-step penalty (docs/method.md, "Per-step shares and the adjusted reward")::
 
     p_t = ω_D · (ω_dev · d_t + ω_unused · u_t),   r'_t = r_t − ρ · p_t
 

@@ -1,10 +1,15 @@
-"""Benchmark the penalty core: batched functions vs. a plain loop, and the in-env shaping overhead.
+"""Benchmark the penalty core: batched functions vs. a plain loop, the per-step path, the env cost.
 
-Two measurements, each reported as a ratio taken in the same run (these machines are shared):
+Three measurements, each reported as a ratio or a time taken in the same run (these machines are
+shared):
 
-1. ``bidirpen_ray.penalties`` on a ``[B, T, F]`` batch (numpy and torch) against a plain-Python
-   loop computing the same per-step shares -- steps per second and the speed-up;
-2. grid-maze env steps per second with and without ``PenaltyRewardWrapper`` (random actions) --
+1. the batched ``bidirpen_ray.penalties`` functions (numpy: the learner connector's path) on a
+   ``[B, T, F]`` batch against a plain-Python loop computing the same per-step shares -- steps
+   per second and the speed-up;
+2. the env wrapper's per-step penalty path alone (``EpisodePenalty.step``: the step's inputs
+   from its infos and p_t by the one-step functions), replayed on recorded grid-maze steps, in
+   µs per step, once per unused-action mode;
+3. grid-maze env steps per second with and without ``PenaltyRewardWrapper`` (random actions) --
    the share of raw throughput that remains once every step computes its penalty.
 
 Usage:
@@ -19,46 +24,69 @@ import logging
 import platform
 import time
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypedDict
 
 import numpy as np
-import torch
 
 from bidirpen_ray import penalties
 from bidirpen_ray.config.schema import PenaltyConfig
-from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
+from bidirpen_ray.envs.penalty_wrapper import EpisodePenalty, PenaltyRewardWrapper
 from bidirpen_ray.envs.registry import make_env
+from bidirpen_ray.specs import PenaltySpec
 
 logger = logging.getLogger("bench_penalties")
 
-WEIGHTS = {"omega_dev": 0.7, "omega_unused": 0.3, "omega_f": 0.5, "omega_r": 0.5}
-# Built by the schema, which holds every default and range check.
-PENALTY = PenaltyConfig(
-    rho=0.01,
-    c_unused=1.0,
-    norm="l2",
-    threshold=None,
-    reduce="sum",
-    unused_mode="off_reference",
-    action_tolerance=0.1,
-    **WEIGHTS,
-).spec()
+ENV_ID = "GridMaze-8x8-v0"
 
 
-def batched_shares(states: Any, reference: Any, actions: Any, optimal: Any, is_rev: Any) -> Any:
+class Weights(TypedDict):
+    """The four weights of ``per_step_shares`` (and of the benchmarked penalty)."""
+
+    omega_dev: float
+    omega_unused: float
+    omega_f: float
+    omega_r: float
+
+
+WEIGHTS = Weights(omega_dev=0.7, omega_unused=0.3, omega_f=0.5, omega_r=0.5)
+
+
+def penalty_spec(unused_mode: str) -> PenaltySpec:
+    """The benchmarked penalty, built by the schema (which holds every default and range)."""
+    return PenaltyConfig(
+        rho=0.01,
+        c_unused=1.0,
+        norm="l2",
+        threshold=None,
+        reduce="sum",
+        unused_mode=unused_mode,
+        action_tolerance=0.1,
+        **WEIGHTS,
+    ).spec()
+
+
+PENALTY = penalty_spec("off_reference")
+
+
+def batched_shares(
+    states: np.ndarray,
+    reference: np.ndarray,
+    actions: np.ndarray,
+    optimal: np.ndarray,
+    is_rev: np.ndarray,
+) -> np.ndarray:
     dev = penalties.deviation_per_step(states, reference, norm="l2")
     unused = penalties.unused_action_off_reference_discrete(actions, optimal, c_unused=1.0)
-    lengths = states.shape[1]
-    lengths_arg = (
-        torch.full((states.shape[0],), lengths)
-        if isinstance(states, torch.Tensor)
-        else np.full(states.shape[0], lengths)
-    )
-    return penalties.per_step_shares(dev, unused, None, is_rev, lengths_arg, **WEIGHTS)
+    lengths = np.full(states.shape[0], states.shape[1])
+    return penalties.per_step_shares(dev, unused, None, is_rev, lengths, **WEIGHTS)
 
 
 def loop_shares(
-    states: np.ndarray, reference: np.ndarray, actions: np.ndarray, optimal: np.ndarray, is_rev: Any
+    states: np.ndarray,
+    reference: np.ndarray,
+    actions: np.ndarray,
+    optimal: np.ndarray,
+    is_rev: np.ndarray,
 ) -> list[list[float]]:
     out = []
     for b in range(states.shape[0]):
@@ -95,6 +123,45 @@ def env_rate(env: Any, n_steps: int, seed: int = 0) -> float:
     return n_steps / (time.perf_counter() - start)
 
 
+Episode = tuple[dict[str, Any], list[tuple[float, int, dict[str, Any], bool]]]
+
+
+def record_episodes(n_steps: int, seed: int = 0) -> list[Episode]:
+    """Random-action grid-maze episodes of ``n_steps`` steps in all: (reset info, steps)."""
+    env = make_env(ENV_ID)
+    rng = np.random.default_rng(seed)
+    episodes: list[Episode] = []
+    _, info = env.reset(seed=seed)
+    steps: list[tuple[float, int, dict[str, Any], bool]] = []
+    for _ in range(n_steps):
+        action = int(rng.integers(8))
+        _, reward, terminated, truncated, step_info = env.step(action)
+        ends = bool(terminated or truncated)
+        steps.append((float(reward), action, step_info, ends))
+        if ends:
+            episodes.append((info, steps))
+            _, info = env.reset()
+            steps = []
+    if steps:
+        episodes.append((info, steps))
+    return episodes
+
+
+def penalty_step_us(episodes: list[Episode], penalty: PenaltySpec, rounds: int = 3) -> float:
+    """µs per ``EpisodePenalty.step`` replayed over ``episodes`` (median of ``rounds``)."""
+    episode_penalty = EpisodePenalty(penalty, discrete=True)
+    n = sum(len(steps) for _, steps in episodes)
+    times = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for reset_info, steps in episodes:
+            episode_penalty.begin(reset_info)
+            for reward, action, info, ends in steps:
+                episode_penalty.step(reward, action, info, ends_episode=ends)
+        times.append((time.perf_counter() - start) / n * 1e6)
+    return float(np.median(times))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--batch", type=int, default=64)
@@ -103,7 +170,6 @@ def main() -> None:
     parser.add_argument("--json", action="store_true", help="Print the results as JSON.")
     args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    torch.set_num_threads(1)
 
     rng = np.random.default_rng(0)
     B, T = args.batch, args.horizon
@@ -112,7 +178,6 @@ def main() -> None:
     actions = rng.integers(0, 8, size=(B, T))
     optimal = rng.random((B, T, 8)) < 0.3
     is_rev = rng.random(B) < 0.5
-    tensors = [torch.as_tensor(x) for x in (states, reference, actions, optimal, is_rev)]
 
     ref = np.array(loop_shares(states, reference, actions, optimal, is_rev))
     np.testing.assert_allclose(batched_shares(states, reference, actions, optimal, is_rev), ref)
@@ -122,10 +187,15 @@ def main() -> None:
     np_rate = steps_per_second(
         lambda: batched_shares(states, reference, actions, optimal, is_rev), steps
     )
-    torch_rate = steps_per_second(lambda: batched_shares(*tensors), steps)
 
-    raw_env = make_env("GridMaze-8x8-v0")
-    shaped_env = PenaltyRewardWrapper(make_env("GridMaze-8x8-v0"), PENALTY)
+    recorded = record_episodes(args.env_steps // 4)
+    step_us = {
+        mode: penalty_step_us(recorded, penalty_spec(mode))
+        for mode in ("off_reference", "coverage")
+    }
+
+    raw_env = make_env(ENV_ID)
+    shaped_env = PenaltyRewardWrapper(make_env(ENV_ID), PENALTY)
     # Interleave the two env measurements so load changes hit both alike.
     raw_rates, shaped_rates = [], []
     for repeat in range(3):
@@ -138,9 +208,9 @@ def main() -> None:
         "batch": [B, T],
         "loop_steps_per_s": loop,
         "numpy_steps_per_s": np_rate,
-        "torch_steps_per_s": torch_rate,
         "numpy_speedup_vs_loop": np_rate / loop,
-        "torch_speedup_vs_loop": torch_rate / loop,
+        "penalty_step_us_off_reference": step_us["off_reference"],
+        "penalty_step_us_coverage": step_us["coverage"],
         "env_raw_steps_per_s": raw,
         "env_shaped_steps_per_s": shaped,
         "env_shaped_over_raw": shaped / raw,
@@ -151,8 +221,10 @@ def main() -> None:
     logger.info("penalty per-step shares, batch [B=%d, T=%d, F=2]:", B, T)
     logger.info("  plain loop   %12.0f steps/s", loop)
     logger.info("  numpy        %12.0f steps/s  (%.1fx loop)", np_rate, np_rate / loop)
-    logger.info("  torch        %12.0f steps/s  (%.1fx loop)", torch_rate, torch_rate / loop)
-    logger.info("GridMaze-8x8 env, random actions, %d steps:", args.env_steps)
+    logger.info("env wrapper's penalty path (EpisodePenalty.step), replayed grid-maze steps:")
+    for mode, us in step_us.items():
+        logger.info("  %-13s %8.1f µs/step", mode, us)
+    logger.info("%s env, random actions, %d steps:", ENV_ID, args.env_steps)
     logger.info("  raw          %12.0f steps/s", raw)
     logger.info("  + penalty    %12.0f steps/s  (%.1f %% of raw)", shaped, 100 * shaped / raw)
 

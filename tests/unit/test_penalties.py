@@ -1,9 +1,11 @@
 """Unit tests for bidirpen_ray.penalties: the paper's example, loop references, errors.
 
 The property tests compare each vectorised function with a plain-Python loop over episodes
-and steps (TorchRL style), on random shapes, values, masks and both backends. Values are
-multiples of 1/4 in a small range, so squared distances are exact in float64 and the
-threshold comparison cannot differ between the loop and the vectorised code by rounding.
+and steps (TorchRL style), on random shapes, values and masks. Values are multiples of 1/4 in a
+small range, so squared distances are exact in float64 and the threshold comparison cannot
+differ between the loop and the vectorised code by rounding. The sampled-data functions are
+numpy; the learner's terms (SAC's §VI.E policy term, Diffusion Policy's surrogate) are torch and
+are tested with hand-computed values and gradients.
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ import doctest
 import math
 import re
 from collections.abc import Callable
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, TypedDict
 
 import numpy as np
 import pytest
@@ -28,34 +31,29 @@ from bidirpen_ray.penalties import (
     deviation_per_step,
     direction_penalty,
     episode_deviation,
-    kl_categorical,
-    kl_diag_gaussian,
+    expected_unused_action_off_reference,
     per_step_shares,
-    total_penalty,
+    smooth_unused_action_off_reference_continuous,
     unused_action_coverage,
     unused_action_off_reference_continuous,
     unused_action_off_reference_discrete,
 )
 
-BACKENDS = ("numpy", "torch")
 PROPERTY = settings(max_examples=100, deadline=None)
+NORMS: tuple[penalties.Norm, ...] = ("squared", "l2")
+REDUCES: tuple[penalties.Reduce, ...] = ("sum", "mean")
 
 
-def to_backend(backend: str, x: Any) -> Any:
-    """``x`` as a numpy array or a torch tensor, keeping its dtype (float64/int64/bool)."""
-    arr = np.asarray(x)
-    return arr if backend == "numpy" else torch.as_tensor(arr)
+class ShareWeights(TypedDict):
+    """The four weights of :func:`per_step_shares`."""
+
+    omega_dev: float
+    omega_unused: float
+    omega_f: float
+    omega_r: float
 
 
-def to_numpy(x: Any) -> np.ndarray:
-    if isinstance(x, torch.Tensor):
-        return x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
-def assert_backend(out: Any, backend: str) -> None:
-    expected = np.ndarray if backend == "numpy" else torch.Tensor
-    assert isinstance(out, expected), f"{backend} input gave {type(out).__name__}"
+ONES = ShareWeights(omega_dev=1.0, omega_unused=1.0, omega_f=1.0, omega_r=1.0)
 
 
 # --------------------------------------------------------------------------------------------
@@ -166,9 +164,8 @@ def _visits(moves: list[str]) -> list[tuple[int, int]]:
     return cells
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("reading", [READING_5, READING_4], ids=["5-actions", "4-actions"])
-def test_paper_numerical_example(backend: str, reading: tuple[tuple[str, ...], list[str]]) -> None:
+def test_paper_numerical_example(reading: tuple[tuple[str, ...], list[str]]) -> None:
     """§III.D exactly: P_dev = 3, P_unused = 5 · 2 = 10, P_total = 0.7·3 + 0.3·10 = 5.1.
 
     Which action set makes "the agent did not use up and left" (2 unused actions) true?
@@ -187,21 +184,23 @@ def test_paper_numerical_example(backend: str, reading: tuple[tuple[str, ...], l
     assert [c for c in visited if c in ACTUAL] == ACTUAL
     assert visited[-1] == (5, 5)
 
-    states = to_backend(backend, np.array([ACTUAL], dtype=np.float64))
-    optimal = to_backend(backend, np.array([OPTIMAL], dtype=np.float64))
+    states = np.array([ACTUAL], dtype=np.float64)
+    optimal = np.array([OPTIMAL], dtype=np.float64)
     d = deviation_per_step(states, optimal, norm="squared")
-    assert to_numpy(d).tolist() == [[0.0, 1.0, 1.0, 1.0, 0.0]]
+    assert d.tolist() == [[0.0, 1.0, 1.0, 1.0, 0.0]]
     p_dev = episode_deviation(d)
-    assert to_numpy(p_dev).tolist() == [3.0]
+    assert p_dev.tolist() == [3.0]
 
-    actions = to_backend(backend, np.array([[action_names.index(m) for m in moves]]))
+    actions = np.array([[action_names.index(m) for m in moves]])
     p_unused = unused_action_coverage(actions, len(action_names), c_unused=5.0)
-    assert to_numpy(p_unused).tolist() == [10.0]
+    assert p_unused.tolist() == [10.0]
     assert [n for n in action_names if n not in set(moves)] == ["up", "left"]
 
-    p_total = direction_penalty(p_dev, p_unused, omega_dev=0.7, omega_unused=0.3)
-    assert_backend(p_total, backend)
-    assert to_numpy(p_total).item() == pytest.approx(5.1, rel=1e-12, abs=0)
+    # The learner's form of the combined penalty (SAC's policy term builds on it).
+    p_total = direction_penalty(
+        torch.as_tensor(p_dev), torch.as_tensor(p_unused), omega_dev=0.7, omega_unused=0.3
+    )
+    assert p_total.item() == pytest.approx(5.1, rel=1e-12, abs=0)
 
     # The same number through the per-step shares (forward episode, ω_F = 1): the coverage
     # term lands on the last step and the shares sum to P_total.
@@ -209,15 +208,15 @@ def test_paper_numerical_example(backend: str, reading: tuple[tuple[str, ...], l
         d,
         None,
         p_unused,
-        to_backend(backend, np.array([False])),
-        to_backend(backend, np.array([5])),
+        np.array([False]),
+        np.array([5]),
         omega_dev=0.7,
         omega_unused=0.3,
         omega_f=1.0,
         omega_r=1.0,
     )
-    assert to_numpy(p_t)[0].tolist() == pytest.approx([0.0, 0.7, 0.7, 0.7, 3.0], abs=1e-12)
-    assert to_numpy(p_t).sum() == pytest.approx(5.1, rel=1e-12, abs=0)
+    assert p_t[0].tolist() == pytest.approx([0.0, 0.7, 0.7, 0.7, 3.0], abs=1e-12)
+    assert p_t.sum() == pytest.approx(5.1, rel=1e-12, abs=0)
 
 
 def test_doc_examples() -> None:
@@ -228,60 +227,46 @@ def test_doc_examples() -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# Property tests against the loop references
+# Property tests against the loop references (the sampled-data functions, numpy)
 # --------------------------------------------------------------------------------------------
 
 
 @PROPERTY
 @given(data=st.data())
 def test_deviation_matches_loop(data: st.DataObject) -> None:
-    backend = data.draw(st.sampled_from(BACKENDS))
     B, T = data.draw(batch_dims())
     feat = data.draw(st.lists(st.integers(0, 3), min_size=1, max_size=2))
     shape = (B, T, *feat)
     s = data.draw(float_array(shape))
     # Mostly-zero offsets make distances hit the thresholds exactly (strict ">" is tested).
     s_ref = s - data.draw(hnp.arrays(np.float64, shape, elements=deltas))
-    norm = data.draw(st.sampled_from(["squared", "l2"]))
+    norm = data.draw(st.sampled_from(NORMS))
     threshold = data.draw(st.none() | st.sampled_from([0.0, 0.25, 0.5, 1.0, 1.3, 3.0]))
     mask = data.draw(optional_mask((B, T)))
 
-    out = deviation_per_step(
-        to_backend(backend, s),
-        to_backend(backend, s_ref),
-        norm=norm,
-        threshold=threshold,
-        mask=None if mask is None else to_backend(backend, mask),
-    )
-    assert_backend(out, backend)
-    assert tuple(out.shape) == (B, T)
+    out = deviation_per_step(s, s_ref, norm=norm, threshold=threshold, mask=mask)
+    assert isinstance(out, np.ndarray)
+    assert out.shape == (B, T)
     expected = loop_deviation(s, s_ref, norm, threshold, mask)
-    np.testing.assert_allclose(to_numpy(out), np.array(expected).reshape(B, T), rtol=1e-12)
+    np.testing.assert_allclose(out, np.array(expected).reshape(B, T), rtol=1e-12)
 
 
 @PROPERTY
 @given(data=st.data())
 def test_episode_deviation_matches_loop(data: st.DataObject) -> None:
-    backend = data.draw(st.sampled_from(BACKENDS))
     B, T = data.draw(batch_dims())
     d = np.abs(data.draw(float_array((B, T))))
-    reduce = data.draw(st.sampled_from(["sum", "mean"]))
+    reduce = data.draw(st.sampled_from(REDUCES))
     mask = data.draw(optional_mask((B, T)))
-    out = episode_deviation(
-        to_backend(backend, d),
-        reduce=reduce,
-        mask=None if mask is None else to_backend(backend, mask),
-    )
-    assert_backend(out, backend)
-    assert tuple(out.shape) == (B,)
-    assert not np.isnan(to_numpy(out)).any()
-    np.testing.assert_allclose(to_numpy(out), loop_episode(d, reduce, mask), rtol=1e-12)
+    out = episode_deviation(d, reduce=reduce, mask=mask)
+    assert out.shape == (B,)
+    assert not np.isnan(out).any()
+    np.testing.assert_allclose(out, loop_episode(d, reduce, mask), rtol=1e-12)
 
 
 @PROPERTY
 @given(data=st.data())
 def test_coverage_matches_loop(data: st.DataObject) -> None:
-    backend = data.draw(st.sampled_from(BACKENDS))
     B, T = data.draw(batch_dims())
     num_actions = data.draw(st.integers(1, 6))
     mask = data.draw(optional_mask((B, T)))
@@ -291,45 +276,32 @@ def test_coverage_matches_loop(data: st.DataObject) -> None:
         junk = data.draw(int_array((B, T), -1, num_actions))
         actions = np.where(mask, actions, junk)
     c = data.draw(weights)
-    out = unused_action_coverage(
-        to_backend(backend, actions),
-        num_actions,
-        c_unused=c,
-        mask=None if mask is None else to_backend(backend, mask),
-    )
-    assert_backend(out, backend)
-    assert tuple(out.shape) == (B,)
-    np.testing.assert_allclose(to_numpy(out), loop_coverage(actions, num_actions, c, mask))
+    out = unused_action_coverage(actions, num_actions, c_unused=c, mask=mask)
+    assert out.shape == (B,)
+    assert out.dtype == np.float64
+    np.testing.assert_allclose(out, loop_coverage(actions, num_actions, c, mask))
 
 
 @PROPERTY
 @given(data=st.data())
 def test_off_reference_discrete_matches_loop(data: st.DataObject) -> None:
-    backend = data.draw(st.sampled_from(BACKENDS))
     B, T = data.draw(batch_dims())
     n_act = data.draw(st.integers(1, 5))
     actions = data.draw(int_array((B, T), 0, n_act - 1))
     optimal = data.draw(bool_array((B, T, n_act)))
     mask = data.draw(optional_mask((B, T)))
     c = data.draw(weights)
-    out = unused_action_off_reference_discrete(
-        to_backend(backend, actions),
-        to_backend(backend, optimal),
-        c_unused=c,
-        mask=None if mask is None else to_backend(backend, mask),
-    )
-    assert_backend(out, backend)
+    out = unused_action_off_reference_discrete(actions, optimal, c_unused=c, mask=mask)
     expected = [
         [c * (not optimal[b, t, actions[b, t]]) if is_valid(mask, b, t) else 0.0 for t in range(T)]
         for b in range(B)
     ]
-    np.testing.assert_allclose(to_numpy(out), np.array(expected).reshape(B, T))
+    np.testing.assert_allclose(out, np.array(expected).reshape(B, T))
 
 
 @PROPERTY
 @given(data=st.data())
 def test_off_reference_continuous_matches_loop(data: st.DataObject) -> None:
-    backend = data.draw(st.sampled_from(BACKENDS))
     B, T = data.draw(batch_dims())
     dims = data.draw(st.lists(st.integers(0, 3), min_size=1, max_size=2))
     a = data.draw(float_array((B, T, *dims)))
@@ -337,14 +309,7 @@ def test_off_reference_continuous_matches_loop(data: st.DataObject) -> None:
     tol = data.draw(st.sampled_from([0.0, 0.25, 0.6, 1.0, 2.0]))
     c = data.draw(weights)
     mask = data.draw(optional_mask((B, T)))
-    out = unused_action_off_reference_continuous(
-        to_backend(backend, a),
-        to_backend(backend, a_ref),
-        c_unused=c,
-        tol=tol,
-        mask=None if mask is None else to_backend(backend, mask),
-    )
-    assert_backend(out, backend)
+    out = unused_action_off_reference_continuous(a, a_ref, c_unused=c, tol=tol, mask=mask)
     expected = []
     for b in range(B):
         row = []
@@ -353,14 +318,13 @@ def test_off_reference_continuous_matches_loop(data: st.DataObject) -> None:
             off = max(gaps, default=0.0) > tol
             row.append(c * off if is_valid(mask, b, t) else 0.0)
         expected.append(row)
-    np.testing.assert_allclose(to_numpy(out), np.array(expected).reshape(B, T))
+    np.testing.assert_allclose(out, np.array(expected).reshape(B, T))
 
 
 @PROPERTY
 @given(data=st.data())
 def test_per_step_shares_sum_to_episode_total(data: st.DataObject) -> None:
     """Σ_t p_t = ω_D (ω_dev P_dev + ω_unused (Σ_t u_t + C)); coverage on the last valid step."""
-    backend = data.draw(st.sampled_from(BACKENDS))
     B, T = data.draw(batch_dims())
     dev = np.abs(data.draw(float_array((B, T))))
     unused = data.draw(st.none() | float_array((B, T)).map(np.abs))
@@ -376,35 +340,26 @@ def test_per_step_shares_sum_to_episode_total(data: st.DataObject) -> None:
     if coverage is not None:  # an episode with no valid step cannot carry a coverage term
         coverage = np.where(valid.any(axis=1), coverage, 0.0)
     is_reverse = data.draw(bool_array((B,)))
-    w = {k: data.draw(weights) for k in ("omega_dev", "omega_unused", "omega_f", "omega_r")}
-    dev_reduce = data.draw(st.sampled_from(["sum", "mean"]))
-
-    p = per_step_shares(
-        to_backend(backend, dev),
-        None if unused is None else to_backend(backend, unused),
-        None if coverage is None else to_backend(backend, coverage),
-        to_backend(backend, is_reverse),
-        to_backend(backend, valid_arg),
-        dev_reduce=dev_reduce,
-        **w,
+    w = ShareWeights(
+        omega_dev=data.draw(weights),
+        omega_unused=data.draw(weights),
+        omega_f=data.draw(weights),
+        omega_r=data.draw(weights),
     )
-    assert_backend(p, backend)
-    p_np = to_numpy(p)
-    assert p_np.shape == (B, T)
-    assert (p_np[~valid] == 0).all()
+    dev_reduce = data.draw(st.sampled_from(REDUCES))
 
-    # Episode totals, composed from the episode-level functions.
-    p_dev = episode_deviation(dev, reduce=dev_reduce, mask=valid)
-    p_unused = np.zeros(B)
-    if unused is not None:
-        p_unused = p_unused + episode_deviation(unused, mask=valid)
-    if coverage is not None:
-        p_unused = p_unused + coverage
-    p_dir = direction_penalty(
-        p_dev, p_unused, omega_dev=w["omega_dev"], omega_unused=w["omega_unused"]
-    )
-    totals = bidirectional_total(p_dir, is_reverse, omega_f=w["omega_f"], omega_r=w["omega_r"])
-    np.testing.assert_allclose(p_np.sum(axis=1), totals, rtol=1e-12, atol=1e-12)
+    p = per_step_shares(dev, unused, coverage, is_reverse, valid_arg, dev_reduce=dev_reduce, **w)
+    assert p.shape == (B, T)
+    assert (p[~valid] == 0).all()
+
+    # Episode totals, from the loop references: P_total's share of each episode (§III.C).
+    p_dev = loop_episode(dev, dev_reduce, valid)
+    p_unused = [0.0] * B if unused is None else loop_episode(unused, "sum", valid)
+    for b in range(B):
+        w_d = w["omega_r"] if is_reverse[b] else w["omega_f"]
+        cov_b = 0.0 if coverage is None else coverage[b]
+        total = w_d * (w["omega_dev"] * p_dev[b] + w["omega_unused"] * (p_unused[b] + cov_b))
+        assert p[b].sum() == pytest.approx(total, rel=1e-12, abs=1e-12)
 
     # Element-wise loop reference.
     for b in range(B):
@@ -418,200 +373,41 @@ def test_per_step_shares_sum_to_episode_total(data: st.DataObject) -> None:
             if coverage is not None and t == steps[-1]:
                 u_t += coverage[b]
             expected = w_d * (w["omega_dev"] * d_t + w["omega_unused"] * u_t)
-            assert p_np[b, t] == pytest.approx(expected, rel=1e-12, abs=1e-12)
+            assert p[b, t] == pytest.approx(expected, rel=1e-12, abs=1e-12)
 
 
 @PROPERTY
 @given(data=st.data())
 def test_adjusted_rewards_matches_loop(data: st.DataObject) -> None:
-    backend = data.draw(st.sampled_from(BACKENDS))
     B, T = data.draw(batch_dims())
     r = data.draw(float_array((B, T)))
     p = data.draw(float_array((B, T)))
     rho = data.draw(weights)
-    out = adjusted_rewards(to_backend(backend, r), to_backend(backend, p), rho=rho)
-    assert_backend(out, backend)
+    out = adjusted_rewards(r, p, rho=rho)
     expected = [[r[b, t] - rho * p[b, t] for t in range(T)] for b in range(B)]
-    np.testing.assert_allclose(to_numpy(out), np.array(expected).reshape(B, T), rtol=1e-12)
+    np.testing.assert_allclose(out, np.array(expected).reshape(B, T), rtol=1e-12)
 
 
-@PROPERTY
-@given(data=st.data())
-def test_bidirectional_total_and_total_penalty(data: st.DataObject) -> None:
-    backend = data.draw(st.sampled_from(BACKENDS))
-    B, T = data.draw(batch_dims())
-    per_step = data.draw(st.booleans())
-    p = data.draw(float_array((B, T) if per_step else (B,)))
-    is_reverse = data.draw(bool_array((B,)))
-    w_f, w_r = data.draw(weights), data.draw(weights)
-    out = bidirectional_total(
-        to_backend(backend, p), to_backend(backend, is_reverse), omega_f=w_f, omega_r=w_r
-    )
-    assert_backend(out, backend)
-    for b in range(B):
-        w = w_r if is_reverse[b] else w_f
-        np.testing.assert_allclose(to_numpy(out)[b], w * p[b], rtol=1e-12)
-    # The batch sum equals the paper's ω_F·P_F + ω_R·P_R with P_D summed per direction.
-    p_ep = p if not per_step else p.sum(axis=1)
-    p_f, p_r = np.array(p_ep[~is_reverse].sum()), np.array(p_ep[is_reverse].sum())
-    literal = total_penalty(p_f, p_r, omega_f=w_f, omega_r=w_r)
-    assert to_numpy(out).sum() == pytest.approx(float(literal), rel=1e-9, abs=1e-9)
-
-
-def loop_kl_categorical(lp: np.ndarray, lq: np.ndarray) -> list[float]:
-    out = []
-    for row_p, row_q in zip(lp.tolist(), lq.tolist(), strict=True):
-        zp = math.log(sum(math.exp(x) for x in row_p))
-        zq = math.log(sum(math.exp(x) for x in row_q))
-        out.append(
-            sum(math.exp(x - zp) * ((x - zp) - (y - zq)) for x, y in zip(row_p, row_q, strict=True))
-        )
-    return out
-
-
-def loop_kl_gaussian(mp: Any, sp: Any, mq: Any, sq: Any) -> list[float]:
-    out = []
-    for rows in zip(mp.tolist(), sp.tolist(), mq.tolist(), sq.tolist(), strict=True):
-        kl = 0.0
-        for m1, ls1, m2, ls2 in zip(*rows, strict=True):
-            v1, v2 = math.exp(2 * ls1), math.exp(2 * ls2)
-            kl += ls2 - ls1 + (v1 + (m1 - m2) ** 2) / (2 * v2) - 0.5
-        out.append(kl)
-    return out
-
-
-@PROPERTY
-@given(data=st.data())
-def test_kl_matches_loop(data: st.DataObject) -> None:
-    backend = data.draw(st.sampled_from(BACKENDS))
-    B, A = data.draw(st.integers(1, 4)), data.draw(st.integers(1, 5))
-    lp, lq = data.draw(float_array((B, A))), data.draw(float_array((B, A)))
-    out = kl_categorical(to_backend(backend, lp), to_backend(backend, lq))
-    assert_backend(out, backend)
-    assert tuple(out.shape) == (B,)
-    np.testing.assert_allclose(to_numpy(out), loop_kl_categorical(lp, lq), rtol=1e-9, atol=1e-12)
-
-    mp, mq = data.draw(float_array((B, A))), data.draw(float_array((B, A)))
-    sp, sq = data.draw(float_array((B, A))) / 4, data.draw(float_array((B, A))) / 4
-    out = kl_diag_gaussian(*(to_backend(backend, x) for x in (mp, sp, mq, sq)))
-    assert_backend(out, backend)
-    np.testing.assert_allclose(to_numpy(out), loop_kl_gaussian(mp, sp, mq, sq), rtol=1e-9)
-
-
-def test_kl_matches_torch_distributions() -> None:
-    g = torch.Generator().manual_seed(0)
-    lp, lq = torch.randn(5, 3, 4, generator=g), torch.randn(5, 3, 4, generator=g)
-    dist = torch.distributions
-    expected = dist.kl_divergence(dist.Categorical(logits=lp), dist.Categorical(logits=lq))
-    torch.testing.assert_close(kl_categorical(lp, lq), expected)
-    np.testing.assert_allclose(kl_categorical(lp.numpy(), lq.numpy()), expected, rtol=1e-5)
-
-    mp, mq, sp, sq = (torch.randn(5, 3, 4, generator=g) for _ in range(4))
-    expected_g = dist.kl_divergence(dist.Normal(mp, sp.exp()), dist.Normal(mq, sq.exp())).sum(-1)
-    torch.testing.assert_close(kl_diag_gaussian(mp, sp, mq, sq), expected_g)
-
-
-# --------------------------------------------------------------------------------------------
-# Numerical stability, autograd, dtype and device
-# --------------------------------------------------------------------------------------------
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_kl_categorical_stable_for_extreme_logits(backend: str) -> None:
-    lp = to_backend(backend, np.array([[1000.0, -1000.0, 0.0], [0.0, -np.inf, 1.0]]))
-    lq = to_backend(backend, np.array([[999.0, 1000.0, 0.0], [1.0, 0.0, -np.inf]]))
-    out = to_numpy(kl_categorical(lp, lq))
-    # π ≈ one-hot on a=0; log π_target(0) = 999 − logsumexp(999, 1000, 0) = −1 − log(1 + e⁻¹).
-    assert out[0] == pytest.approx(1.0 + math.log1p(math.exp(-1.0)), rel=1e-12)
-    assert math.isinf(out[1])  # π(a=2) > 0 = π_target(a=2)
-    same = to_numpy(kl_categorical(lp[:1], lp[:1]))
-    assert same.tolist() == [0.0]
-
-
-def test_kl_categorical_gradient_is_finite_with_masked_logits() -> None:
-    lp = torch.tensor([[0.0, -math.inf, 2.0]], requires_grad=True)
-    lq = torch.tensor([[1.0, 0.5, 0.0]])
-    kl_categorical(lp, lq).sum().backward()
-    assert lp.grad is not None
-    assert torch.isfinite(lp.grad).all()
-
-
-@pytest.mark.parametrize("norm", ["squared", "l2"])
-def test_deviation_autograd(norm: str) -> None:
-    s = torch.tensor([[[1.0, 1.0], [2.0, 1.0], [3.0, 5.0]]], dtype=torch.float64)
-    s.requires_grad_(True)
-    s_ref = torch.tensor([[[1.0, 1.0], [2.0, 2.0], [0.0, 1.0]]], dtype=torch.float64)
-    d = deviation_per_step(s, s_ref, norm=norm)
-    assert d.requires_grad
-    d.sum().backward()
-    assert s.grad is not None
-    diff = (s - s_ref).detach()
-    if norm == "squared":
-        expected = 2 * diff
-    else:  # (s − s*) / ||s − s*||, and 0 (not NaN) where the distance is 0
-        dist = diff.norm(dim=-1, keepdim=True)
-        expected = torch.where(dist > 0, diff / dist.clamp_min(1e-300), 0.0)
-    torch.testing.assert_close(s.grad, expected)
-    assert torch.autograd.gradcheck(
-        lambda x: deviation_per_step(x, s_ref[:, 1:], norm=norm),
-        (s.detach()[:, 1:].requires_grad_(),),
-    )
-
-
-DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
-
-
-@pytest.mark.parametrize("device", DEVICES)
-@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-def test_torch_dtype_and_device_preserved(device: str, dtype: torch.dtype) -> None:
-    s = torch.rand(2, 3, 4, dtype=dtype, device=device)
-    s_ref = np.zeros((2, 3, 4))  # a numpy reference is moved to s's backend, device, dtype
-    mask = np.array([[True, True, False], [True, False, False]])
-    d = deviation_per_step(s, s_ref, norm="l2", threshold=0.1, mask=mask)
-    assert (d.dtype, d.device.type) == (dtype, device)
-    ep = episode_deviation(d, reduce="mean", mask=mask)
-    assert (ep.dtype, ep.device.type) == (dtype, device)
-    p = per_step_shares(
-        d,
-        d,
-        ep,
-        torch.tensor([False, True]),
-        torch.tensor([2, 1]),
-        omega_dev=0.7,
-        omega_unused=0.3,
-        omega_f=1.0,
-        omega_r=0.5,
-    )
-    assert (p.dtype, p.device.type) == (dtype, device)
-    r = adjusted_rewards(torch.zeros(2, 3, dtype=dtype, device=device), p, rho=0.1)
-    assert (r.dtype, r.device.type) == (dtype, device)
-    a = torch.rand(2, 3, 2, dtype=dtype, device=device)
-    u = unused_action_off_reference_continuous(a, a + 1, c_unused=1.0, tol=0.5)
-    assert (u.dtype, u.device.type) == (dtype, device)
-    cov = unused_action_coverage(torch.zeros(2, 3, dtype=torch.long, device=device), 3, c_unused=1)
-    assert cov.device.type == device
-    assert cov.dtype == torch.get_default_dtype()
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("norm", ["squared", "l2"])
-def test_threshold_is_strict_and_uses_l2_distance(backend: str, norm: str) -> None:
+@pytest.mark.parametrize("norm", NORMS)
+def test_threshold_is_strict_and_uses_l2_distance(norm: penalties.Norm) -> None:
     """1(||s_t − s*_t||₂ > h): a distance equal to h is not penalised, whatever the norm."""
-    s = to_backend(backend, np.array([[[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]]))
-    s_ref = to_backend(backend, np.array([[[2.0, 0.0], [3.0, 4.0], [0.0, 0.5]]]))  # 2, 5, 0.5
-    out = to_numpy(deviation_per_step(s, s_ref, norm=norm, threshold=2.0))
+    s = np.array([[[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    s_ref = np.array([[[2.0, 0.0], [3.0, 4.0], [0.0, 0.5]]])  # distances 2, 5, 0.5
+    out = deviation_per_step(s, s_ref, norm=norm, threshold=2.0)
     assert out.tolist() == ([[0.0, 25.0, 0.0]] if norm == "squared" else [[0.0, 5.0, 0.0]])
     # h = 2 on the L2 distance, not on the squared one (4 > 2 would have counted step 0).
-    out = to_numpy(deviation_per_step(s, s_ref, norm=norm, threshold=1.9))
+    out = deviation_per_step(s, s_ref, norm=norm, threshold=1.9)
     assert out.tolist() == ([[4.0, 25.0, 0.0]] if norm == "squared" else [[2.0, 5.0, 0.0]])
 
 
-def test_integer_states_give_float_output() -> None:
+def test_integer_states_give_float64_and_float32_stays_float32() -> None:
     ints = np.array([[[1, 1], [2, 1]]])
-    assert deviation_per_step(ints, ints + 1).dtype == np.float64
-    out = deviation_per_step(torch.as_tensor(ints), torch.as_tensor(ints + 1))
-    assert out.dtype == torch.get_default_dtype()
+    out = deviation_per_step(ints, ints + 1)
+    assert out.dtype == np.float64
     assert out.tolist() == [[2.0, 2.0]]
+    f32 = ints.astype(np.float32)
+    assert deviation_per_step(f32, f32 + 1, norm="l2").dtype == np.float32
+    assert unused_action_off_reference_continuous(f32, f32, c_unused=1, tol=0).dtype == np.float32
 
 
 def test_episode_without_valid_steps_gives_zero_not_nan() -> None:
@@ -621,96 +417,239 @@ def test_episode_without_valid_steps_gives_zero_not_nan() -> None:
     assert episode_deviation(np.zeros((2, 0)), reduce="mean").tolist() == [0.0, 0.0]
 
 
+def test_sampled_data_functions_refuse_tensors() -> None:
+    """The numpy side names the conversion instead of computing in another backend."""
+    t = torch.zeros(1, 2, 2)
+    with pytest.raises(ValueError, match=r"states must be a numpy array, got Tensor.*\.numpy\(\)"):
+        deviation_per_step(t, np.zeros((1, 2, 2)))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="mask must be a numpy array"):
+        deviation_per_step(
+            np.zeros((1, 2, 2)),
+            np.zeros((1, 2, 2)),
+            mask=torch.ones(1, 2, dtype=torch.bool),  # type: ignore[arg-type]
+        )
+    with pytest.raises(ValueError, match="per_step_penalty must be a numpy array"):
+        adjusted_rewards(np.zeros(2), torch.zeros(2), rho=0.1)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="numpy array, got list"):
+        deviation_per_step([[[0.0]]], np.zeros((1, 1, 1)))  # type: ignore[arg-type]
+
+
+# --------------------------------------------------------------------------------------------
+# The learner's differentiable terms (torch): hand-computed values and gradients
+# --------------------------------------------------------------------------------------------
+
+
+def test_expected_unused_value_and_gradient_by_hand() -> None:
+    """C · Σ_a π(a) 1(a ∉ A*): π = (0.5, 0.25, 0.25), A* = {0}, C = 2 → 2 · 0.5 = 1; the
+    gradient w.r.t. π(a) is C on the non-optimal actions and 0 on the optimal one."""
+    probs = torch.tensor([[0.5, 0.25, 0.25], [0.1, 0.2, 0.7]], requires_grad=True)
+    a_star = torch.tensor([[True, False, False], [False, True, True]])
+    out = expected_unused_action_off_reference(probs, a_star, c_unused=2.0)
+    torch.testing.assert_close(out, torch.tensor([1.0, 0.2]))
+    out.sum().backward()
+    assert probs.grad is not None
+    torch.testing.assert_close(probs.grad, torch.tensor([[0.0, 2.0, 2.0], [2.0, 0.0, 0.0]]))
+    # A policy that moves mass onto A* pays less.
+    better = torch.tensor([[0.9, 0.05, 0.05]])
+    assert expected_unused_action_off_reference(better, a_star[:1], c_unused=2.0).item() < 1.0
+
+
+def test_direction_and_bidirectional_weights_by_hand() -> None:
+    """P_D = 0.7 · P_dev + 0.3 · P_unused; forward episodes × ω_F, reverse × ω_R (§III.C)."""
+    p_dev = torch.tensor([3.0, 1.0])
+    p_unused = torch.tensor([10.0, 0.0], requires_grad=True)
+    p_d = direction_penalty(p_dev, p_unused, omega_dev=0.7, omega_unused=0.3)
+    torch.testing.assert_close(p_d, torch.tensor([5.1, 0.7]))
+    total = bidirectional_total(p_d, torch.tensor([False, True]), omega_f=1.0, omega_r=0.5)
+    torch.testing.assert_close(total, torch.tensor([5.1, 0.35]))
+    total.sum().backward()
+    assert p_unused.grad is not None
+    torch.testing.assert_close(p_unused.grad, torch.tensor([0.3 * 1.0, 0.3 * 0.5]))
+    # Per step ([B, T]): the episode's direction is broadcast over its steps.
+    per_step = bidirectional_total(
+        torch.tensor([[1.0, 2.0], [4.0, 8.0]]),
+        torch.tensor([True, False]),
+        omega_f=0.25,
+        omega_r=2.0,
+    )
+    torch.testing.assert_close(per_step, torch.tensor([[2.0, 4.0], [1.0, 2.0]]))
+
+
+@PROPERTY
+@given(data=st.data())
+def test_bidirectional_batch_sum_is_the_papers_total(data: st.DataObject) -> None:
+    """Σ over a batch of one-direction episodes = ω_F · Σ_fwd P + ω_R · Σ_rev P (§III.C)."""
+    B, T = data.draw(batch_dims())
+    per_step = data.draw(st.booleans())
+    p = data.draw(float_array((B, T) if per_step else (B,)))
+    is_reverse = data.draw(bool_array((B,)))
+    w_f, w_r = data.draw(weights), data.draw(weights)
+    out = bidirectional_total(
+        torch.as_tensor(p), torch.as_tensor(is_reverse), omega_f=w_f, omega_r=w_r
+    ).numpy()
+    for b in range(B):
+        w = w_r if is_reverse[b] else w_f
+        np.testing.assert_allclose(out[b], w * p[b], rtol=1e-12)
+    p_ep = p if not per_step else p.sum(axis=1)
+    literal = w_f * float(p_ep[~is_reverse].sum()) + w_r * float(p_ep[is_reverse].sum())
+    assert out.sum() == pytest.approx(literal, rel=1e-9, abs=1e-9)
+
+
+def test_smooth_off_reference_value_and_gradient_by_hand() -> None:
+    """C · σ((‖a − a*‖_∞ − tol) / κ): on the box edge σ(0) = ½, and the gradient is
+    C · σ'(0) / κ = 2 · ¼ / 0.05 = 10 on the farthest coordinate only."""
+    a = torch.tensor([[[0.0, 0.1], [0.05, 0.0]]], dtype=torch.float64, requires_grad=True)
+    out = smooth_unused_action_off_reference_continuous(
+        a, torch.zeros(1, 2, 2, dtype=torch.float64), c_unused=2.0, tol=0.1, temperature=0.05
+    )
+    # Step 1: distance 0.05, σ(−1) · 2.
+    expected = torch.tensor([[1.0, 2.0 / (1.0 + math.e)]], dtype=torch.float64)
+    torch.testing.assert_close(out, expected)
+    out[0, 0].backward()
+    assert a.grad is not None
+    torch.testing.assert_close(
+        a.grad, torch.tensor([[[0.0, 10.0], [0.0, 0.0]]], dtype=torch.float64)
+    )
+
+
+def test_smooth_off_reference_tends_to_the_indicator() -> None:
+    """σ((d − tol)/κ) → 1(d > tol) as κ → 0, away from the box edge; the indicator is numpy."""
+    rng = np.random.default_rng(4)
+    a = rng.uniform(-1, 1, (4, 8, 3))
+    a_ref = a + rng.choice([-1, 1], a.shape) * rng.uniform(0, 0.3, a.shape)
+    away = np.abs(np.abs(a - a_ref).max(axis=-1) - 0.1) > 0.01
+    indicator = unused_action_off_reference_continuous(a, a_ref, c_unused=1.0, tol=0.1)
+    smooth = smooth_unused_action_off_reference_continuous(
+        torch.as_tensor(a), torch.as_tensor(a_ref), c_unused=1.0, tol=0.1, temperature=1e-4
+    ).numpy()
+    assert np.abs(smooth - indicator)[away].max() < 1e-12
+
+
+DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_learner_terms_keep_dtype_and_device(device: str, dtype: torch.dtype) -> None:
+    """Results follow the first argument; a numpy argument is taken onto its device."""
+    probs = torch.full((2, 3), 1 / 3, dtype=dtype, device=device)
+    mask = np.array([[True, False, False], [False, False, True]])
+    e = expected_unused_action_off_reference(probs, mask, c_unused=1.0)
+    assert (e.dtype, e.device.type) == (dtype, device)
+    p_d = direction_penalty(e, np.zeros(2), omega_dev=0.7, omega_unused=0.3)
+    assert (p_d.dtype, p_d.device.type) == (dtype, device)
+    total = bidirectional_total(p_d, np.array([False, True]), omega_f=1.0, omega_r=0.5)
+    assert (total.dtype, total.device.type) == (dtype, device)
+    a = torch.rand(2, 3, 2, dtype=dtype, device=device)
+    s = smooth_unused_action_off_reference_continuous(
+        a,
+        np.zeros((2, 3, 2)),
+        c_unused=1.0,
+        tol=0.1,
+        temperature=0.1,
+    )
+    assert (s.dtype, s.device.type) == (dtype, device)
+    ints = torch.ones(2, 3, dtype=torch.long, device=device)
+    e_int = expected_unused_action_off_reference(ints, mask, c_unused=1.0)
+    assert e_int.dtype == torch.get_default_dtype()
+    assert e_int.tolist() == [2.0, 2.0]
+
+
 # --------------------------------------------------------------------------------------------
 # Errors
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_shape_mismatch_names_both_shapes(backend: str) -> None:
-    a = to_backend(backend, np.zeros((2, 3, 4)))
-    b = to_backend(backend, np.zeros((2, 3, 5)))
-    x2, x3 = to_backend(backend, np.zeros(2)), to_backend(backend, np.zeros(3))
+def test_shape_mismatch_names_both_shapes() -> None:
+    a, b = np.zeros((2, 3, 4)), np.zeros((2, 3, 5))
     with pytest.raises(ValueError, match=re.escape("states (2, 3, 4) and reference (2, 3, 5)")):
         deviation_per_step(a, b)
     with pytest.raises(ValueError, match=re.escape("(2, 3, 4) and reference_actions (2, 3, 5)")):
         unused_action_off_reference_continuous(a, b, c_unused=1.0, tol=0.1)
     with pytest.raises(ValueError, match=re.escape("rewards (2, 3) and per_step_penalty (2, 4)")):
-        adjusted_rewards(a[..., 0], to_backend(backend, np.zeros((2, 4))), rho=1)
+        adjusted_rewards(a[..., 0], np.zeros((2, 4)), rho=1)
+    ta, tb = torch.zeros(2, 3, 4), torch.zeros(2, 3, 5)
+    with pytest.raises(ValueError, match=re.escape("(2, 3, 4) and reference_actions (2, 3, 5)")):
+        smooth_unused_action_off_reference_continuous(
+            ta, tb, c_unused=1.0, tol=0.1, temperature=0.1
+        )
     with pytest.raises(ValueError, match=re.escape("p_dev (2,) and p_unused (3,)")):
-        direction_penalty(x2, x3, omega_dev=1, omega_unused=1)
-    with pytest.raises(ValueError, match=re.escape("p_forward (2,) and p_reverse (3,)")):
-        total_penalty(x2, x3, omega_f=1, omega_r=1)
-    with pytest.raises(ValueError, match=re.escape("logits_p (2, 3, 4) and logits_q (2, 3, 5)")):
-        kl_categorical(a, b)
-    with pytest.raises(ValueError, match=r"mean_p .* and log_std_q"):
-        kl_diag_gaussian(a, a, a, b)
+        direction_penalty(torch.zeros(2), torch.zeros(3), omega_dev=1, omega_unused=1)
+    with pytest.raises(ValueError, match=re.escape("action_probs (2, 3) and optimal_mask (2, 4)")):
+        expected_unused_action_off_reference(
+            torch.zeros(2, 3), torch.ones(2, 4, dtype=torch.bool), c_unused=1.0
+        )
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_bad_shapes_and_masks(backend: str) -> None:
-    s = to_backend(backend, np.zeros((2, 3, 1)))
+def test_bad_shapes_and_masks() -> None:
+    s = np.zeros((2, 3, 1))
     with pytest.raises(ValueError, match=r"states must have shape \[B, T, F...\]"):
         deviation_per_step(s[..., 0], s[..., 0])
     with pytest.raises(ValueError, match=re.escape("mask must have shape [B, T] = (2, 3)")):
-        deviation_per_step(s, s, mask=to_backend(backend, np.ones((3, 2), dtype=bool)))
+        deviation_per_step(s, s, mask=np.ones((3, 2), dtype=bool))
     with pytest.raises(ValueError, match="mask must be boolean"):
-        deviation_per_step(s, s, mask=to_backend(backend, np.ones((2, 3))))
+        deviation_per_step(s, s, mask=np.ones((2, 3)))
     with pytest.raises(ValueError, match="per_step must have shape"):
         episode_deviation(s)
+    w = ONES
     with pytest.raises(ValueError, match=re.escape("is_reverse must have shape [B] = (2,)")):
-        bidirectional_total(s[..., 0], to_backend(backend, np.array([True])), omega_f=1, omega_r=1)
+        per_step_shares(s[..., 0], None, None, np.array([True]), np.array([3, 3]), **w)
     with pytest.raises(ValueError, match="is_reverse must be boolean"):
-        bidirectional_total(s[:, 0, 0], to_backend(backend, np.array([0, 1])), omega_f=1, omega_r=1)
-    with pytest.raises(ValueError, match="numpy array or a torch tensor, got list"):
-        deviation_per_step([[[0.0]]], s)  # type: ignore[type-var]
+        per_step_shares(s[..., 0], None, None, np.array([0, 1]), np.array([3, 3]), **w)
+    t = torch.zeros(2, 3)
+    with pytest.raises(ValueError, match=re.escape("is_reverse must have shape [B] = (2,)")):
+        bidirectional_total(t, torch.tensor([True]), omega_f=1, omega_r=1)
+    with pytest.raises(ValueError, match="is_reverse must be boolean"):
+        bidirectional_total(t[:, 0], torch.tensor([0, 1]), omega_f=1, omega_r=1)
+    with pytest.raises(ValueError, match=r"p_direction must have shape \[B\] or \[B, T\]"):
+        bidirectional_total(torch.zeros(2, 3, 1), torch.tensor([True, False]), omega_f=1, omega_r=1)
+    with pytest.raises(ValueError, match="optimal_mask must be boolean"):
+        expected_unused_action_off_reference(t, torch.ones(2, 3), c_unused=1.0)
+    with pytest.raises(ValueError, match="temperature must be > 0"):
+        smooth_unused_action_off_reference_continuous(
+            torch.zeros(1, 1, 1), torch.zeros(1, 1, 1), c_unused=1.0, tol=0.1, temperature=0.0
+        )
+    with pytest.raises(ValueError, match="torch tensor or a numpy array, got list"):
+        direction_penalty([0.0], torch.zeros(1), omega_dev=1, omega_unused=1)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_unknown_names_list_valid_ones(backend: str) -> None:
-    s = to_backend(backend, np.zeros((1, 2, 2)))
+def test_unknown_names_list_valid_ones() -> None:
+    s = np.zeros((1, 2, 2))
     with pytest.raises(ValueError, match="unknown norm 'l1'; valid: 'squared', 'l2'"):
         deviation_per_step(s, s, norm="l1")  # type: ignore[arg-type]
     with pytest.raises(ValueError, match="unknown reduce 'max'; valid: 'sum', 'mean'"):
         episode_deviation(s[..., 0], reduce="max")  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_discrete_action_errors(backend: str) -> None:
+def test_discrete_action_errors() -> None:
     with pytest.raises(ValueError, match=r"only defined for discrete action sets.*off_reference"):
-        unused_action_coverage(to_backend(backend, np.zeros((1, 3))), 4, c_unused=1.0)
+        unused_action_coverage(np.zeros((1, 3)), 4, c_unused=1.0)
     with pytest.raises(ValueError, match="must be integer action ids"):
-        unused_action_coverage(to_backend(backend, np.zeros((1, 3), dtype=bool)), 4, c_unused=1.0)
+        unused_action_coverage(np.zeros((1, 3), dtype=bool), 4, c_unused=1.0)
     with pytest.raises(
         ValueError, match=re.escape("in [0, 3] (num_actions=4), got 4 at episode 1")
     ):
-        unused_action_coverage(to_backend(backend, np.array([[0, 1], [2, 4]])), 4, c_unused=1.0)
+        unused_action_coverage(np.array([[0, 1], [2, 4]]), 4, c_unused=1.0)
     with pytest.raises(ValueError, match="got -1 at episode 0, step 1"):
-        unused_action_coverage(to_backend(backend, np.array([[0, -1]])), 4, c_unused=1.0)
+        unused_action_coverage(np.array([[0, -1]]), 4, c_unused=1.0)
     with pytest.raises(ValueError, match="num_actions must be an integer >= 1, got 0"):
-        unused_action_coverage(to_backend(backend, np.array([[0]])), 0, c_unused=1.0)
-    actions = to_backend(backend, np.array([[0, 3]]))
-    optimal = to_backend(backend, np.ones((1, 2, 3), dtype=bool))
+        unused_action_coverage(np.array([[0]]), 0, c_unused=1.0)
+    actions = np.array([[0, 3]])
+    optimal = np.ones((1, 2, 3), dtype=bool)
     with pytest.raises(ValueError, match=re.escape("in [0, 2] (num_actions=3), got 3")):
         unused_action_off_reference_discrete(actions, optimal, c_unused=1.0)
     with pytest.raises(ValueError, match=re.escape("optimal_mask (1, 3, 3) and actions (1, 2)")):
-        unused_action_off_reference_discrete(
-            actions, to_backend(backend, np.ones((1, 3, 3), dtype=bool)), c_unused=1.0
-        )
+        unused_action_off_reference_discrete(actions, np.ones((1, 3, 3), dtype=bool), c_unused=1.0)
     with pytest.raises(ValueError, match="optimal_mask must be boolean"):
-        unused_action_off_reference_discrete(
-            actions, to_backend(backend, np.ones((1, 2, 4))), c_unused=1.0
-        )
+        unused_action_off_reference_discrete(actions, np.ones((1, 2, 4)), c_unused=1.0)
     with pytest.raises(ValueError, match="only defined for discrete action sets"):
-        unused_action_off_reference_discrete(
-            to_backend(backend, np.zeros((1, 2))), optimal, c_unused=1.0
-        )
+        unused_action_off_reference_discrete(np.zeros((1, 2)), optimal, c_unused=1.0)
 
 
 def test_lost_coverage_and_bad_lengths_raise() -> None:
     d = np.zeros((2, 3))
     rev = np.array([False, False])
-    w = {"omega_dev": 1.0, "omega_unused": 1.0, "omega_f": 1.0, "omega_r": 1.0}
+    w = ONES
     with pytest.raises(ValueError, match=re.escape("without valid steps [1]")):
         per_step_shares(d, None, np.array([1.0, 2.0]), rev, np.array([3, 0]), **w)
     with pytest.raises(ValueError, match=re.escape("lengths must lie in [0, T=3], got [4, 0]")):
@@ -742,19 +681,6 @@ NEGATIVE_CASES: list[tuple[str, Callable[[float], object]]] = [
         ),
     ),
     (
-        "omega_dev",
-        lambda v: direction_penalty(np.zeros(1), np.zeros(1), omega_dev=v, omega_unused=1),
-    ),
-    (
-        "omega_unused",
-        lambda v: direction_penalty(np.zeros(1), np.zeros(1), omega_dev=1, omega_unused=v),
-    ),
-    (
-        "omega_f",
-        lambda v: bidirectional_total(np.zeros(1), np.array([False]), omega_f=v, omega_r=1),
-    ),
-    ("omega_r", lambda v: total_penalty(np.zeros(1), np.zeros(1), omega_f=1, omega_r=v)),
-    (
         "omega_r",
         lambda v: per_step_shares(
             np.zeros((1, 1)),
@@ -769,6 +695,30 @@ NEGATIVE_CASES: list[tuple[str, Callable[[float], object]]] = [
         ),
     ),
     ("rho", lambda v: adjusted_rewards(np.zeros(1), np.zeros(1), rho=v)),
+    (
+        "c_unused",
+        lambda v: expected_unused_action_off_reference(
+            torch.zeros(1, 2), torch.ones(1, 2, dtype=torch.bool), c_unused=v
+        ),
+    ),
+    (
+        "omega_dev",
+        lambda v: direction_penalty(torch.zeros(1), torch.zeros(1), omega_dev=v, omega_unused=1),
+    ),
+    (
+        "omega_unused",
+        lambda v: direction_penalty(torch.zeros(1), torch.zeros(1), omega_dev=1, omega_unused=v),
+    ),
+    (
+        "omega_f",
+        lambda v: bidirectional_total(torch.zeros(1), torch.tensor([False]), omega_f=v, omega_r=1),
+    ),
+    (
+        "tol",
+        lambda v: smooth_unused_action_off_reference_continuous(
+            torch.zeros(1, 1, 1), torch.zeros(1, 1, 1), c_unused=1.0, tol=v, temperature=0.1
+        ),
+    ),
 ]
 
 
@@ -788,21 +738,30 @@ def test_bad_scalar_arguments_are_named(
 QUARTERS = st.integers(-12, 12).map(lambda k: k / 4)
 
 
+@dataclass(frozen=True)
+class Weights:
+    """The four weights :func:`penalties.step_penalty` reads (a PenaltySpec in the product)."""
+
+    omega_dev: float
+    omega_unused: float
+    omega_f: float
+    omega_r: float
+
+
 @PROPERTY
 @given(
     state=st.lists(QUARTERS, min_size=3, max_size=3),
     reference=st.lists(QUARTERS, min_size=3, max_size=3),
-    norm=st.sampled_from(["squared", "l2"]),
+    norm=st.sampled_from(NORMS),
     threshold=st.one_of(st.none(), st.sampled_from([0.0, 0.5, 1.0, 2.0])),
 )
 def test_step_deviation_equals_batched(
-    state: list[float], reference: list[float], norm: str, threshold: float | None
+    state: list[float], reference: list[float], norm: penalties.Norm, threshold: float | None
 ) -> None:
     s, r = np.array(state), np.array(reference)
-    batched = deviation_per_step(s[None, None], r[None, None], norm=norm, threshold=threshold)  # type: ignore[arg-type]
-    assert penalties.step_deviation(s, r, norm=norm, threshold=threshold) == pytest.approx(  # type: ignore[arg-type]
-        float(batched[0, 0])
-    )
+    batched = deviation_per_step(s[None, None], r[None, None], norm=norm, threshold=threshold)
+    step = penalties.step_deviation(s, r, norm=norm, threshold=threshold)
+    assert step == pytest.approx(float(batched[0, 0]))
 
 
 @PROPERTY
@@ -828,9 +787,7 @@ def test_step_penalty_equals_batched(
         np.array([[action]]), optimal[None, None], c_unused=c_unused
     )
     assert unused == pytest.approx(float(batched_unused[0, 0]))
-    step_weights = penalties.StepPenaltyWeights(
-        omega_dev=w_dev, omega_unused=w_unused, omega_f=w_f, omega_r=w_r, c_unused=c_unused
-    )
+    step_weights = Weights(omega_dev=w_dev, omega_unused=w_unused, omega_f=w_f, omega_r=w_r)
     got = penalties.step_penalty(dev, unused, is_reverse=is_reverse, weights=step_weights)
     expected = per_step_shares(
         np.array([[dev]]),
@@ -844,11 +801,6 @@ def test_step_penalty_equals_batched(
         omega_r=w_r,
     )
     assert got == pytest.approx(float(expected[0, 0]))
-
-
-def test_step_weights_reject_negative_values() -> None:
-    with pytest.raises(ValueError, match="omega_r must be a finite number >= 0"):
-        penalties.StepPenaltyWeights(omega_dev=1, omega_unused=1, omega_f=1, omega_r=-1)
 
 
 @PROPERTY
