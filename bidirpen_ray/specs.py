@@ -18,7 +18,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
@@ -143,18 +143,31 @@ class CurriculumSettings(_Settings):
     forward: ForwardCurriculumSpec = Field(default_factory=ForwardCurriculumSpec)
 
 
+class KLTargetSettings(_Settings):
+    """How π_target of the β·KL term is fit to the run's demos by behaviour cloning (§III.B,
+    §VI.A): the experiment's ``algorithm.kl_target`` section."""
+
+    bc_epochs: PositiveInt = Field(200, description="Full-batch Adam steps of the BC fit.")
+    bc_lr: Annotated[float, Field(gt=0.0)] = Field(1e-3, description="Their learning rate.")
+
+
 class CurriculumSpec(CurriculumSettings):
     """What the curriculum reset wrapper needs (§III.C, Fig. 6): the experiment's curriculum
-    section whole, plus its demo file and seed (:func:`curriculum_spec`)."""
+    section whole, plus its demo file, the run's demo count and seed (:func:`curriculum_spec`).
+
+    The reverse starts (and ManiSkill's references τ*) are the first ``num_demos`` demos of the
+    file (all of it for ``None``), the same demos every other consumer of the run reads.
+    """
 
     demos: str
+    num_demos: PositiveInt | None
     seed: int
 
 
-def curriculum_spec(settings: CurriculumSettings, *, demos: str, seed: int) -> CurriculumSpec:
+def curriculum_spec(settings: CurriculumSettings, *, demos: DemoSpec, seed: int) -> CurriculumSpec:
     """The wrapper's :class:`CurriculumSpec`: ``settings`` (every field, as validated) with the
-    demo file and the run's seed."""
-    return CurriculumSpec(**dict(settings), demos=demos, seed=seed)
+    run's demo file and count and the run's seed."""
+    return CurriculumSpec(**dict(settings), demos=demos.path, num_demos=demos.num_demos, seed=seed)
 
 
 @dataclass(frozen=True)
@@ -172,8 +185,9 @@ class DemoSpec:
         env_id: Task the demos must belong to (``env_info.env_id`` of the file).
         generate: True when ``path`` is the cache default, made on first use on the driver;
             False for a user's ``env.demos`` file, used as is.
-        generate_count: How many demos to generate when ``generate`` and the file is missing
-            (``env.num_demos``); a consumer uses the first ``num_demos`` of its own.
+        num_demos: The run's one demo count (``env.num_demos``): every consumer reads the first
+            ``num_demos`` demos of the file; with ``generate``, a cache holding fewer is
+            extended to this many. ``None`` (a user's file only): all of its demos.
         env_kwargs: Constructor kwargs of the task the demos are generated with (the grid's
             start and observation options, ManiSkill's ``control_mode``).
     """
@@ -181,7 +195,7 @@ class DemoSpec:
     path: str
     env_id: str
     generate: bool
-    generate_count: int
+    num_demos: int | None
     env_kwargs: Mapping[str, Any]
 
 
@@ -190,18 +204,14 @@ class KLTargetSpec:
     """π_target of the β·KL(π_θ ‖ π_target) term, fit by behaviour cloning (§III.B, §VI.A).
 
     Attributes:
-        demos: The dataset (its observations and actions are the BC pairs).
-        num_demos: The first ``num_demos`` demos of it are used.
+        demos: The run's demos (their (o_t, a_t) are the BC pairs).
         hidden_sizes: π_target's MLP widths (the policy's own).
-        bc_epochs: Full-batch Adam steps.
-        bc_lr: Their learning rate.
+        settings: The experiment's ``algorithm.kl_target`` section, whole.
     """
 
     demos: DemoSpec
-    num_demos: int
     hidden_sizes: tuple[int, ...]
-    bc_epochs: int
-    bc_lr: float
+    settings: KLTargetSettings
 
 
 @dataclass(frozen=True)
@@ -223,3 +233,55 @@ class LearnerSpec:
     bidirectional: bool
     beta: float
     kl_target: KLTargetSpec | None
+
+
+SettingsT = TypeVar("SettingsT")
+
+
+class SettingsError(ValueError, TypeError):
+    """A settings object missing from its mapping or of the wrong type (:func:`settings_of`).
+
+    Both a ``ValueError`` and a ``TypeError``: the per-module checks it replaced raised one or the
+    other, and whoever caught either (the CLI's ``except ValueError``) still does.
+    """
+
+
+def settings_of(
+    mapping: Mapping[str, Any],
+    key: str,
+    kind: type[SettingsT],
+    *,
+    owner: str,
+    hint: str,
+    mapping_name: str = "model_config",
+) -> SettingsT:
+    """``mapping[key]`` when it is a ``kind``: how the RL modules and learners read back the frozen
+    settings their RLlib configs carry (``model_config``, ``learner_config_dict``).
+
+    It lives here, in the lowest layer, because :func:`bidirpen_ray.config.learner.learner_spec`
+    reads its :class:`LearnerSpec` with it, and ``config/`` may import nothing above itself
+    (``algorithms/`` is above it; docs/architecture.md "Layers").
+
+    Args:
+        mapping: The config that should carry the settings.
+        key: Their key in ``mapping``.
+        kind: Their type (``object`` for any value, where only presence is checked).
+        owner: Who reads them, for the message ("the Diffusion Policy module").
+        hint: How to build the config that carries them, ending the message.
+        mapping_name: What ``mapping`` is called in the message.
+
+    Raises:
+        SettingsError: ``key`` is missing or holds no ``kind``; the message names ``owner``, the
+            key, the expected type, what was found (the keys present, where it is missing) and
+            ``hint``.
+    """
+    if key not in mapping:
+        found = f"nothing (no such key; keys: {sorted(map(str, mapping))})"
+    else:
+        value = mapping[key]
+        if isinstance(value, kind):
+            return value
+        found = type(value).__name__
+    raise SettingsError(
+        f"{owner}: {mapping_name}[{key!r}] must be a {kind.__name__}, got {found}; {hint}"
+    )

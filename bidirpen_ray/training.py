@@ -35,13 +35,13 @@ import ray
 from ray.rllib.algorithms.algorithm import Algorithm
 
 from bidirpen_ray import metrics
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.curriculum.callback import curriculum_callback
 from bidirpen_ray.envs.batched import require_cuda
 from bidirpen_ray.envs.registry import get_entry
 from bidirpen_ray.evaluation import EvaluationResult, evaluate_module
 from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
+from bidirpen_ray.runtime.demos import prepare_demos
 from bidirpen_ray.runtime.env_factory import make_single_training_env
 
 logger = logging.getLogger(__name__)
@@ -93,16 +93,11 @@ def ensure_ray(num_cpus: int | None = None) -> None:
         )
 
 
-def samples_env_steps(exp: ExperimentConfig) -> bool:
-    """Whether the run samples the env while it trains: all but plain Diffusion Policy on the
-    demos alone (``algorithm.dp.self_imitation: false``, the §VI.C reference row)."""
-    return exp.samples_env_steps
-
-
 def progress_step(exp: ExperimentConfig, report: IterationReport) -> int:
     """The x axis of a run's curves (MLflow's step, the progress bar): sampled env steps, or the
-    iteration for a run that samples none (:func:`samples_env_steps`)."""
-    return report.env_steps if samples_env_steps(exp) else report.iteration
+    iteration for a run that samples none (:attr:`ExperimentConfig.samples_env_steps
+    <bidirpen_ray.config.schema.ExperimentConfig.samples_env_steps>`)."""
+    return report.env_steps if exp.samples_env_steps else report.iteration
 
 
 def stop_reached(exp: ExperimentConfig, iteration: int, env_steps: int) -> bool:

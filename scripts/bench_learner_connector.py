@@ -33,9 +33,9 @@ from typing import Any
 import ray
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors import PenaltyRewardShaping
 from bidirpen_ray.runtime.bridge import build_algorithm_config
+from bidirpen_ray.runtime.demos import prepare_demos
 
 logger = logging.getLogger("bench_learner_connector")
 

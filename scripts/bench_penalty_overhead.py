@@ -35,9 +35,9 @@ from ray.rllib.algorithms.sac import SACConfig
 from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.runtime.bridge import RLLIB_ENV_NAME, build_algorithm_config, env_config_for
+from bidirpen_ray.runtime.demos import prepare_demos
 
 logger = logging.getLogger("bench_penalty_overhead")
 

@@ -164,7 +164,6 @@ CASES: dict[str, Case] = {
             "stop.iterations=2",
             "algorithm.dp.gradient_steps_per_iteration=20",
             "algorithm.dp.rollout_steps_per_iteration=100",
-            "algorithm.dp.num_demos=5",
             *PUSHCUBE_DEMOS,
             *_variant(True, True),
         ),

@@ -20,7 +20,6 @@ env:
 algorithm:
   name: dp
   dp:
-    num_demos: 100
     # lr 1e-3 and batch 64 instead of Chi et al.'s 1e-4 and ManiSkill's 1024: on 2 cores plain DP
     # learnt PickCube to 85/100 in 10k steps at these (40/100 at 7k with lr 1e-4, batch 128) and
     # PushCube to 0.75 (3 seeds) in 800 steps

@@ -11,7 +11,9 @@ env:
   control_mode: pd_ee_delta_pos
   reward_mode: sparse
   num_envs_per_env_runner: 1
-  num_demos: 100
+  # The run's 90 demos (ManiSkill's conversion to pd_ee_delta_pos dropped 1 of 100 planned
+  # demos here; a cache holding fewer is planned further).
+  num_demos: 90
   # The motion-planning demos first succeed at step 62 (median of 99, none within 50), and DP
   # imitates their pace: PushCube's own 50-step limit leaves it no time. 100, as ManiSkill's DP
   # baseline evaluates it (docs/method.md "Diffusion Policy", paragraph "Time limit": both limits
@@ -20,8 +22,6 @@ env:
 algorithm:
   name: dp
   dp:
-    # ManiSkill's conversion to pd_ee_delta_pos failed for 1 of 100 planned demos here.
-    num_demos: 90
     # lr 1e-3 and batch 64 instead of Chi et al.'s 1e-4 and ManiSkill's 1024: on 2 cores plain DP
     # learnt PickCube to 85/100 in 10k steps at these (40/100 at 7k with lr 1e-4, batch 128) and
     # PushCube to 0.75 (3 seeds) in 800 steps

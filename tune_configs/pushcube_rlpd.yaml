@@ -48,7 +48,6 @@ algorithm:
     critic_ensemble_size: 2
     critic_subset_size: 2
     demo_fraction: 0.5
-    num_demos: 5
     utd_ratio: 1.0
     actor_update_every: 1
     backup_entropy: false

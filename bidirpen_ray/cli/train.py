@@ -75,12 +75,12 @@ def train(
         check_tracking(exp.tracking.tracking_uri, create=True)
 
     from bidirpen_ray.cli.progress import TrainProgress
-    from bidirpen_ray.training import TrainingRun, progress_step, samples_env_steps
+    from bidirpen_ray.training import TrainingRun, progress_step
 
     quiet_libraries(*(["mlflow"] if exp.tracking.enabled else []))
     run = TrainingRun(exp)
     _preflight(run)
-    if samples_env_steps(exp):
+    if exp.samples_env_steps:
         total, unit = exp.stop.env_steps, "env steps"
     else:  # plain DP: validation requires stop.iterations
         total, unit = exp.stop.iterations or 0, "iterations"

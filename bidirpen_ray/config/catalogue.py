@@ -36,7 +36,7 @@ DemoUse = Literal["none", "kl_target", "offline_batches", "imitation", "replay_s
 DEMO_USE_SWITCH: dict[DemoUse, str] = {
     "kl_target": "penalty.beta: 0",
     "offline_batches": "algorithm.rlpd.demo_fraction: 0",
-    "replay_seed": "algorithm.tdmpc2.seed_demos: 0",
+    "replay_seed": "algorithm.tdmpc2.seed_demos: false",
 }
 
 #: The task families of :mod:`bidirpen_ray.envs.registry`.

@@ -1,10 +1,12 @@
-"""The experiment's one demonstration dataset: which file, who needs it (docs/method.md
-"Reference trajectories", paragraph "One demo dataset per experiment").
+"""The experiment's one demonstration dataset: which file, how many demos, who needs it
+(docs/method.md "Reference trajectories", paragraph "One demo dataset per experiment").
 
 :func:`demo_spec_for` turns the validated schema into the :class:`~bidirpen_ray.specs.DemoSpec`
-that the curriculum wrapper (reverse starts, references τ*), ``ppo_kl``'s learner (π_target by
-behaviour cloning) and RLPD (offline buffer) all read; :func:`prepare_demos` makes the file on
-the driver, once, before anything is built.
+that every consumer reads -- the curriculum wrapper (reverse starts, references τ*), ``ppo_kl``'s
+learner (π_target by behaviour cloning), RLPD (offline buffer), Diffusion Policy (its training
+set) and TD-MPC2 (its replay seed) -- each the first ``env.num_demos`` demos of the one file.
+Pure: nothing here reads or writes a file; :func:`bidirpen_ray.runtime.demos.prepare_demos`
+makes the file on the driver, once, before anything is built.
 """
 
 from __future__ import annotations
@@ -12,20 +14,10 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from bidirpen_ray.config.catalogue import DemoUse
-from bidirpen_ray.config.schema import ExperimentConfig
-from bidirpen_ray.demos.cache import default_demo_path, ensure_demos
-from bidirpen_ray.demos.maniskill_format import DemoFileError, load_demos
+from bidirpen_ray.config.schema import DEFAULT_GENERATED_DEMOS, ExperimentConfig
+from bidirpen_ray.demos.cache import default_demo_path
 from bidirpen_ray.envs.registry import get_entry, is_known_env
 from bidirpen_ray.specs import DemoSpec, KLTargetSpec
-
-#: The setting that says how many demos each demo use takes from the file.
-DEMO_COUNT_FIELD: dict[DemoUse, str] = {
-    "kl_target": "kl_target.num_demos",
-    "offline_batches": "rlpd.num_demos",
-    "imitation": "dp.num_demos",
-    "replay_seed": "tdmpc2.seed_demos",
-}
 
 
 def env_family(exp: ExperimentConfig) -> str:
@@ -67,13 +59,21 @@ def with_absolute_demo_paths(exp: ExperimentConfig) -> ExperimentConfig:
     return exp.model_copy(update={"env": exp.env.model_copy(update=env)})
 
 
+def run_demo_count(exp: ExperimentConfig) -> int | None:
+    """``env.num_demos``; unset, all of a user's ``env.demos`` (None) or
+    :data:`~bidirpen_ray.config.schema.DEFAULT_GENERATED_DEMOS` generated."""
+    if exp.env.num_demos is not None or exp.env.demos is not None:
+        return exp.env.num_demos
+    return DEFAULT_GENERATED_DEMOS
+
+
 def demo_spec_for(exp: ExperimentConfig) -> DemoSpec:
     """The :class:`DemoSpec` of ``exp`` (whether or not anything needs it)."""
     return DemoSpec(
         path=str(demo_path_for(exp)),
         env_id=exp.env.name,
         generate=exp.env.demos is None,
-        generate_count=exp.env.num_demos,
+        num_demos=run_demo_count(exp),
         env_kwargs=demo_env_kwargs(exp),
     )
 
@@ -88,13 +88,10 @@ def kl_target_spec(exp: ExperimentConfig) -> KLTargetSpec | None:
     """π_target's :class:`KLTargetSpec` (the learner's ``kl_target`` setting), None without β·KL."""
     if not uses_kl_target(exp):
         return None
-    kl = exp.algorithm.kl_target
     return KLTargetSpec(
         demos=demo_spec_for(exp),
-        num_demos=kl.num_demos,
         hidden_sizes=tuple(exp.algorithm.hidden_sizes),
-        bc_epochs=kl.bc_epochs,
-        bc_lr=kl.bc_lr,
+        settings=exp.algorithm.kl_target,
     )
 
 
@@ -103,15 +100,6 @@ def rlpd_demo_spec(exp: ExperimentConfig) -> DemoSpec | None:
     if exp.entry.demo_use != "offline_batches" or not exp.reads_own_demos:
         return None
     return demo_spec_for(exp)
-
-
-def _consumer_counts(exp: ExperimentConfig) -> dict[str, int]:
-    """Demos each consumer takes from the file, by the config field that sets it."""
-    if not exp.reads_own_demos:
-        return {}
-    field = DEMO_COUNT_FIELD[exp.entry.demo_use]
-    section, _, name = field.partition(".")
-    return {f"algorithm.{field}": int(getattr(getattr(exp.algorithm, section), name))}
 
 
 def needs_demos(exp: ExperimentConfig) -> bool:
@@ -124,31 +112,5 @@ def needs_demos(exp: ExperimentConfig) -> bool:
     return (
         exp.curriculum.bidirectional
         or (exp.penalty.enabled and env_family(exp) == "maniskill")
-        or bool(_consumer_counts(exp))
+        or exp.reads_own_demos
     )
-
-
-def prepare_demos(exp: ExperimentConfig) -> Path | None:
-    """Make (first use) and validate the demo file of ``exp`` on the driver; None if unused.
-
-    Raises:
-        DemoFileError: The configured file is missing or invalid.
-        DemoGenerationError: Generation failed.
-    """
-    if not needs_demos(exp):
-        return None
-    path = ensure_demos(demo_spec_for(exp))
-    counts = _consumer_counts(exp)
-    if counts:
-        # The consumers replay the demos' actions in the training controller (ManiSkill).
-        control_mode = exp.env.control_mode if env_family(exp) == "maniskill" else None
-        available = len(
-            load_demos(path, env_id=exp.env.name, control_mode=control_mode).trajectories
-        )
-        for field, wanted in counts.items():
-            if wanted > available:
-                raise DemoFileError(
-                    f"{path}: {field} = {wanted}, but the file holds {available} demos; lower "
-                    "it, or raise env.num_demos and delete the cached file to regenerate it"
-                )
-    return path

@@ -14,7 +14,7 @@ from typing import Any
 
 from bidirpen_ray.config.demos import kl_target_spec
 from bidirpen_ray.config.schema import ExperimentConfig
-from bidirpen_ray.specs import LearnerSpec
+from bidirpen_ray.specs import LearnerSpec, settings_of
 
 #: The one ``learner_config_dict`` key of our learners.
 LEARNER_SPEC_KEY = "bidirpen_learner_spec"
@@ -41,14 +41,14 @@ def learner_spec(learner_config: Mapping[str, Any]) -> LearnerSpec:
     """The :class:`LearnerSpec` in an RLlib ``learner_config_dict``.
 
     Raises:
-        ValueError: ``learner_config`` holds no spec (the algorithm config was not built by this
-            package's builders, :func:`bidirpen_ray.runtime.bridge.build_algorithm_config`).
+        SettingsError: ``learner_config`` holds no spec (the algorithm config was not built by
+            this package's builders, :func:`bidirpen_ray.runtime.bridge.build_algorithm_config`).
     """
-    spec = learner_config.get(LEARNER_SPEC_KEY)
-    if not isinstance(spec, LearnerSpec):
-        raise ValueError(
-            f"learner_config_dict[{LEARNER_SPEC_KEY!r}] must be a LearnerSpec, got "
-            f"{type(spec).__name__} (keys: {sorted(learner_config)}); build the algorithm config "
-            "with bidirpen_ray.runtime.bridge.build_algorithm_config"
-        )
-    return spec
+    return settings_of(
+        learner_config,
+        LEARNER_SPEC_KEY,
+        LearnerSpec,
+        owner="the learners",
+        hint="build the algorithm config with bidirpen_ray.runtime.bridge.build_algorithm_config",
+        mapping_name="learner_config_dict",
+    )

@@ -174,6 +174,15 @@ def _set_dotted(
     origins[key] = source
 
 
+#: Settings that are gone, with what replaced them: a config written for an older version
+#: gets this advice instead of a bare "not a known key".
+REPLACED_KEYS: dict[str, str] = dict.fromkeys(
+    ("algorithm.rlpd.num_demos", "algorithm.dp.num_demos", "algorithm.kl_target.num_demos"),
+    "the run has one demo count now: set env.num_demos (every consumer reads the first "
+    "env.num_demos demos)",
+)
+
+
 def _format_validation_error(
     err: ValidationError, origins: Mapping[str, str], path: str | Path | None
 ) -> str:
@@ -182,6 +191,9 @@ def _format_validation_error(
         loc = tuple(str(part) for part in item["loc"])
         dotted = ".".join(loc) if loc else "<top level>"
         source = _source_of(dotted, origins, path)
+        if item["type"] == "extra_forbidden" and dotted in REPLACED_KEYS:
+            lines.append(f"config error in {source}: {dotted} is gone; {REPLACED_KEYS[dotted]}")
+            continue
         if item["type"] == "extra_forbidden":
             allowed = _allowed_keys(loc[:-1])
             where = f"'{'.'.join(loc[:-1])}'" if len(loc) > 1 else "the top level"

@@ -36,11 +36,14 @@ from bidirpen_ray.config.catalogue import (
 )
 from bidirpen_ray.envs.batched import check_batched_layout
 from bidirpen_ray.envs.registry import get_entry, is_known_env, unknown_env_message
-from bidirpen_ray.specs import CurriculumSettings, PenaltySpec
+from bidirpen_ray.specs import CurriculumSettings, KLTargetSettings, PenaltySpec
 
 NonNegative = Annotated[float, Field(ge=0.0)]
 UnitInterval = Annotated[float, Field(ge=0.0, le=1.0)]
 PositiveInt = Annotated[int, Field(gt=0)]
+
+#: Demos generated into ``env.demo_dir`` when ``env.num_demos`` is unset.
+DEFAULT_GENERATED_DEMOS = 20
 
 #: The algorithms whose β defaults to more than 0, for the help text of ``penalty.beta``.
 _DEFAULT_BETAS = ", ".join(
@@ -130,7 +133,13 @@ class EnvConfig(_Section):
         "ppo_kl's π_target, RLPD's offline half; None: generated into demo_dir on first use "
         "(ManiSkill: motion planning, grid: BFS).",
     )
-    num_demos: PositiveInt = Field(20, description="Demos generated when demos is None.")
+    num_demos: PositiveInt | None = Field(
+        None,
+        description="The run's one demo count: every consumer (reverse starts, references, "
+        "π_target, RLPD's offline half, DP's training set, TD-MPC2's replay seed) reads the first "
+        "num_demos demos of the file. None: all of env.demos, or "
+        f"{DEFAULT_GENERATED_DEMOS} generated. A generated cache holding fewer is extended.",
+    )
     demo_dir: str = Field(".bidirpen/demos", description="Where generated demos are cached.")
 
     @field_validator("name")
@@ -184,7 +193,6 @@ class RLPDConfig(_Section):
         None, description="The critics' hidden widths; None: algorithm.hidden_sizes."
     )
     demo_fraction: UnitInterval = Field(0.5, description="Share of each batch from demos.")
-    num_demos: PositiveInt = 20
     utd_ratio: Annotated[float, Field(gt=0.0)] = Field(
         1.0,
         description="Gradient (critic) steps per sampled env step; fractional ratios carry over "
@@ -251,7 +259,6 @@ class DiffusionPolicySettings(_Section):
         description="κ of the auxiliary term σ((‖x̂_0 − a*‖_∞ − tol) / κ), action units "
         "(penalty on only).",
     )
-    num_demos: PositiveInt = Field(100, description="Demos of the demo file trained on.")
     self_imitation: bool = Field(
         True,
         description="Sample rollouts each iteration and add the successful ones to the "
@@ -337,8 +344,8 @@ class TDMPC2Settings(_Section):
     rollout_steps_per_iteration: PositiveInt = Field(
         200, description="Env steps sampled per train() call."
     )
-    seed_demos: Annotated[int, Field(ge=0)] = Field(
-        0, description="Demos of the demo file added to the replay before training (0: none)."
+    seed_demos: bool = Field(
+        False, description="Add the run's demos (env.num_demos) to the replay before training."
     )
     consistency_coef: NonNegative = 20.0
     reward_coef: NonNegative = 0.1
@@ -390,14 +397,6 @@ class LagrangianConfig(_Section):
     multiplier_lr: Annotated[float, Field(gt=0.0)] = 0.05
     initial_multiplier: NonNegative = 0.0
     multiplier_max: Annotated[float, Field(gt=0.0)] = 100.0
-
-
-class KLTargetConfig(_Section):
-    """π_target of the β·KL term: a policy fit to demonstrations by behaviour cloning."""
-
-    num_demos: PositiveInt = 20
-    bc_epochs: PositiveInt = 200
-    bc_lr: Annotated[float, Field(gt=0.0)] = 1e-3
 
 
 class AlgorithmSettings(_Section):
@@ -464,7 +463,7 @@ class AlgorithmSettings(_Section):
     dp: DiffusionPolicySettings = Field(default_factory=DiffusionPolicySettings)
     tdmpc2: TDMPC2Settings = Field(default_factory=TDMPC2Settings)
     lagrangian: LagrangianConfig = Field(default_factory=LagrangianConfig)
-    kl_target: KLTargetConfig = Field(default_factory=KLTargetConfig)
+    kl_target: KLTargetSettings = Field(default_factory=KLTargetSettings)
 
     @field_validator("name")
     @classmethod
@@ -726,7 +725,7 @@ class ExperimentConfig(_Section):
         if use == "offline_batches":
             return self.algorithm.rlpd.demo_fraction > 0
         if use == "replay_seed":
-            return self.algorithm.tdmpc2.seed_demos > 0
+            return self.algorithm.tdmpc2.seed_demos
         return use == "imitation"
 
     @property

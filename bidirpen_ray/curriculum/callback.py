@@ -94,7 +94,7 @@ class CurriculumCallback(RLlibCallback):
         spec: CurriculumSpec | None = (algorithm.config.env_config or {}).get(CURRICULUM_KEY)
         if spec is None:
             return
-        demos = load_demos(spec.demos)
+        demos = load_demos(spec.demos, count=spec.num_demos)
         lengths = tuple(t.length for t in demos.trajectories)
         self.reverse, self.forward = build_curricula(spec, lengths)
         self._forward_seeds = frozenset(self.forward.seeds)

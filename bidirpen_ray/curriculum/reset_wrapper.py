@@ -68,7 +68,7 @@ def starts_for_env(spec: CurriculumSpec, base: DemoStateEnv, *, continuous: bool
     """The :class:`EpisodeStarts` of ``spec`` for ``base``: its demos loaded (checked against
     the task) and their φ rows computed by restoring every demo state in ``base``."""
     tick = time.perf_counter()
-    demos = load_demos(spec.demos, env_id=base.task_id)
+    demos = load_demos(spec.demos, env_id=base.task_id, count=spec.num_demos)
     same_controller = all(t.control_mode == base.control_mode for t in demos.trajectories)
     # a*_t is for the continuous off-reference term (§VI.D); discrete sets report A*_t.
     with_actions = continuous and same_controller

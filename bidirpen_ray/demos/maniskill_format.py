@@ -169,6 +169,7 @@ def load_demos(
     env_id: str | None = None,
     control_mode: str | None = None,
     require_env_states: bool = True,
+    count: int | None = None,
 ) -> DemoDataset:
     """Load and validate a ManiSkill trajectory pair.
 
@@ -177,10 +178,13 @@ def load_demos(
         env_id: If given, the file must hold demos of this task.
         control_mode: If given, every trajectory must use this controller.
         require_env_states: Require ``env_states`` (needed for reverse resets).
+        count: Read only the first ``count`` trajectories (a run's ``env.num_demos``); None:
+            all of them.
 
     Raises:
         DemoFileError: Missing file, key or dataset; inconsistent lengths or shapes; another
-            task id or control mode. The message names the file, the trajectory and the field.
+            task id or control mode; fewer than ``count`` trajectories. The message names the
+            file, the trajectory and the field.
     """
     h5_path, json_path = demo_file_pair(path)
     for p in (h5_path, json_path):
@@ -200,6 +204,13 @@ def load_demos(
     episodes = _require(meta, "episodes", list, json_path)
     if not episodes:
         raise DemoFileError(f"{json_path}: 'episodes' is empty; the file holds no demos")
+    if count is not None:
+        if count > len(episodes):
+            raise DemoFileError(
+                f"{json_path}: env.num_demos = {count}, but the file holds {len(episodes)} "
+                "demos; lower env.num_demos or give a file with more demos"
+            )
+        episodes = episodes[:count]
 
     import h5py  # deferred: h5py is only needed here
 

@@ -179,7 +179,7 @@ class BatchedManiSkillEnv(VectorEnv[Any, Any, Any]):
 
 def _sub_env_starts(spec: CurriculumSpec, source: BatchSource) -> list[EpisodeStarts]:
     """One :class:`EpisodeStarts` per sub-env, sharing the demos and their φ rows."""
-    demos = load_demos(spec.demos, env_id=source.task_id)
+    demos = load_demos(spec.demos, env_id=source.task_id, count=spec.num_demos)
     same_controller = all(t.control_mode == source.control_mode for t in demos.trajectories)
     features = [source.demo_features(t.seed, t.states()) for t in demos.trajectories]
     # Batched tasks act in a Box: a*_t is known wherever the demos used the env's controller.

@@ -14,7 +14,7 @@ from ray.tune.registry import register_env
 
 from bidirpen_ray.algorithms.callbacks import EpisodeOutcomeCallback
 from bidirpen_ray.algorithms.registry import algorithm_builder
-from bidirpen_ray.config.demos import demo_path_for
+from bidirpen_ray.config.demos import demo_spec_for
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.curriculum.callback import CURRICULUM_KEY, CurriculumCallback
 from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY
@@ -82,8 +82,8 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
 
 def curriculum_settings(exp: ExperimentConfig) -> CurriculumSpec:
     """The curriculum wrapper's :class:`CurriculumSpec` (§III.C, Fig. 6; both task families):
-    the experiment's curriculum section whole, with the demo file and the run's seed."""
-    return curriculum_spec(exp.curriculum, demos=str(demo_path_for(exp)), seed=exp.seed)
+    the experiment's curriculum section whole, with the run's demos and seed."""
+    return curriculum_spec(exp.curriculum, demos=demo_spec_for(exp), seed=exp.seed)
 
 
 def trial_resources(exp: ExperimentConfig) -> PlacementGroupFactory:

@@ -26,10 +26,11 @@ from ray import tune
 from ray.tune import PlacementGroupFactory
 
 from bidirpen_ray import metrics
-from bidirpen_ray.config.demos import prepare_demos, with_absolute_demo_paths
+from bidirpen_ray.config.demos import with_absolute_demo_paths
 from bidirpen_ray.config.loader import config_to_yaml
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.runtime.bridge import trial_resources
+from bidirpen_ray.runtime.demos import prepare_demos
 from bidirpen_ray.tracking import tune_runs
 from bidirpen_ray.tracking.store_check import absolute_tracking_uri
 from bidirpen_ray.tune.continuation import (

@@ -39,7 +39,6 @@ from bidirpen_ray.training import (
     IterationReport,
     TrainingRun,
     progress_step,
-    samples_env_steps,
 )
 from bidirpen_ray.tune.continuation import source_checkpoint
 from bidirpen_ray.tune.preemption import (
@@ -121,7 +120,7 @@ def iteration_values(report: IterationReport, algo: Any, exp: ExperimentConfig) 
         **report.metrics,
         metrics.ENV_STEPS: report.env_steps,
         metrics.PROGRESS_STEP: progress_step(exp, report),
-        metrics.PROGRESS_UNIT: "steps" if samples_env_steps(exp) else "iterations",
+        metrics.PROGRESS_UNIT: "steps" if exp.samples_env_steps else "iterations",
         metrics.SUCCESS_RATE: report.success_rate,
         # No finished episode yet reads as 0, so ASHA can still rank the trial.
         metrics.SCORE: 0.0 if math.isnan(report.success_rate) else report.success_rate,

@@ -228,7 +228,7 @@ def test_rlpd_on_pickcube_trains_on_demo_and_online_rows_of_both_directions(
             "algorithm.sac.train_batch_size=64",
             "algorithm.sac.learning_starts=200",
             "algorithm.rlpd.critic_ensemble_size=3",
-            "algorithm.rlpd.num_demos=2",
+            "env.num_demos=2",
             "algorithm.rlpd.utd_ratio=0.5",
             "algorithm.rlpd.actor_update_every=2",
             "algorithm.rlpd.distill_weight=1.0",

@@ -34,10 +34,10 @@ from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_learner import (
     DENOISE_LOSS_KEY,
 )
 from bidirpen_ray.algorithms.diffusion_policy.torch.dp_torch_rl_module import QUEUED
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.config.loader import load_config
 from bidirpen_ray.config.schema import VARIANTS, ExperimentConfig
 from bidirpen_ray.runtime.bridge import build_algorithm_config
+from bidirpen_ray.runtime.demos import prepare_demos
 
 ACTION_HORIZON = 4
 
@@ -59,7 +59,7 @@ def tiny_dp(demos: Path, variant: str, *extra: str) -> ExperimentConfig:
             "algorithm.dp.prediction_horizon=8",
             f"algorithm.dp.action_horizon={ACTION_HORIZON}",
             "algorithm.dp.num_inference_steps=2",
-            "algorithm.dp.num_demos=4",
+            "env.num_demos=4",
             "algorithm.dp.batch_size=32",
             "algorithm.dp.gradient_steps_per_iteration=3",
             "algorithm.dp.rollout_steps_per_iteration=150",

@@ -12,10 +12,10 @@ from pathlib import Path
 import pytest
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.curriculum.callback import CurriculumCallback
 from bidirpen_ray.curriculum.reset_wrapper import REVERSE
 from bidirpen_ray.runtime.bridge import build_algorithm_config
+from bidirpen_ray.runtime.demos import prepare_demos
 from bidirpen_ray.runtime.env_factory import CRASH_AFTER_STEPS, CRASH_ONCE_KEY
 
 SETTINGS = [

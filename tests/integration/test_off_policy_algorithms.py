@@ -27,11 +27,11 @@ from bidirpen_ray import metrics, training
 from bidirpen_ray.algorithms.bidir_rlpd.bidir_rlpd import BidirRLPD
 from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
 from bidirpen_ray.config import VARIANTS, ExperimentConfig, load_config
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors.add_info_column_to_batch import IS_REVERSE
 from bidirpen_ray.connectors.add_transition_penalty_to_batch import OPTIMAL_ACTIONS, STEP_PENALTY
 from bidirpen_ray.curriculum.callback import CurriculumCallback, curriculum_callback
 from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
+from bidirpen_ray.runtime.demos import prepare_demos
 from bidirpen_ray.runtime.env_factory import make_training_env
 
 BATCH = 32
@@ -48,7 +48,7 @@ TINY = [
     "algorithm.rlpd.critic_subset_size=2",
     f"algorithm.rlpd.utd_ratio={UTD}",
     f"algorithm.rlpd.demo_fraction={DEMO_FRACTION}",
-    "algorithm.rlpd.num_demos=4",
+    "env.num_demos=4",
     "stop.env_steps=300",
     "evaluation.episodes=5",
     "tracking.enabled=false",

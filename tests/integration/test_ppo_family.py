@@ -19,10 +19,10 @@ from support import assert_same_run, seeded_run
 
 from bidirpen_ray import metrics
 from bidirpen_ray.config import VARIANTS, load_config
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors import RAW_REWARDS, episode_penalties
 from bidirpen_ray.envs.grid_paths import ACTION_INDEX
 from bidirpen_ray.runtime.bridge import build_algorithm_config, env_config_for
+from bidirpen_ray.runtime.demos import prepare_demos
 from bidirpen_ray.runtime.env_factory import make_training_env
 from bidirpen_ray.training import train
 
@@ -35,7 +35,7 @@ TINY = [
     "stop.env_steps=500",
     "evaluation.episodes=5",
     "tracking.enabled=false",
-    "algorithm.kl_target.num_demos=4",
+    "env.num_demos=4",
     "algorithm.kl_target.bc_epochs=20",
 ]
 ALGORITHMS = ("ppo", "ppo_kl", "ppo_lagrangian")

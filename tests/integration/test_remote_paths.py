@@ -31,10 +31,10 @@ from ray.rllib.utils.postprocessing.value_predictions import compute_value_targe
 
 from bidirpen_ray import metrics
 from bidirpen_ray.config import VARIANTS, ExperimentConfig, load_config
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors.cost_advantage_estimation import COST_VALUE_TARGETS
 from bidirpen_ray.evaluation import evaluate_module
 from bidirpen_ray.runtime.bridge import build_algorithm_config
+from bidirpen_ray.runtime.demos import prepare_demos
 
 RHO = 0.5  # large, so that r − ρ·p_t and r differ by far more than float error
 TINY = [
@@ -44,7 +44,7 @@ TINY = [
     "algorithm.train_batch_size=128",
     "algorithm.minibatch_size=64",
     "algorithm.num_epochs=1",
-    "algorithm.kl_target.num_demos=2",
+    "env.num_demos=2",
     "algorithm.kl_target.bc_epochs=5",
     "algorithm.sac.train_batch_size=32",
     "algorithm.sac.learning_starts=64",
@@ -52,7 +52,6 @@ TINY = [
     "algorithm.rlpd.critic_ensemble_size=2",
     "algorithm.rlpd.critic_subset_size=2",
     "algorithm.rlpd.utd_ratio=2",
-    "algorithm.rlpd.num_demos=2",
     f"penalty.rho={RHO}",
     "evaluation.episodes=3",
     "tracking.enabled=false",

@@ -17,7 +17,7 @@ import pytest
 pytest.importorskip("mani_skill")
 
 from bidirpen_ray import info_keys
-from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_episodes_for
+from bidirpen_ray.algorithms.demo_episodes import demo_episodes_for
 from bidirpen_ray.config.schema import PenaltyConfig
 from bidirpen_ray.demos.maniskill_format import DemoFileError, load_demos
 from bidirpen_ray.demos.motion_planning import generate_demos

@@ -20,10 +20,10 @@ from ray.rllib.algorithms.algorithm import Algorithm
 
 from bidirpen_ray import info_keys
 from bidirpen_ray.config import ExperimentConfig, load_config
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.connectors.lean_env_to_module import LatestObservationsToTensor
 from bidirpen_ray.connectors.lean_module_to_env import SampleActionsForVectorEnv
 from bidirpen_ray.runtime.bridge import build_algorithm_config
+from bidirpen_ray.runtime.demos import prepare_demos
 
 pytestmark = pytest.mark.usefixtures("ray_local")
 

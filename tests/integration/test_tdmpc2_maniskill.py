@@ -30,10 +30,10 @@ from bidirpen_ray.algorithms.tdmpc2.torch.tdmpc2_torch_learner import (
     REWARD_LOSS_KEY,
     VALUE_LOSS_KEY,
 )
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.config.loader import load_config
 from bidirpen_ray.config.schema import VARIANTS, ExperimentConfig
 from bidirpen_ray.runtime.bridge import build_algorithm_config
+from bidirpen_ray.runtime.demos import prepare_demos
 
 ROLLOUT = 150
 UTD = 0.05
@@ -146,7 +146,8 @@ def test_demos_seed_the_replay_with_the_envs_dense_reward(
         "baseline",
         "env.reward_mode=dense",
         "env.terminate_on_success=false",
-        "algorithm.tdmpc2.seed_demos=2",
+        "algorithm.tdmpc2.seed_demos=true",
+        "env.num_demos=2",
     )
     demos = load_demos(pickcube_demos, env_id="PickCube-v1").trajectories[:2]
     algo = build_algorithm_config(exp).build_algo()

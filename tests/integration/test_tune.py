@@ -352,7 +352,7 @@ def test_trials_read_the_demo_file_a_relative_path_names_in_the_drivers_folder(
     """Tune runs a trial in a working folder of its own: a relative ``env.demos`` (or the
     default ``env.demo_dir``) must still name the driver's file, not one the trial cannot find
     (or generates again)."""
-    from bidirpen_ray.config.demos import prepare_demos
+    from bidirpen_ray.runtime.demos import prepare_demos
     from bidirpen_ray.tune.runner import run_job
 
     monkeypatch.chdir(tmp_path)

@@ -28,7 +28,7 @@ EPISODES = 20
 #: The sizes the threshold was measured with: 8 iterations x 100 gradient steps.
 CI_SETTINGS = (
     "algorithm.dp.self_imitation=false",
-    "algorithm.dp.num_demos=20",
+    "env.num_demos=20",
     "algorithm.dp.batch_size=64",
     "algorithm.dp.lr=0.001",
     "stop.iterations=8",

@@ -9,7 +9,8 @@ import pytest
 from gymnasium import spaces
 
 from bidirpen_ray.algorithms.bidir_ppo.target_policy import demo_pairs, fit_target_policy
-from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_episodes_for, demo_to_episode
+from bidirpen_ray.algorithms.demo_episodes import demo_episodes_for
+from bidirpen_ray.algorithms.demo_episodes.grid import demo_to_episode
 from bidirpen_ray.config import load_config
 from bidirpen_ray.demos.grid_demos import write_grid_demos
 from bidirpen_ray.demos.maniskill_format import DemoDataset, DemoFileError, load_demos
@@ -108,7 +109,7 @@ def test_rlpd_buffer_holds_exactly_the_first_demos(
 ) -> None:
     episodes = demo_episodes_for(demos, 3, None, *env_spaces)
     assert sum(len(e) for e in episodes) == sum(t.length for t in demos.trajectories[:3])
-    with pytest.raises(DemoFileError, match=r"algorithm\.rlpd\.num_demos"):
+    with pytest.raises(DemoFileError, match=r"5 demos asked for \(env\.num_demos\)"):
         demo_episodes_for(demos, 5, None, *env_spaces)
     with pytest.raises(DemoFileError, match="discrete"):
         demo_episodes_for(demos, 1, None, env_spaces[0], spaces.Box(-1.0, 1.0, (2,)))

@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.demos import prepare_demos
 from bidirpen_ray.curriculum.reset_wrapper import CurriculumResetWrapper, build_curricula
 from bidirpen_ray.envs.demo_state_env import DemoStateEnv
 from bidirpen_ray.envs.grid_layouts import LAYOUTS
@@ -17,6 +16,7 @@ from bidirpen_ray.envs.grid_maze import AGENT_CELL, GridMazeEnv
 from bidirpen_ray.envs.grid_paths import optimal_action_mask, optimal_path
 from bidirpen_ray.envs.registry import make_env
 from bidirpen_ray.runtime.bridge import curriculum_settings, env_config_for
+from bidirpen_ray.runtime.demos import prepare_demos
 from bidirpen_ray.runtime.env_factory import make_training_env
 
 MAZE8 = LAYOUTS["maze8"]

@@ -11,13 +11,14 @@ import numpy as np
 import pytest
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.demos import demo_path_for, demo_spec_for, prepare_demos
+from bidirpen_ray.config.demos import demo_path_for, demo_spec_for
 from bidirpen_ray.demos.cache import default_demo_path, ensure_demos
 from bidirpen_ray.demos.grid_demos import write_grid_demos
 from bidirpen_ray.demos.maniskill_format import DemoFileError, load_demos
 from bidirpen_ray.envs.grid_maze import CONTROL_MODE, GridMazeEnv
 from bidirpen_ray.envs.grid_paths import bfs_distances, next_cell, optimal_action_mask
 from bidirpen_ray.envs.registry import make_env
+from bidirpen_ray.runtime.demos import prepare_demos
 from bidirpen_ray.specs import DemoSpec
 
 KWARGS = {"random_start": True, "min_start_distance": 4, "observation": "onehot"}
@@ -87,7 +88,7 @@ def test_cached_file_names_follow_the_grid_options(tmp_path: Path) -> None:
 
 def test_ensure_demos_generates_once_then_reuses(tmp_path: Path) -> None:
     path = default_demo_path(tmp_path, TASK, KWARGS)
-    spec = DemoSpec(str(path), TASK, generate=True, generate_count=3, env_kwargs=KWARGS)
+    spec = DemoSpec(str(path), TASK, generate=True, num_demos=3, env_kwargs=KWARGS)
     assert ensure_demos(spec) == path
     assert len(load_demos(path).trajectories) == 3
     stamp = path.stat().st_mtime_ns
@@ -100,28 +101,73 @@ def test_ensure_demos_refuses_a_cached_file_of_other_options(tmp_path: Path) -> 
     path = tmp_path / "grid.h5"
     write_grid_demos(TASK, KWARGS, 2, path)
     other = {**KWARGS, "min_start_distance": 6}
-    spec = DemoSpec(str(path), TASK, generate=True, generate_count=2, env_kwargs=other)
+    spec = DemoSpec(str(path), TASK, generate=True, num_demos=2, env_kwargs=other)
     with pytest.raises(DemoFileError, match="delete the pair"):
         ensure_demos(spec)
 
 
 def test_a_missing_user_file_is_not_generated(tmp_path: Path) -> None:
     missing = tmp_path / "mine.h5"
-    spec = DemoSpec(str(missing), TASK, generate=False, generate_count=2, env_kwargs=KWARGS)
+    spec = DemoSpec(str(missing), TASK, generate=False, num_demos=2, env_kwargs=KWARGS)
     with pytest.raises(DemoFileError, match="file not found"):
         ensure_demos(spec)
     assert not missing.exists()
 
 
-def test_prepare_demos_checks_each_consumers_count(tmp_path: Path) -> None:
+def test_one_demo_count_serves_every_consumer(tmp_path: Path) -> None:
     base = [f"env.demo_dir={tmp_path}", "env.num_demos=3"]
-    exp = load_config(None, [*base, "algorithm.name=ppo_kl", "algorithm.kl_target.num_demos=3"])
-    assert prepare_demos(exp) == Path(demo_spec_for(exp).path)
-    exp = load_config(None, [*base, "algorithm.name=rlpd", "algorithm.rlpd.num_demos=4"])
-    with pytest.raises(DemoFileError, match=r"algorithm\.rlpd\.num_demos = 4.*holds 3"):
-        prepare_demos(exp)
+    for algo in ("ppo_kl", "rlpd"):
+        exp = load_config(None, [*base, f"algorithm.name={algo}"])
+        assert demo_spec_for(exp).num_demos == 3
+        assert prepare_demos(exp) == Path(demo_spec_for(exp).path)
+    assert len(load_demos(demo_spec_for(exp).path).trajectories) == 3
     # Forward-only PPO reads no demos at all.
     assert prepare_demos(load_config(None, [*base, "penalty.enabled=true"])) is None
+
+
+def test_a_cache_holding_fewer_demos_is_extended_keeping_its_first_ones(tmp_path: Path) -> None:
+    base = [f"env.demo_dir={tmp_path}", "algorithm.name=rlpd"]
+    path = prepare_demos(load_config(None, [*base, "env.num_demos=2"]))
+    assert path is not None
+    before = load_demos(path).trajectories
+    assert prepare_demos(load_config(None, [*base, "env.num_demos=5"])) == path
+    after = load_demos(path).trajectories
+    assert len(after) == 5
+    assert [t.seed for t in after[:2]] == [t.seed for t in before]
+    assert all(np.array_equal(a.actions, b.actions) for a, b in zip(after, before, strict=False))
+    # Asking for fewer again reads the first ones and leaves the file alone.
+    stamp = path.stat().st_mtime_ns
+    exp = load_config(None, [*base, "env.num_demos=4"])
+    assert prepare_demos(exp) == path
+    assert path.stat().st_mtime_ns == stamp
+
+
+def test_a_user_file_with_fewer_demos_is_refused_naming_the_count(
+    tmp_path: Path, demo_file: Path
+) -> None:
+    held = len(load_demos(demo_file).trajectories)
+    exp = load_config(
+        None,
+        [
+            f"env.name={TASK}",
+            f"env.demos={demo_file}",
+            f"env.num_demos={held + 1}",
+            "curriculum.bidirectional=true",
+        ],
+    )
+    with pytest.raises(DemoFileError, match=rf"env\.num_demos = {held + 1}, but the file holds"):
+        prepare_demos(exp)
+    # Unset, the run reads all of a user's file.
+    exp = load_config(None, [f"env.name={TASK}", f"env.demos={demo_file}"])
+    assert demo_spec_for(exp).num_demos is None
+
+
+def test_the_old_per_algorithm_counts_say_what_replaced_them() -> None:
+    from bidirpen_ray.config.loader import ConfigError
+
+    for key in ("algorithm.rlpd.num_demos", "algorithm.dp.num_demos"):
+        with pytest.raises(ConfigError, match=rf"{key} is gone; .*set env\.num_demos"):
+            load_config(None, [f"{key}=4"])
 
 
 def test_reverse_step_env_cannot_record_demos(tmp_path: Path) -> None:

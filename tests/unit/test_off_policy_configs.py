@@ -55,7 +55,8 @@ def test_learner_settings_without_a_learner_spec_are_rejected() -> None:
         .learners(learner_config_dict={"penalty": {"rho": 0.1}})
     )
     with pytest.raises(
-        ValueError, match=f"{LEARNER_SPEC_KEY}.*must be a LearnerSpec, got NoneType"
+        ValueError,
+        match=rf"{LEARNER_SPEC_KEY}.*must be a LearnerSpec, got nothing \(.*keys: \['penalty'\]\)",
     ):
         config.validate()
 

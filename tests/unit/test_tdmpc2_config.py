@@ -54,10 +54,10 @@ def test_discrete_tasks_are_refused_with_what_would_work() -> None:
 
 def test_demo_seeding_takes_either_reward() -> None:
     """The seeded demos are relabelled with the training env's reward, sparse or dense."""
-    base = ["algorithm.name=tdmpc2", "env.name=PushCube-v1", "algorithm.tdmpc2.seed_demos=5"]
+    base = ["algorithm.name=tdmpc2", "env.name=PushCube-v1", "algorithm.tdmpc2.seed_demos=true"]
     for mode in ("dense", "sparse"):
         exp = load_config(None, [*base, f"env.reward_mode={mode}"])
-        assert exp.algorithm.tdmpc2.seed_demos == 5
+        assert exp.algorithm.tdmpc2.seed_demos is True
 
 
 def test_defaults_build_the_small_model_and_quarter_mppi() -> None:

@@ -214,11 +214,11 @@ def test_plain_dp_curves_run_over_iterations_and_every_other_run_over_env_steps(
         ],
     )
     self_imitating_dp = load_config(None, ["env.name=PushCube-v1", "algorithm.name=dp"])
-    assert not training.samples_env_steps(plain_dp)
+    assert not plain_dp.samples_env_steps
     assert training.progress_step(plain_dp, report) == 3
     sampled = training.IterationReport(
         iteration=3, env_steps=900, episode_return_mean=0.0, success_rate=0.0, seconds=1.0
     )
     for exp in (self_imitating_dp, _exp()):
-        assert training.samples_env_steps(exp)
+        assert exp.samples_env_steps
         assert training.progress_step(exp, sampled) == 900

@@ -79,8 +79,8 @@ def demo_pairs(
     where = demos.h5_path
     if num_demos < 1 or num_demos > len(demos.trajectories):
         raise DemoFileError(
-            f"{where}: π_target needs {num_demos} demos (algorithm.kl_target.num_demos), the "
-            f"file holds {len(demos.trajectories)}"
+            f"{where}: π_target needs {num_demos} demos (env.num_demos), the file holds "
+            f"{len(demos.trajectories)}"
         )
     trajectories = demos.trajectories[:num_demos]
     missing = [t.episode_id for t in trajectories if t.obs is None]

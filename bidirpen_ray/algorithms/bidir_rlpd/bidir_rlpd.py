@@ -67,7 +67,7 @@ from bidirpen_ray.algorithms.bidir_sac.policy_penalty import policy_penalty_is_a
 from bidirpen_ray.config.learner import learner_spec
 from bidirpen_ray.config.schema import RLPDConfig
 from bidirpen_ray.curriculum.callback import CurriculumCallback, curriculum_callback
-from bidirpen_ray.demos.maniskill_format import load_demos
+from bidirpen_ray.demos.cache import load_run_demos
 from bidirpen_ray.specs import DemoSpec
 
 logger = logging.getLogger(__name__)
@@ -198,12 +198,13 @@ class BidirRLPD(BidirSAC):
         self._update_credit = 0.0
         self._stage_two = False
         if rlpd.demo_fraction > 0 and self.config.demos is not None:
-            from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_episodes_for
+            from bidirpen_ray.algorithms.demo_episodes import demo_episodes_for
 
             spec = self.config.demos
+            demos = load_run_demos(spec)
             episodes = demo_episodes_for(
-                load_demos(spec.path, env_id=spec.env_id),
-                rlpd.num_demos,
+                demos,
+                len(demos.trajectories),
                 learner_spec(self.config.learner_config_dict).penalty,
                 obs_space,
                 action_space,
@@ -215,7 +216,7 @@ class BidirRLPD(BidirSAC):
             self.demo_table.add(columns)
             logger.info(
                 "RLPD: %d demos of %s, %d transitions in the offline table",
-                rlpd.num_demos,
+                len(demos.trajectories),
                 spec.path,
                 len(self.demo_table),
             )

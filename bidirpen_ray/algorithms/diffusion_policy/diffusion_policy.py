@@ -67,7 +67,7 @@ from bidirpen_ray.algorithms.diffusion_policy.windows import (
 from bidirpen_ray.algorithms.sampling import sample_env_steps, sync_inference_weights
 from bidirpen_ray.config.learner import learner_spec
 from bidirpen_ray.config.schema import DiffusionPolicySettings
-from bidirpen_ray.demos.maniskill_format import load_demos
+from bidirpen_ray.demos.cache import load_run_demos
 from bidirpen_ray.specs import DemoSpec, PenaltySpec
 
 logger = logging.getLogger(__name__)
@@ -94,8 +94,8 @@ class DiffusionPolicyConfig(AlgorithmConfig):
             read through :attr:`dp`. The module gets it in its ``model_config``, the learner
             through this config. ``None`` until :func:`~bidirpen_ray.algorithms.diffusion_policy.
             builder.diffusion_policy_config` sets it; :meth:`validate` refuses ``None``.
-        demos: The demo dataset (:class:`~bidirpen_ray.specs.DemoSpec`); ``algorithm.dp.
-            num_demos`` of it are trained on.
+        demos: The run's demos (:class:`~bidirpen_ray.specs.DemoSpec`): its first
+            ``env.num_demos`` are trained on.
         control_mode: The training env's controller (decides the chunk padding).
 
     RLlib's own ``lr`` and ``train_batch_size_per_learner`` carry ``algorithm.dp.lr`` and
@@ -301,18 +301,19 @@ class DiffusionPolicy(Algorithm):
     @override(Algorithm)
     def setup(self, config: AlgorithmConfig) -> None:
         super().setup(config)
-        from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_episodes_for
+        from bidirpen_ray.algorithms.demo_episodes import demo_episodes_for
 
         obs_space, action_space = self.env_runner_group.get_spaces()[INPUT_ENV_SINGLE_SPACES]
         self.penalty = learner_spec(self.config.learner_config_dict).penalty
         spec = self.config.demos
         if spec is None:  # validate() refuses this; kept for the type checker
             raise ValueError("Diffusion Policy needs demos")
+        demos = load_run_demos(spec)
         demo_episodes = [
             FinishedEpisode.of(e)
             for e in demo_episodes_for(
-                load_demos(spec.path, env_id=spec.env_id),
-                self.config.dp.num_demos,
+                demos,
+                len(demos.trajectories),
                 self.penalty,
                 obs_space,
                 action_space,

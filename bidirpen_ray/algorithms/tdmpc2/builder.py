@@ -21,7 +21,7 @@ def tdmpc2_config(exp: ExperimentConfig) -> AlgorithmConfig:
         tdmpc2_settings=t,
         bidirectional=exp.curriculum.bidirectional,
         alpha=exp.curriculum.alpha,
-        demos=demo_spec_for(exp) if t.seed_demos > 0 else None,
+        demos=demo_spec_for(exp) if t.seed_demos else None,
         # RLlib's own fields: the optimisers' schedules, γ and the batch size.
         lr=t.lr,
         gamma=exp.algorithm.gamma,

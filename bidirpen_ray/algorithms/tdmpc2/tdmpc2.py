@@ -17,10 +17,10 @@ ensemble, policy prior) and acts by MPPI planning in its latent space. One train
    ``train_batch_size_per_learner`` sub-trajectories of ``horizon`` steps.
 3. Sync the weights (and the ``planning`` switch) to the EnvRunners.
 
-Demos may seed the replay (``seed_demos`` > 0): the first demos of the experiment's one demo
-dataset, converted for the training env and shaped by the same penalty (RLPD's conversion),
-join the buffer as forward episodes before the first sample. Off by default (docs/method.md
-"TD-MPC2", paragraph "Demo seeding").
+Demos may seed the replay (``seed_demos``): the run's demos (the first ``env.num_demos`` of the
+experiment's one demo dataset), converted for the training env and shaped by the same penalty
+(RLPD's conversion), join the buffer as forward episodes before the first sample. Off by
+default (docs/method.md "TD-MPC2", paragraph "Demo seeding").
 """
 
 from __future__ import annotations
@@ -92,7 +92,7 @@ class TDMPC2Config(AlgorithmConfig):
         bidirectional: two directions of Q heads (``curriculum.bidirectional``: the curriculum
             samples reverse starts).
         alpha: the forward Q heads' weight in Q_C when bidirectional (``curriculum.alpha``).
-        demos: the demo dataset whose first ``algorithm.tdmpc2.seed_demos`` demos seed the replay.
+        demos: the run's demos, which seed the replay when ``algorithm.tdmpc2.seed_demos``.
 
     ``bidirectional`` and ``alpha`` are ``None`` until the builder sets them from the
     experiment's curriculum; :meth:`validate` refuses ``None``. RLlib's own ``lr``, ``gamma`` and
@@ -191,8 +191,8 @@ class TDMPC2Config(AlgorithmConfig):
                 "TDMPC2Config needs the curriculum's bidirectional switch and alpha: build it "
                 "with tdmpc2_config(exp), or pass training(bidirectional=..., alpha=...)"
             )
-        if self.tdmpc2.seed_demos > 0 and self.demos is None:
-            raise ValueError("TD-MPC2's seed_demos > 0 needs a demo dataset (DemoSpec)")
+        if self.tdmpc2.seed_demos and self.demos is None:
+            raise ValueError("TD-MPC2's seed_demos needs a demo dataset (DemoSpec)")
         if self.action_space is not None and not isinstance(self.action_space, gym.spaces.Box):
             raise ValueError(
                 "TD-MPC2 needs a continuous (Box) action space, got "
@@ -228,19 +228,20 @@ class TDMPC2(Algorithm):
         self.rng = np.random.default_rng(self.config.seed)
         self.updates = 0
         self.planning = False
-        if settings.seed_demos > 0:
+        if settings.seed_demos:
             self._seed_with_demos(obs_space, action_space)
 
     def _seed_with_demos(self, obs_space: gym.Space[Any], action_space: gym.Space[Any]) -> None:
-        from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import demo_episodes_for
-        from bidirpen_ray.demos.maniskill_format import load_demos
+        from bidirpen_ray.algorithms.demo_episodes import demo_episodes_for
+        from bidirpen_ray.demos.cache import load_run_demos
 
         spec = self.config.demos
         assert spec is not None  # validate() refuses seed_demos without demos
         penalty = learner_spec(self.config.learner_config_dict).penalty
+        demos = load_run_demos(spec)
         episodes = demo_episodes_for(
-            load_demos(spec.path, env_id=spec.env_id),
-            self.config.tdmpc2.seed_demos,
+            demos,
+            len(demos.trajectories),
             penalty,
             obs_space,
             action_space,

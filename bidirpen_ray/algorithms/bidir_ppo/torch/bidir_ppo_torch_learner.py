@@ -57,7 +57,7 @@ from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module impo
 from bidirpen_ray.algorithms.local_learner import limit_local_torch_threads
 from bidirpen_ray.config.learner import learner_spec
 from bidirpen_ray.connectors import IS_REVERSE, PenaltyRewardShaping, add_direction_column
-from bidirpen_ray.demos.maniskill_format import load_demos
+from bidirpen_ray.demos.cache import load_run_demos
 from bidirpen_ray.specs import KLTargetSpec, PenaltySpec
 
 logger = logging.getLogger(__name__)
@@ -103,17 +103,17 @@ class BidirPPOTorchLearner(PPOTorchLearner):
     def _fit_target_policy(self, spec: KLTargetSpec) -> TargetPolicy:
         """π_target by behaviour cloning on the experiment's demo file (made on the driver)."""
         module = next(iter(self.module.values()))
-        demos = load_demos(spec.demos.path, env_id=spec.demos.env_id, require_env_states=False)
+        demos = load_run_demos(spec.demos, require_env_states=False)
         observations, actions = demo_pairs(
-            demos, spec.num_demos, module.observation_space, module.action_space
+            demos, len(demos.trajectories), module.observation_space, module.action_space
         )
         policy = fit_target_policy(
             observations,
             actions,
             module.action_space,
             hidden=spec.hidden_sizes,
-            epochs=spec.bc_epochs,
-            lr=spec.bc_lr,
+            epochs=spec.settings.bc_epochs,
+            lr=spec.settings.bc_lr,
             seed=self.config.seed or 0,
         )
         return policy.to(self._device)

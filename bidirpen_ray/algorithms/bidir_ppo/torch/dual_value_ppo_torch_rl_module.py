@@ -19,6 +19,7 @@ from ray.rllib.utils.annotations import override
 from torch import nn
 
 from bidirpen_ray.algorithms.bidir_ppo.losses import combined_value
+from bidirpen_ray.specs import settings_of
 
 #: The one ``model_config`` key of this module: its :class:`DualValueSettings`.
 DUAL_VALUE_SETTINGS_KEY = "bidirpen_dual_value"
@@ -43,16 +44,16 @@ def dual_value_settings(model_config: Mapping[str, Any]) -> DualValueSettings:
     """The :class:`DualValueSettings` in a module's ``model_config``.
 
     Raises:
-        ValueError: There is none (the config was not built by this package's builders).
+        SettingsError: There is none (the config was not built by this package's builders).
     """
-    settings = model_config.get(DUAL_VALUE_SETTINGS_KEY)
-    if not isinstance(settings, DualValueSettings):
-        raise ValueError(
-            f"model_config[{DUAL_VALUE_SETTINGS_KEY!r}] must be DualValueSettings (α of V_C, "
-            f"§III.C), got {type(settings).__name__}; build the config with "
-            "bidirpen_ray.runtime.bridge.build_algorithm_config"
-        )
-    return settings
+    return settings_of(
+        model_config,
+        DUAL_VALUE_SETTINGS_KEY,
+        DualValueSettings,
+        owner="the dual-value PPO module",
+        hint="they carry α of V_C (§III.C); build the config with "
+        "bidirpen_ray.runtime.bridge.build_algorithm_config",
+    )
 
 
 class DualValuePPOTorchRLModule(DefaultPPOTorchRLModule):

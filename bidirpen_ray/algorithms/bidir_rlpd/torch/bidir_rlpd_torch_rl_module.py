@@ -47,6 +47,7 @@ from torch import nn
 
 from bidirpen_ray.algorithms.bidir_rlpd.torch.batched_ensemble import BatchedEnsembleMLP
 from bidirpen_ray.config.schema import RLPDConfig
+from bidirpen_ray.specs import settings_of
 
 #: ``model_config`` key of the run's RLPD settings (``exp.algorithm.rlpd``, set from
 #: :class:`~bidirpen_ray.algorithms.bidir_rlpd.BidirRLPDConfig` via its model-config
@@ -65,17 +66,17 @@ def rlpd_settings_from(model_config: Mapping[str, Any]) -> RLPDConfig:
     """The :class:`~bidirpen_ray.config.schema.RLPDConfig` in an RL module's ``model_config``.
 
     Raises:
-        ValueError: ``model_config`` holds none (the module was not built from a
+        SettingsError: ``model_config`` holds none (the module was not built from a
             ``BidirRLPDConfig`` with ``rlpd_settings``).
     """
-    settings = model_config.get(RLPD_SETTINGS_KEY)
-    if not isinstance(settings, RLPDConfig):
-        raise ValueError(
-            f"model_config[{RLPD_SETTINGS_KEY!r}] must be the experiment's algorithm.rlpd "
-            f"(an RLPDConfig), got {type(settings).__name__}; build the module from a "
-            "BidirRLPDConfig with rlpd_settings (bidirpen_ray.algorithms.bidir_rlpd.builder)"
-        )
-    return settings
+    return settings_of(
+        model_config,
+        RLPD_SETTINGS_KEY,
+        RLPDConfig,
+        owner="the RLPD module",
+        hint="it is the experiment's algorithm.rlpd; build the module from a BidirRLPDConfig "
+        "with rlpd_settings (bidirpen_ray.algorithms.bidir_rlpd.builder)",
+    )
 
 
 def _log_probs(logits: torch.Tensor) -> torch.Tensor:

@@ -34,6 +34,7 @@ from bidirpen_ray.algorithms.diffusion_policy.noise_schedule import NoiseSchedul
 from bidirpen_ray.algorithms.diffusion_policy.unet1d import ConditionalUnet1D
 from bidirpen_ray.algorithms.diffusion_policy.windows import Horizons
 from bidirpen_ray.config.schema import DiffusionPolicySettings
+from bidirpen_ray.specs import settings_of
 
 #: ``model_config`` key of ``algorithm.dp`` (a :class:`~bidirpen_ray.config.schema.
 #: DiffusionPolicySettings`, whole; put there by :class:`~bidirpen_ray.algorithms.
@@ -72,18 +73,14 @@ def from_unit_box(x: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> tor
 
 def dp_settings_in(model_config: Mapping[str, Any]) -> DiffusionPolicySettings:
     """``algorithm.dp`` from a module's ``model_config``; a clear error where it is missing."""
-    if DP_SETTINGS_KEY not in model_config:
-        raise ValueError(
-            f"the Diffusion Policy module needs algorithm.dp in model_config[{DP_SETTINGS_KEY!r}] "
-            "(DiffusionPolicyConfig puts it there; build the config with diffusion_policy_config)"
-        )
-    settings = model_config[DP_SETTINGS_KEY]
-    if not isinstance(settings, DiffusionPolicySettings):
-        raise TypeError(
-            f"model_config[{DP_SETTINGS_KEY!r}] must be a DiffusionPolicySettings, got "
-            f"{type(settings).__name__}"
-        )
-    return settings
+    return settings_of(
+        model_config,
+        DP_SETTINGS_KEY,
+        DiffusionPolicySettings,
+        owner="the Diffusion Policy module",
+        hint="it is algorithm.dp, which DiffusionPolicyConfig puts there; build the config with "
+        "diffusion_policy_config",
+    )
 
 
 class DiffusionPolicyTorchRLModule(TorchRLModule):

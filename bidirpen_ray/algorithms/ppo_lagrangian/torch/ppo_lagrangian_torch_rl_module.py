@@ -16,6 +16,7 @@ from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module impo
     DualValuePPOTorchRLModule,
 )
 from bidirpen_ray.config.schema import LagrangianConfig
+from bidirpen_ray.specs import settings_of
 
 #: ``model_config`` key of the experiment's ``algorithm.lagrangian`` section (λ_L's start).
 LAGRANGIAN_SETTINGS_KEY = "bidirpen_lagrangian"
@@ -25,16 +26,16 @@ def lagrangian_module_settings(model_config: Mapping[str, Any]) -> LagrangianCon
     """The ``algorithm.lagrangian`` section in a module's ``model_config``.
 
     Raises:
-        ValueError: There is none (the config was not built by this package's builders).
+        SettingsError: There is none (the config was not built by this package's builders).
     """
-    settings = model_config.get(LAGRANGIAN_SETTINGS_KEY)
-    if not isinstance(settings, LagrangianConfig):
-        raise ValueError(
-            f"model_config[{LAGRANGIAN_SETTINGS_KEY!r}] must be the experiment's "
-            f"algorithm.lagrangian section (LagrangianConfig), got {type(settings).__name__}; "
-            "build the config with bidirpen_ray.runtime.bridge.build_algorithm_config"
-        )
-    return settings
+    return settings_of(
+        model_config,
+        LAGRANGIAN_SETTINGS_KEY,
+        LagrangianConfig,
+        owner="the PPO-Lagrangian module",
+        hint="it is the experiment's algorithm.lagrangian section; build the config with "
+        "bidirpen_ray.runtime.bridge.build_algorithm_config",
+    )
 
 
 class PPOLagrangianTorchRLModule(DualValuePPOTorchRLModule):

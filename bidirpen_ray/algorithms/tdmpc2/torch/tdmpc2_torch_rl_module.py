@@ -29,6 +29,7 @@ from ray.rllib.utils.annotations import override
 from bidirpen_ray.algorithms.tdmpc2.planner import MPPIConfig, MPPIPlanner
 from bidirpen_ray.algorithms.tdmpc2.world_model import WorldModel, WorldModelSizes
 from bidirpen_ray.config.schema import TDMPC2Settings
+from bidirpen_ray.specs import settings_of
 
 #: ``model_config`` keys (put there by :class:`~bidirpen_ray.algorithms.tdmpc2.tdmpc2.
 #: TDMPC2Config`): ``algorithm.tdmpc2`` whole (a :class:`~bidirpen_ray.config.schema.
@@ -44,25 +45,13 @@ PLAN_MEAN = "plan_mean"
 STARTED = "started"
 
 
+_OWNER = "the TD-MPC2 module"
+_HINT = "TDMPC2Config puts it there; build the config with tdmpc2_config"
+
+
 def model_config_value(model_config: Mapping[str, Any], key: str) -> Any:
     """``model_config[key]``; a clear error where TDMPC2Config did not put it there."""
-    if key not in model_config:
-        raise ValueError(
-            f"the TD-MPC2 module needs model_config[{key!r}] (TDMPC2Config puts it there; build "
-            "the config with tdmpc2_config)"
-        )
-    return model_config[key]
-
-
-def tdmpc2_settings_in(model_config: Mapping[str, Any]) -> TDMPC2Settings:
-    """``algorithm.tdmpc2`` from a module's ``model_config``."""
-    settings = model_config_value(model_config, TDMPC2_SETTINGS_KEY)
-    if not isinstance(settings, TDMPC2Settings):
-        raise TypeError(
-            f"model_config[{TDMPC2_SETTINGS_KEY!r}] must be a TDMPC2Settings, got "
-            f"{type(settings).__name__}"
-        )
-    return settings
+    return settings_of(model_config, key, object, owner=_OWNER, hint=_HINT)
 
 
 class TDMPC2TorchRLModule(TorchRLModule):
@@ -71,7 +60,7 @@ class TDMPC2TorchRLModule(TorchRLModule):
     @override(TorchRLModule)
     def setup(self) -> None:
         cfg = self.model_config
-        settings = tdmpc2_settings_in(cfg)
+        settings = settings_of(cfg, TDMPC2_SETTINGS_KEY, TDMPC2Settings, owner=_OWNER, hint=_HINT)
         self.obs_dim = int(np.prod(self.observation_space.shape))
         self.action_dim = int(np.prod(self.action_space.shape))
         self.world_model = WorldModel(

@@ -1,4 +1,4 @@
-"""RLPD's offline episodes from ManiSkill demos, on synthetic trajectories (no ManiSkill, §VI.B).
+"""Demo episodes from ManiSkill demos, on synthetic trajectories (no ManiSkill, §VI.B).
 
 The env is replaced by a fake with the :class:`~bidirpen_ray.envs.demo_state_env.DemoStateEnv`
 methods the conversion uses; ``tests/integration/test_rlpd_maniskill_demos.py`` runs the same
@@ -16,16 +16,13 @@ import pytest
 from gymnasium import spaces
 
 from bidirpen_ray import info_keys
-from bidirpen_ray.algorithms.bidir_rlpd import maniskill_demo_episodes
-from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import (
-    demo_episodes_for,
-    shaped_episode,
-)
-from bidirpen_ray.algorithms.bidir_rlpd.maniskill_demo_episodes import (
+from bidirpen_ray.algorithms.demo_episodes import demo_episodes_for, maniskill
+from bidirpen_ray.algorithms.demo_episodes.maniskill import (
     maniskill_demo_episode,
     maniskill_demo_infos,
     maniskill_episodes_for,
 )
+from bidirpen_ray.algorithms.demo_episodes.shaping import shaped_episode
 from bidirpen_ray.config.schema import PenaltyConfig
 from bidirpen_ray.connectors.penalty_reward_shaping import episode_penalties
 from bidirpen_ray.demos.maniskill_format import DemoDataset, DemoFileError, DemoTrajectory
@@ -254,7 +251,7 @@ def fake_env(monkeypatch: pytest.MonkeyPatch) -> Any:
             return made["env"]
 
         FakeManiSkillEnv.closed = False
-        monkeypatch.setattr(maniskill_demo_episodes, "env_creator", creator)
+        monkeypatch.setattr(maniskill, "env_creator", creator)
         return made
 
     return install
@@ -365,7 +362,7 @@ def test_demos_of_another_task_or_too_few_are_refused(fake_env: Any) -> None:
     other = {"name": "PushCube-v1", "env_kwargs": {}}
     with pytest.raises(DemoFileError, match=r"'PickCube-v1', but the training env is 'PushCube"):
         maniskill_episodes_for(demos, 1, None, OBS_SPACE, ACT_SPACE, env_config=other)
-    with pytest.raises(DemoFileError, match=r"needs 2 demos \(algorithm\.rlpd\.num_demos\)"):
+    with pytest.raises(DemoFileError, match=r"2 demos asked for \(env\.num_demos\)"):
         _episodes(demos, 2)
     with pytest.raises(DemoFileError, match="Box observation and action spaces"):
         maniskill_episodes_for(demos, 1, None, OBS_SPACE, spaces.Discrete(3), env_config=ENV_CONFIG)

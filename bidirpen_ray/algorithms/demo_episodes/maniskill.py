@@ -56,8 +56,8 @@ would have recorded had its policy played the demo's actions from the demo's res
   imported (8–9 s as the process's first, importing ManiSkill), then 0.1–0.3 s per demo (three
   resets, one step, T + 1 state restores).
 
-Rewards are then shaped by the one penalty path (:func:`~bidirpen_ray.algorithms.bidir_rlpd.
-demo_episodes.shaped_episode`, i.e. :func:`~bidirpen_ray.connectors.penalty_reward_shaping.
+Rewards are then shaped by the one penalty path (:func:`~bidirpen_ray.algorithms.demo_episodes.
+shaping.shaped_episode`, i.e. :func:`~bidirpen_ray.connectors.penalty_reward_shaping.
 episode_penalties`), so a demo costs nothing under ``off_reference`` (φ(s_k) = τ*[k] and
 a_k = a*_k); ``coverage`` needs a discrete action set and is refused by that path.
 """
@@ -75,7 +75,7 @@ import numpy as np
 from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 
 from bidirpen_ray import info_keys
-from bidirpen_ray.algorithms.bidir_rlpd.demo_episodes import first_demos, shaped_episode
+from bidirpen_ray.algorithms.demo_episodes.shaping import first_demos, shaped_episode
 from bidirpen_ray.demos.maniskill_format import DemoDataset, DemoFileError, DemoTrajectory
 from bidirpen_ray.envs.registry import ENV_CONFIG_NAME_KEY, env_creator
 from bidirpen_ray.specs import PenaltySpec
@@ -374,7 +374,7 @@ def maniskill_episodes_for(
 
     Args:
         demos: The experiment's demo dataset.
-        num_demos: How many of its demos (``algorithm.rlpd.num_demos``).
+        num_demos: How many of its demos (``env.num_demos``).
         penalty: The experiment's penalty, or None (rewards left as relabelled).
         observation_space / action_space: The RL module's spaces (Box, Box).
         env_config: The trial's RLlib ``env_config`` (``{"name", "env_kwargs", ...}``); one env
