@@ -218,8 +218,8 @@ class KLTargetSpec:
 class LearnerSpec:
     """Everything our learners read of the experiment (``learner_config_dict``; §III.B–C, §VI).
 
-    Built by :func:`bidirpen_ray.config.learner.learner_spec_for`, read back by
-    :func:`bidirpen_ray.config.learner.learner_spec`.
+    Built by :func:`bidirpen_ray.config.specs.learner_spec_for`, read back by
+    :func:`bidirpen_ray.config.specs.learner_spec`.
 
     Attributes:
         penalty: The penalty, or ``None`` with the penalty off (Table I's switch).
@@ -258,7 +258,7 @@ def settings_of(
     """``mapping[key]`` when it is a ``kind``: how the RL modules and learners read back the frozen
     settings their RLlib configs carry (``model_config``, ``learner_config_dict``).
 
-    It lives here, in the lowest layer, because :func:`bidirpen_ray.config.learner.learner_spec`
+    It lives here, in the lowest layer, because :func:`bidirpen_ray.config.specs.learner_spec`
     reads its :class:`LearnerSpec` with it, and ``config/`` may import nothing above itself
     (``algorithms/`` is above it; docs/architecture.md "Layers").
 

@@ -7,7 +7,7 @@ report, checkpoints and restores through :meth:`TrainingRun.save` / :meth:`Train
 Its steps, in order:
 
 1. :meth:`~TrainingRun.prepare`: the experiment's demos are made (first use) and validated once,
-   in the run's own process, before anything is built (``config.demos.prepare_demos``; a Tune
+   in the run's own process, before anything is built (``runtime.demos.prepare_demos``; a Tune
    job makes them on its driver before its trials start, so concurrent trials only validate);
 2. :meth:`~TrainingRun.build`: the RLlib algorithm of the experiment;
 3. :meth:`~TrainingRun.iterations`: ``Algorithm.train()`` until ``exp.stop``, one

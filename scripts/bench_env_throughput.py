@@ -149,7 +149,7 @@ def make_adapter() -> Any:
 def curriculum_settings(demos: Path) -> Any:
     """The schema's default curriculum (λ = 0.5, bidirectional) over ``demos``."""
     from bidirpen_ray.config import load_config
-    from bidirpen_ray.runtime.bridge import curriculum_settings as spec_of
+    from bidirpen_ray.config.specs import curriculum_spec_for as spec_of
 
     exp = load_config(
         None, [f"env.name={TASK}", f"env.demos={demos}", "curriculum.bidirectional=true"]

@@ -17,7 +17,6 @@ from typing import Any
 from bidirpen_ray.config.schema import DEFAULT_GENERATED_DEMOS, ExperimentConfig
 from bidirpen_ray.demos.cache import default_demo_path
 from bidirpen_ray.envs.registry import get_entry, is_known_env
-from bidirpen_ray.specs import DemoSpec, KLTargetSpec
 
 
 def env_family(exp: ExperimentConfig) -> str:
@@ -67,39 +66,10 @@ def run_demo_count(exp: ExperimentConfig) -> int | None:
     return DEFAULT_GENERATED_DEMOS
 
 
-def demo_spec_for(exp: ExperimentConfig) -> DemoSpec:
-    """The :class:`DemoSpec` of ``exp`` (whether or not anything needs it)."""
-    return DemoSpec(
-        path=str(demo_path_for(exp)),
-        env_id=exp.env.name,
-        generate=exp.env.demos is None,
-        num_demos=run_demo_count(exp),
-        env_kwargs=demo_env_kwargs(exp),
-    )
-
-
 def uses_kl_target(exp: ExperimentConfig) -> bool:
     """Whether the learner fits π_target for β·KL: β > 0 on the PPO family (the catalogue's
     ``kl_target`` demo use)."""
     return exp.entry.demo_use == "kl_target" and exp.reads_own_demos
-
-
-def kl_target_spec(exp: ExperimentConfig) -> KLTargetSpec | None:
-    """π_target's :class:`KLTargetSpec` (the learner's ``kl_target`` setting), None without β·KL."""
-    if not uses_kl_target(exp):
-        return None
-    return KLTargetSpec(
-        demos=demo_spec_for(exp),
-        hidden_sizes=tuple(exp.algorithm.hidden_sizes),
-        settings=exp.algorithm.kl_target,
-    )
-
-
-def rlpd_demo_spec(exp: ExperimentConfig) -> DemoSpec | None:
-    """RLPD's offline dataset (``BidirRLPDConfig.demos``), None without an offline half."""
-    if exp.entry.demo_use != "offline_batches" or not exp.reads_own_demos:
-        return None
-    return demo_spec_for(exp)
 
 
 def needs_demos(exp: ExperimentConfig) -> bool:

@@ -14,14 +14,14 @@ from ray.tune.registry import register_env
 
 from bidirpen_ray.algorithms.callbacks import EpisodeOutcomeCallback
 from bidirpen_ray.algorithms.registry import algorithm_builder
-from bidirpen_ray.config.demos import demo_spec_for
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.config.specs import curriculum_spec_for
 from bidirpen_ray.curriculum.callback import CURRICULUM_KEY, CurriculumCallback
 from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY
 from bidirpen_ray.envs.registry import get_entry, is_known_env
 from bidirpen_ray.runtime.env_factory import BATCHED_KEY, make_training_env
 from bidirpen_ray.runtime.sampling_path import apply_sampling_path
-from bidirpen_ray.specs import CurriculumSpec, curriculum_spec
+from bidirpen_ray.specs import CurriculumSpec
 
 #: Name under which the training env creator is registered with Ray Tune.
 RLLIB_ENV_NAME = "bidirpen-env"
@@ -68,7 +68,7 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
     # §III.C, applied there only) and ManiSkill tasks their references τ*; the grid computes its
     # own BFS references, so a forward-only grid run needs no wrapper.
     if bidirectional or (maniskill and exp.penalty.enabled and not evaluation):
-        curriculum = curriculum_settings(exp)
+        curriculum = curriculum_spec_for(exp)
     return {
         "name": exp.env.name,
         "env_kwargs": env_kwargs,
@@ -78,12 +78,6 @@ def env_config_for(exp: ExperimentConfig, *, evaluation: bool = False) -> dict[s
         # evaluation runs single episodes in the driver either way.
         BATCHED_KEY: exp.env.vectorize == "batched" and not evaluation,
     }
-
-
-def curriculum_settings(exp: ExperimentConfig) -> CurriculumSpec:
-    """The curriculum wrapper's :class:`CurriculumSpec` (§III.C, Fig. 6; both task families):
-    the experiment's curriculum section whole, with the run's demos and seed."""
-    return curriculum_spec(exp.curriculum, demos=demo_spec_for(exp), seed=exp.seed)
 
 
 def trial_resources(exp: ExperimentConfig) -> PlacementGroupFactory:

@@ -10,8 +10,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from bidirpen_ray.config.demos import demo_spec_for, env_family, needs_demos
+from bidirpen_ray.config.demos import env_family, needs_demos
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.config.specs import demo_spec_for
 from bidirpen_ray.demos.cache import ensure_demos
 from bidirpen_ray.demos.maniskill_format import load_demos
 

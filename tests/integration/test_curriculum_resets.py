@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from bidirpen_ray.config import load_config
+from bidirpen_ray.config.specs import curriculum_spec_for
 from bidirpen_ray.curriculum.callback import CurriculumCallback
 from bidirpen_ray.curriculum.reset_wrapper import CurriculumResetWrapper, build_curricula
 from bidirpen_ray.envs.maniskill import ManiSkillEnv
-from bidirpen_ray.runtime.bridge import curriculum_settings
 from bidirpen_ray.specs import CurriculumSpec
 
 PICKCUBE_IS_GRASPED = 18  # contact-derived, stale right after a restore (see test_maniskill_demos)
@@ -29,7 +29,7 @@ def _settings(demos: Path, forward_fraction: float) -> CurriculumSpec:
             "curriculum.forward.num_seeds=50",
         ],
     )
-    return curriculum_settings(exp)
+    return curriculum_spec_for(exp)
 
 
 @pytest.fixture(scope="module")

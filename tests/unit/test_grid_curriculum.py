@@ -9,13 +9,14 @@ import numpy as np
 import pytest
 
 from bidirpen_ray.config import load_config
+from bidirpen_ray.config.specs import curriculum_spec_for
 from bidirpen_ray.curriculum.reset_wrapper import CurriculumResetWrapper, build_curricula
 from bidirpen_ray.envs.demo_state_env import DemoStateEnv
 from bidirpen_ray.envs.grid_layouts import LAYOUTS
 from bidirpen_ray.envs.grid_maze import AGENT_CELL, GridMazeEnv
 from bidirpen_ray.envs.grid_paths import optimal_action_mask, optimal_path
 from bidirpen_ray.envs.registry import make_env
-from bidirpen_ray.runtime.bridge import curriculum_settings, env_config_for
+from bidirpen_ray.runtime.bridge import env_config_for
 from bidirpen_ray.runtime.demos import prepare_demos
 from bidirpen_ray.runtime.env_factory import make_training_env
 
@@ -103,7 +104,7 @@ def test_fresh_reverse_starts_are_demo_ends_then_follow_the_pointers(tmp_path: P
         assert info["reset_seed"] == demo.seed
 
     # Move demo 0's pointer back to its start; its starts then lie on its own path.
-    driver, _ = build_curricula(curriculum_settings(exp), env.references.demo_lengths)
+    driver, _ = build_curricula(curriculum_spec_for(exp), env.references.demo_lengths)
     T0 = driver.demo_lengths[0]
     for _ in range(3 * T0):
         driver.record(0, driver.start_pointers[0], True)
@@ -132,7 +133,7 @@ def test_reverse_episodes_get_rfcl_time_limits_and_report_outcomes(tmp_path: Pat
     exp = _experiment(tmp_path, 0.0)
     env = make_training_env(env_config_for(exp))
     assert isinstance(env, CurriculumResetWrapper)
-    driver, _ = build_curricula(curriculum_settings(exp), env.references.demo_lengths)
+    driver, _ = build_curricula(curriculum_spec_for(exp), env.references.demo_lengths)
     for i in range(driver.num_demos):
         for _ in range(3 * driver.demo_lengths[i]):
             driver.record(i, driver.start_pointers[i], True)
@@ -181,7 +182,7 @@ def test_staged_schedule_runs_reverse_only_then_forward_only(tmp_path: Path) -> 
     env = make_training_env(env_config_for(exp))
     assert isinstance(env, CurriculumResetWrapper)
     assert all(env.reset()[1]["is_reverse"] for _ in range(50))
-    driver, _ = build_curricula(curriculum_settings(exp), env.references.demo_lengths)
+    driver, _ = build_curricula(curriculum_spec_for(exp), env.references.demo_lengths)
     # Solve every demo from its first state: pointers walk back to 0, then succeed from 0.
     for i in range(driver.num_demos):
         for _ in range(4 * driver.demo_lengths[i] + 4):

@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.demos import demo_path_for, demo_spec_for
+from bidirpen_ray.config.demos import demo_path_for
+from bidirpen_ray.config.specs import demo_spec_for
 from bidirpen_ray.demos.cache import default_demo_path, ensure_demos
 from bidirpen_ray.demos.grid_demos import write_grid_demos
 from bidirpen_ray.demos.maniskill_format import DemoFileError, load_demos

@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 
 from bidirpen_ray.config import ConfigError, load_config
-from bidirpen_ray.config.demos import demo_path_for, needs_demos, rlpd_demo_spec
+from bidirpen_ray.config.demos import demo_path_for, needs_demos
+from bidirpen_ray.config.specs import rlpd_demo_spec
 from bidirpen_ray.runtime.bridge import env_config_for
 from bidirpen_ray.specs import CurriculumSpec
 

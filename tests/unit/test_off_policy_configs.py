@@ -18,9 +18,9 @@ from bidirpen_ray.algorithms.bidir_rlpd.torch.bidir_rlpd_torch_rl_module import 
 from bidirpen_ray.algorithms.bidir_sac import BidirSACConfig
 from bidirpen_ray.algorithms.bidir_sac.builder import bidir_sac_config
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.learner import LEARNER_SPEC_KEY, learner_config_dict, learner_spec
 from bidirpen_ray.config.loader import ConfigError
 from bidirpen_ray.config.schema import RLPDConfig, SACConfig
+from bidirpen_ray.config.specs import LEARNER_SPEC_KEY, learner_config_dict, learner_spec
 from bidirpen_ray.runtime.bridge import env_config_for
 
 #: A LearnerSpec for the bare configs below (validation reads it).

@@ -17,8 +17,8 @@ from ray.rllib.env.single_agent_episode import SingleAgentEpisode
 
 from bidirpen_ray import info_keys, penalty_inputs
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.learner import learner_config_dict, learner_spec, learner_spec_for
 from bidirpen_ray.config.schema import PenaltyConfig
+from bidirpen_ray.config.specs import learner_config_dict, learner_spec, learner_spec_for
 from bidirpen_ray.connectors import episode_penalties
 from bidirpen_ray.envs.penalty_wrapper import PenaltyRewardWrapper
 from bidirpen_ray.envs.registry import make_env

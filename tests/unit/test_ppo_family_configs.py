@@ -28,8 +28,8 @@ from bidirpen_ray.algorithms.ppo_lagrangian.torch.ppo_lagrangian_torch_rl_module
     lagrangian_module_settings,
 )
 from bidirpen_ray.config import load_config
-from bidirpen_ray.config.learner import learner_config_dict
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.config.specs import learner_config_dict
 
 GRID_OBS = gym.spaces.Box(0.0, 1.0, (4,), np.float32)
 

@@ -2,7 +2,7 @@
 
 The four configurations of Table I come from two switches of the run's
 :class:`~bidirpen_ray.specs.LearnerSpec` (``learner_config_dict``; see
-:mod:`bidirpen_ray.config.learner`): the penalty (``penalty`` set → rewards shaped before GAE)
+:mod:`bidirpen_ray.config.specs`): the penalty (``penalty`` set → rewards shaped before GAE)
 and bidirectional learning (reverse starts from the env, V_F/V_R heads combined as
 V_C = α V_F + (1 − α) V_R).
 """
@@ -19,7 +19,7 @@ from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module impo
     DualValuePPOTorchRLModule,
     dual_value_settings,
 )
-from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.config.specs import learner_spec
 
 
 class BidirPPOConfig(PPOConfig):

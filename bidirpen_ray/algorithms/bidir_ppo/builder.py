@@ -20,8 +20,8 @@ from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module impo
     DUAL_VALUE_SETTINGS_KEY,
     DualValueSettings,
 )
-from bidirpen_ray.config.learner import learner_config_dict
 from bidirpen_ray.config.schema import CONTINUOUS_INITIAL_LOG_STD, ExperimentConfig
+from bidirpen_ray.config.specs import learner_config_dict
 from bidirpen_ray.envs.registry import get_entry, is_known_env
 
 

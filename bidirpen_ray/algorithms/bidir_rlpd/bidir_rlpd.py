@@ -64,8 +64,8 @@ from bidirpen_ray.algorithms.bidir_rlpd.transition_table import (
 )
 from bidirpen_ray.algorithms.bidir_sac.bidir_sac import BidirSAC, BidirSACConfig
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import policy_penalty_is_active
-from bidirpen_ray.config.learner import learner_spec
 from bidirpen_ray.config.schema import RLPDConfig
+from bidirpen_ray.config.specs import learner_spec
 from bidirpen_ray.curriculum.callback import CurriculumCallback, curriculum_callback
 from bidirpen_ray.demos.cache import load_run_demos
 from bidirpen_ray.specs import DemoSpec

@@ -6,8 +6,8 @@ from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 
 from bidirpen_ray.algorithms.bidir_rlpd.bidir_rlpd import BidirRLPDConfig
 from bidirpen_ray.algorithms.bidir_sac.builder import sac_training
-from bidirpen_ray.config.demos import rlpd_demo_spec
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.config.specs import rlpd_demo_spec
 
 
 def bidir_rlpd_config(exp: ExperimentConfig) -> AlgorithmConfig:

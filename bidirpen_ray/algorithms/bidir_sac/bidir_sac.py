@@ -8,7 +8,7 @@ The four configurations of Table I come from two switches:
   adds the expected unused-action share of P_total to the policy loss
   (:mod:`~bidirpen_ray.algorithms.bidir_sac.policy_penalty`, the losses in
   :mod:`~bidirpen_ray.algorithms.bidir_sac.losses`). The learner reads the weights from
-  the run's :class:`~bidirpen_ray.specs.LearnerSpec` (:mod:`bidirpen_ray.config.learner`).
+  the run's :class:`~bidirpen_ray.specs.LearnerSpec` (:mod:`bidirpen_ray.config.specs`).
 * bidirectional: a share 1 − λ of the episodes starts in reverse (the curriculum reset wrapper's
   demo-state starts, tagged ``is_reverse``). SAC keeps one critic -- the task is the same in
   both directions, only the start differs -- and logs Q and the batch share per direction.
@@ -32,7 +32,7 @@ from ray.rllib.utils.annotations import override
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import POLICY_TERM_UNUSED_MODE
 from bidirpen_ray.algorithms.bidir_sac.transition_replay_buffer import TransitionReplayBuffer
 from bidirpen_ray.config import schema
-from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.config.specs import learner_spec
 from bidirpen_ray.envs.penalty_wrapper import PENALTY_KEY
 
 logger = logging.getLogger(__name__)

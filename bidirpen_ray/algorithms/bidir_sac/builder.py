@@ -9,8 +9,8 @@ from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 from ray.rllib.core.rl_module.default_model_config import DefaultModelConfig
 
 from bidirpen_ray.algorithms.bidir_sac.bidir_sac import EPISODE_REPLAY_BUFFER, BidirSACConfig
-from bidirpen_ray.config.learner import learner_config_dict
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.config.specs import learner_config_dict
 
 ConfigT = TypeVar("ConfigT", bound=BidirSACConfig)
 

@@ -7,9 +7,8 @@ import math
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 
 from bidirpen_ray.algorithms.diffusion_policy.diffusion_policy import DiffusionPolicyConfig
-from bidirpen_ray.config.demos import demo_spec_for
-from bidirpen_ray.config.learner import learner_config_dict
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.config.specs import demo_spec_for, learner_config_dict
 
 
 def diffusion_policy_config(exp: ExperimentConfig) -> AlgorithmConfig:

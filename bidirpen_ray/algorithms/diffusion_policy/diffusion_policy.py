@@ -65,8 +65,8 @@ from bidirpen_ray.algorithms.diffusion_policy.windows import (
     episode_windows,
 )
 from bidirpen_ray.algorithms.sampling import sample_env_steps, sync_inference_weights
-from bidirpen_ray.config.learner import learner_spec
 from bidirpen_ray.config.schema import DiffusionPolicySettings
+from bidirpen_ray.config.specs import learner_spec
 from bidirpen_ray.demos.cache import load_run_demos
 from bidirpen_ray.specs import DemoSpec, PenaltySpec
 

@@ -7,9 +7,8 @@ import math
 from ray.rllib.algorithms.algorithm_config import AlgorithmConfig
 
 from bidirpen_ray.algorithms.tdmpc2.tdmpc2 import TDMPC2Config
-from bidirpen_ray.config.demos import demo_spec_for
-from bidirpen_ray.config.learner import learner_config_dict
 from bidirpen_ray.config.schema import ExperimentConfig
+from bidirpen_ray.config.specs import demo_spec_for, learner_config_dict
 
 
 def tdmpc2_config(exp: ExperimentConfig) -> AlgorithmConfig:

@@ -64,8 +64,8 @@ from bidirpen_ray.algorithms.tdmpc2.torch.tdmpc2_torch_rl_module import (
     TDMPC2_SETTINGS_KEY,
     TDMPC2TorchRLModule,
 )
-from bidirpen_ray.config.learner import learner_spec
 from bidirpen_ray.config.schema import TDMPC2Settings
+from bidirpen_ray.config.specs import learner_spec
 from bidirpen_ray.specs import DemoSpec
 
 logger = logging.getLogger(__name__)

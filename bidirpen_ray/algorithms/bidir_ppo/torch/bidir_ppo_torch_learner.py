@@ -55,7 +55,7 @@ from bidirpen_ray.algorithms.bidir_ppo.torch.dual_value_ppo_torch_rl_module impo
     DualValuePPOTorchRLModule,
 )
 from bidirpen_ray.algorithms.local_learner import limit_local_torch_threads
-from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.config.specs import learner_spec
 from bidirpen_ray.connectors import IS_REVERSE, PenaltyRewardShaping, add_direction_column
 from bidirpen_ray.demos.cache import load_run_demos
 from bidirpen_ray.specs import KLTargetSpec, PenaltySpec
@@ -67,7 +67,7 @@ class BidirPPOTorchLearner(PPOTorchLearner):
     """PPO learner with in-pipeline penalty shaping, direction-wise critics and β·KL.
 
     Everything it reads comes from the run's :class:`~bidirpen_ray.specs.LearnerSpec`
-    (``learner_config_dict``, :mod:`bidirpen_ray.config.learner`): ``penalty`` (None: off),
+    (``learner_config_dict``, :mod:`bidirpen_ray.config.specs`): ``penalty`` (None: off),
     ``beta`` and ``kl_target`` (π_target is fit to the demo file prepared on the driver; the
     learner builds no env).
     """

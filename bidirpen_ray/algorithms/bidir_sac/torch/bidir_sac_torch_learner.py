@@ -64,7 +64,7 @@ from bidirpen_ray.algorithms.bidir_sac import losses
 from bidirpen_ray.algorithms.bidir_sac.policy_penalty import policy_penalty_is_active
 from bidirpen_ray.algorithms.local_learner import limit_local_torch_threads
 from bidirpen_ray.algorithms.optim_utils import checked_gradients, polyak_weighted_sum_
-from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.config.specs import learner_spec
 from bidirpen_ray.connectors.add_info_column_to_batch import IS_DEMO, IS_REVERSE
 from bidirpen_ray.connectors.add_transition_penalty_to_batch import (
     OPTIMAL_ACTIONS,

@@ -50,7 +50,7 @@ from bidirpen_ray.algorithms.diffusion_policy.windows import (
     REFERENCE_ACTIONS,
     WEIGHTS,
 )
-from bidirpen_ray.config.learner import learner_spec
+from bidirpen_ray.config.specs import learner_spec
 
 logger = logging.getLogger(__name__)
 
