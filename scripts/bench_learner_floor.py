@@ -33,16 +33,17 @@ the time of one update's replay, its GFLOP/s from ``torch.utils.flop_counter``. 
 call is profiled once too, and a warning says when its GEMM FLOPs differ from the plain path's
 by more than 1 % (then it does other arithmetic).
 
-Timing: one torch thread (``--threads``), warm-up calls, then ``--rounds`` rounds in which the
-cases alternate (order rotated each round), each block about ``--updates`` updates, by process
-CPU time (``--clock cpu``, default; ``--clock wall``); medians over rounds, ratios as medians of
+Timing: one torch thread (``--threads``), about ``--warmup`` warm-up updates per case, then
+``--rounds`` rounds in which the cases alternate (order rotated each round), each block about
+``--updates`` updates (whole calls: at least one call of our learner's), by process CPU time
+(``--clock cpu``, default; ``--clock wall``); medians over rounds, ratios as medians of
 within-round ratios. The table goes to the log (stderr); the last line, on stdout, is
 ``floor ratio rlpd=X.XX tdmpc2=X.XX dp=X.XX``: ours (c) ÷ floor (a) of each selected learner's
 update, lower is better.
 
 Usage:
     python scripts/bench_learner_floor.py [--learners rlpd tdmpc2 dp] [--updates 8]
-        [--warmup 2] [--rounds 5] [--clock cpu] [--threads 1] [--json out.json]
+        [--warmup 3] [--rounds 5] [--clock cpu] [--threads 1] [--json out.json]
     python scripts/bench_learner_floor.py --learners rlpd \\
         --set rlpd:algorithm.rlpd.critic_ensemble_size=10
     python scripts/bench_learner_floor.py --updates 2 --warmup 1 --rounds 1     # smoke run
@@ -185,7 +186,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     parser.add_argument("--learners", nargs="+", choices=list(LEARNERS), default=list(LEARNERS))
     parser.add_argument("--updates", type=int, default=8, help="updates per timed block")
-    parser.add_argument("--warmup", type=int, default=2, help="warm-up calls per case")
+    parser.add_argument("--warmup", type=int, default=3, help="warm-up updates per case")
     parser.add_argument("--rounds", type=int, default=5)
     parser.add_argument("--clock", choices=sorted(CLOCKS), default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
@@ -240,7 +241,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if args.no_inference:
                 sections = [s for s in sections if s.name == "update"]
             torch.set_num_threads(args.threads)
-            entry = {"config": str(common.CONFIGS[learner]), "sections": []}
+            entry: dict[str, Any] = {"config": str(common.CONFIGS[learner]), "sections": []}
             for section in sections:
                 logger.info("%s: %s ...", learner, section.name)
                 entry["sections"].append(run_section(learner, section, args))

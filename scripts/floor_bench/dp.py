@@ -15,8 +15,8 @@
 
 from __future__ import annotations
 
+import argparse
 import copy
-import types
 from typing import Any
 
 import torch
@@ -74,7 +74,7 @@ def sections(exp: Any, obs_space: Any, act_space: Any, args: Any) -> list[Sectio
     dp = config.dp
     obs_dim, act_dim = int(obs_space.shape[0]), int(act_space.shape[0])
     size = int(config.train_batch_size_per_learner)
-    shape = types.SimpleNamespace(obs_dim=obs_dim, act_dim=act_dim)
+    shape = argparse.Namespace(obs_dim=obs_dim, act_dim=act_dim)
     windows = random_windows(max(DATASET_WINDOWS, 4 * size), config, shape)  # bench_dp's
 
     torch.manual_seed(0)

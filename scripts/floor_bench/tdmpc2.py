@@ -15,8 +15,8 @@
 
 from __future__ import annotations
 
+import argparse
 import copy
-import types
 from typing import Any
 
 import numpy as np
@@ -105,7 +105,7 @@ def sections(exp: Any, obs_space: Any, act_space: Any, args: Any) -> list[Sectio
     obs_dim, act_dim = int(obs_space.shape[0]), int(act_space.shape[0])
     size, directions = int(config.train_batch_size_per_learner), config.num_directions
     alpha = config.alpha if config.bidirectional else 1.0
-    shape = types.SimpleNamespace(batch=size, obs_dim=obs_dim, act_dim=act_dim)
+    shape = argparse.Namespace(batch=size, obs_dim=obs_dim, act_dim=act_dim)
     batch = random_batch(shape, settings.horizon)  # bench_tdmpc2's random sub-trajectories
     if directions > 1:
         batch = batch._replace(direction=torch.randint(0, 2, (size,)))

@@ -3,8 +3,8 @@
 Cases are :class:`sac_bench.timing.Case` objects (``run(step)`` is one call of
 ``steps_per_call`` updates; ``prepare(n)`` readies ``n`` calls outside the timer) timed by
 :data:`sac_bench.timing.CLOCK` (process CPU time unless ``--clock wall``). A block is as many
-calls as make about ``updates`` updates (at least one call); the case order rotates from round
-to round; every ratio is the median of within-round ratios.
+calls as make about ``updates`` updates (at least one call), warm-up likewise; the case order
+rotates from round to round; every ratio is the median of within-round ratios.
 """
 
 from __future__ import annotations
@@ -26,10 +26,11 @@ def calls_for(case: Case, updates: int) -> int:
 def alternate_ms(
     cases: Sequence[Case], *, warmup: int, updates: int, rounds: int
 ) -> dict[str, list[float]]:
-    """Milliseconds per update of every case, one value per round."""
+    """Milliseconds per update of every case, one value per round, after about ``warmup``
+    warm-up updates per case (at least one call; none with ``warmup`` 0)."""
     for case in cases:
         if warmup:
-            case.block(warmup)
+            case.block(calls_for(case, warmup))
     ms: dict[str, list[float]] = {c.name: [] for c in cases}
     for r in range(rounds):
         order = list(cases[r % len(cases) :]) + list(cases[: r % len(cases)])
