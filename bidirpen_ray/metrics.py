@@ -52,9 +52,10 @@ EVAL_SUCCESS_RATE = "evaluation/success_rate"
 EVAL_RETURN_MEAN = "evaluation/return_mean"
 EVAL_EPISODE_LENGTH_MEAN = "evaluation/episode_length_mean"
 EVAL_EPISODES = "evaluation/episodes"
-#: Evaluations during training (``evaluation.interval_env_steps``): success rate, episodes, and
-#: the run's wall seconds when it was taken (training time, evaluations excluded).
+#: Evaluations during training (``evaluation.interval_env_steps``): success rate, mean return,
+#: episodes, and the run's wall seconds when it was taken (training time, evaluations excluded).
 PERIODIC_EVAL_SUCCESS_RATE = "periodic_evaluation/success_rate"
+PERIODIC_EVAL_RETURN_MEAN = "periodic_evaluation/return_mean"
 PERIODIC_EVAL_EPISODES = "periodic_evaluation/episodes"
 PERIODIC_EVAL_TRAIN_SECONDS = "periodic_evaluation/train_seconds"
 

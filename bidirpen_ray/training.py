@@ -273,14 +273,16 @@ class TrainingRun:
             raise RuntimeError("the algorithm has no default RLModule to evaluate")
         result = evaluate_module(module, self.exp, self.exp.evaluation.interval_episodes)
         logger.info(
-            "evaluation at iteration %d (%d env steps): success %.2f over %d episodes",
+            "evaluation at iteration %d (%d env steps): success %.2f, return %.3f over %d episodes",
             self.iteration,
             env_steps,
             result.success_rate,
+            result.return_mean,
             result.episodes,
         )
         return {
             metrics.PERIODIC_EVAL_SUCCESS_RATE: result.success_rate,
+            metrics.PERIODIC_EVAL_RETURN_MEAN: result.return_mean,
             metrics.PERIODIC_EVAL_EPISODES: float(result.episodes),
             metrics.PERIODIC_EVAL_TRAIN_SECONDS: self.train_seconds,
         }

@@ -182,7 +182,7 @@ def test_evaluations_during_training_come_at_each_interval(
 
     def evaluate_module(module: Any, exp: Any, episodes: int | None = None) -> Any:
         evaluated.append(episodes)
-        return training.EvaluationResult(episodes or 0, 0.5, 0.5, 10.0)
+        return training.EvaluationResult(episodes or 0, 0.5, 0.25, 10.0)
 
     monkeypatch.setattr(training, "evaluate_module", evaluate_module)
     monkeypatch.setattr(FakeAlgorithm, "get_module", lambda self: object())
@@ -197,6 +197,7 @@ def test_evaluations_during_training_come_at_each_interval(
     assert evaluated == [7, 7]
     last = next(r for r in reports if r.env_steps == 500).metrics
     assert last[metrics.PERIODIC_EVAL_EPISODES] == 7
+    assert last[metrics.PERIODIC_EVAL_RETURN_MEAN] == 0.25
     assert 0 <= last[metrics.PERIODIC_EVAL_TRAIN_SECONDS] <= run.train_seconds
 
 
