@@ -68,14 +68,8 @@ def sections(exp: Any, obs_space: Any, act_space: Any, args: Any) -> list[Sectio
         batch=int(config.train_batch_size_per_learner),
         hidden=tuple(exp.algorithm.hidden_sizes),
     )
-    spec = PlainSpec(
-        ensemble=rlpd.critic_ensemble_size,
-        subset=rlpd.critic_subset_size,
-        layer_norm=rlpd.layer_norm,
-        batched=True,
-        actor_update_freq=rlpd.actor_update_every,
-        backup_entropy=rlpd.backup_entropy,
-        gamma=config.gamma,
+    spec = PlainSpec.of_rlpd(
+        config,
         tau=config.tau,
         lr=exp.algorithm.sac.critic_lr,
     )

@@ -119,16 +119,7 @@ def build_learner(name: str, sizes: Sizes, args: argparse.Namespace, ensemble: i
         if args.rlpd_actor_freq is not None:
             overrides.append(f"algorithm.rlpd.actor_update_every={args.rlpd_actor_freq}")
         config = project_config("rlpd", sizes, [*overrides, *args.set])
-        rlpd = config.rlpd
-        plain = PlainSpec(
-            ensemble=rlpd.critic_ensemble_size,
-            subset=rlpd.critic_subset_size,
-            layer_norm=rlpd.layer_norm,
-            batched=True,
-            actor_update_freq=rlpd.actor_update_every,
-            backup_entropy=rlpd.backup_entropy,
-            gamma=config.gamma,
-        )
+        plain = PlainSpec.of_rlpd(config)
     else:
         raise ValueError(f"--learner must be one of {LEARNERS}, got {name!r}")
     config.environment(observation_space=obs_space, action_space=act_space).learners(num_learners=0)

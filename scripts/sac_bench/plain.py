@@ -71,6 +71,22 @@ class PlainSpec:
     tau: float = 0.005
     lr: float = 3e-4
 
+    @classmethod
+    def of_rlpd(cls, config: Any, **extra: Any) -> PlainSpec:
+        """The plain update of a built ``BidirRLPDConfig``: its ``rlpd`` section and γ, plus
+        ``extra`` fields (``tau``, ``lr`` …)."""
+        rlpd = config.rlpd
+        return cls(
+            ensemble=rlpd.critic_ensemble_size,
+            subset=rlpd.critic_subset_size,
+            layer_norm=rlpd.layer_norm,
+            batched=True,
+            actor_update_freq=rlpd.actor_update_every,
+            backup_entropy=rlpd.backup_entropy,
+            gamma=config.gamma,
+            **extra,
+        )
+
     def __post_init__(self) -> None:
         checks = {
             "adam": (self.adam, ADAM_MODES),
