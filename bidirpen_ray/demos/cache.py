@@ -65,7 +65,7 @@ def default_demo_path(demo_dir: str | Path, env_id: str, env_kwargs: Mapping[str
     return base / f"trajectory.state.{control_mode}.physx_cpu.h5"
 
 
-def ensure_demos(spec: DemoSpec) -> Path:
+def ensure_demos(spec: DemoSpec, *, control_mode: str | None = None) -> Path:
     """The demo file of ``spec``, generated first when it is the cached default and holds fewer
     than ``spec.num_demos`` demos (missing: none).
 
@@ -74,7 +74,8 @@ def ensure_demos(spec: DemoSpec) -> Path:
     count from the same first seed, so the demos it held stay its first ones (BFS and motion
     planning are deterministic per reset seed). ManiSkill's conversion to the training
     controller drops a demo whose replay fails, so planning goes on with more seeds until the
-    converted file holds ``num_demos``.
+    converted file holds ``num_demos``. ``control_mode``: the run's demos must all use this
+    controller (a learner that replays their actions); None: any.
 
     Raises:
         DemoFileError: A configured ``env.demos`` file is missing, invalid or holds fewer than
@@ -100,7 +101,7 @@ def ensure_demos(spec: DemoSpec) -> Path:
             else:
                 _plan_maniskill_demos(spec, path)
     # Validate now, on the driver, so a bad file fails before any worker starts.
-    dataset = load_run_demos(spec)
+    dataset = load_run_demos(spec, control_mode=control_mode)
     if spec.generate and grid:
         recorded = {k: dataset.env_kwargs.get(k) for k in GRID_DEMO_KWARGS}
         wanted = {k: spec.env_kwargs.get(k) for k in GRID_DEMO_KWARGS}
@@ -112,7 +113,9 @@ def ensure_demos(spec: DemoSpec) -> Path:
     return path
 
 
-def load_run_demos(spec: DemoSpec, *, require_env_states: bool = True) -> DemoDataset:
+def load_run_demos(
+    spec: DemoSpec, *, require_env_states: bool = True, control_mode: str | None = None
+) -> DemoDataset:
     """The run's demos: the first ``spec.num_demos`` of its file, or all of it for ``None``
     (every consumer reads these).
 
@@ -123,6 +126,7 @@ def load_run_demos(spec: DemoSpec, *, require_env_states: bool = True) -> DemoDa
         spec.path,
         env_id=spec.env_id,
         require_env_states=require_env_states,
+        control_mode=control_mode,
         count=spec.num_demos,
     )
 

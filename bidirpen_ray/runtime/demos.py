@@ -14,7 +14,6 @@ from bidirpen_ray.config.demos import env_family, needs_demos
 from bidirpen_ray.config.schema import ExperimentConfig
 from bidirpen_ray.config.specs import demo_spec_for
 from bidirpen_ray.demos.cache import ensure_demos
-from bidirpen_ray.demos.maniskill_format import load_demos
 
 
 def prepare_demos(exp: ExperimentConfig) -> Path | None:
@@ -22,8 +21,9 @@ def prepare_demos(exp: ExperimentConfig) -> Path | None:
     None if the run reads no demos.
 
     An algorithm that learns from the demos' actions (π_target, RLPD's offline half, Diffusion
-    Policy, TD-MPC2's replay seed) needs them in the training controller on ManiSkill; the
-    curriculum and the references read states only, so they take any controller.
+    Policy, TD-MPC2's replay seed) needs the run's demos in the training controller on
+    ManiSkill; the curriculum and the references read states only, so they take any controller.
+    The file is read once, with the controller checked on the demos the run uses.
 
     Raises:
         DemoFileError: The configured file is missing, invalid, holds fewer than
@@ -33,7 +33,7 @@ def prepare_demos(exp: ExperimentConfig) -> Path | None:
     """
     if not needs_demos(exp):
         return None
-    path = ensure_demos(demo_spec_for(exp))
-    if exp.reads_own_demos and env_family(exp) == "maniskill":
-        load_demos(path, env_id=exp.env.name, control_mode=exp.env.control_mode)
-    return path
+    reads_actions = exp.reads_own_demos and env_family(exp) == "maniskill"
+    return ensure_demos(
+        demo_spec_for(exp), control_mode=exp.env.control_mode if reads_actions else None
+    )
